@@ -1,0 +1,1 @@
+//! Hierarchical K-Means scene partition tree (filled in by the kmeans_tree issue).

@@ -1,0 +1,60 @@
+//! Core error → Python exception. The classes live in `srcloc/errors.py` so that input
+//! errors can subclass both `SrclocError` and `ValueError`. The orphan rule forbids
+//! `From<CoreError> for PyErr` here, so each core has one mapping function used with
+//! `.map_err(..)?`; every variant of its error enum is matched, so a new variant cannot
+//! be left unmapped.
+
+use pyo3::prelude::*;
+use pyo3::sync::PyOnceLock;
+use pyo3::types::PyType;
+
+fn srcloc_exception(py: Python<'_>, name: &str, message: String) -> PyErr {
+    static ERRORS_MODULE: PyOnceLock<Py<PyModule>> = PyOnceLock::new();
+    let class = ERRORS_MODULE
+        .get_or_try_init(py, || py.import("srcloc.errors").map(Bound::unbind))
+        .and_then(|module| module.bind(py).getattr(name))
+        .and_then(|class| class.cast_into::<PyType>().map_err(PyErr::from));
+    match class {
+        Ok(class) => PyErr::from_type(class, message),
+        Err(import_failure) => import_failure,
+    }
+}
+
+/// An argument is malformed: `srcloc.InputError` (a `ValueError`); the message starts with it.
+pub fn input_error(arg: &str, reason: impl std::fmt::Display) -> PyErr {
+    Python::attach(|py| srcloc_exception(py, "InputError", format!("{arg}: {reason}")))
+}
+
+/// A file could not be read as what it claims to be: `srcloc.ModelFileError`.
+#[allow(dead_code)] // used once the partition-tree file glue lands
+pub fn model_file_error(message: impl std::fmt::Display) -> PyErr {
+    Python::attach(|py| srcloc_exception(py, "ModelFileError", message.to_string()))
+}
+
+pub fn from_ransac(e: ransac_core::RansacError) -> PyErr {
+    match e {
+        ransac_core::RansacError::InvalidInput { arg, reason } => input_error(arg, reason),
+    }
+}
+
+/// `_core.raise_core_error(core, variant)`: raises the exception a core error variant maps
+/// to, so tests can check the mapping of every variant from Python.
+#[pyfunction]
+fn raise_core_error(core: &str, variant: &str) -> PyResult<()> {
+    let err = match (core, variant) {
+        ("ransac_core", "InvalidInput") => {
+            from_ransac(ransac_core::RansacError::invalid("K", "is not invertible"))
+        }
+        _ => {
+            return Err(input_error(
+                "variant",
+                format!("unknown: {core}::{variant}"),
+            ));
+        }
+    };
+    Err(err)
+}
+
+pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add_function(wrap_pyfunction!(raise_core_error, m)?)
+}

@@ -1,0 +1,24 @@
+//! `srcloc._core`: thin pyo3 glue over the pure Rust cores.
+//!
+//! Each function: read-only numpy views → shape check → `py.detach(|| core(..))` →
+//! numpy out. Core errors become `srcloc.errors` exceptions (see `errors.rs`).
+
+#![allow(non_snake_case)] // argument names mirror the Python API: points_N3, K_33
+
+use pyo3::prelude::*;
+
+mod arrays;
+mod camera;
+mod errors;
+mod partition;
+mod pnp;
+
+#[pymodule]
+fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add("__version__", env!("CARGO_PKG_VERSION"))?;
+    camera::register(m)?;
+    errors::register(m)?;
+    pnp::register(m)?;
+    partition::register(m)?;
+    Ok(())
+}

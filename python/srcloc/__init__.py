@@ -1,0 +1,27 @@
+"""srcloc: few-shot visual localization by scene region classification."""
+
+import os
+
+# On hosts that time-slice the 2 vCPUs, OpenMP's default spin-waiting makes 2-thread
+# torch/sklearn 3-25x slower than 1 thread (measured); this must be set before torch loads.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+from srcloc import _core  # noqa: E402
+from srcloc.errors import (  # noqa: E402
+    DataError,
+    InputError,
+    ModelFileError,
+    NotImplementedYet,
+    SrclocError,
+)
+
+__version__ = _core.__version__
+
+__all__ = [
+    "DataError",
+    "InputError",
+    "ModelFileError",
+    "NotImplementedYet",
+    "SrclocError",
+    "__version__",
+]
