@@ -11,7 +11,7 @@ from srcloc.errors import (  # noqa: E402
     DataError,
     InputError,
     ModelFileError,
-    NotImplementedYet,
+    NotImplementedYetError,
     SrclocError,
 )
 
@@ -21,7 +21,7 @@ __all__ = [
     "DataError",
     "InputError",
     "ModelFileError",
-    "NotImplementedYet",
+    "NotImplementedYetError",
     "SrclocError",
     "__version__",
 ]

@@ -23,8 +23,8 @@ class ModelFileError(SrclocError):
     """A model or tree file is corrupt, truncated, of another format or of a newer version."""
 
 
-class NotImplementedYet(SrclocError):
+class NotImplementedYetError(SrclocError):
     """A documented feature that this version does not provide yet."""
 
 
-__all__ = ["SrclocError", "InputError", "DataError", "ModelFileError", "NotImplementedYet"]
+__all__ = ["SrclocError", "InputError", "DataError", "ModelFileError", "NotImplementedYetError"]
