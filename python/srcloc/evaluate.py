@@ -1,0 +1,212 @@
+"""Localization accuracy over a set of posed query frames: errors, recalls, timings, plot."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+from collections.abc import Iterable, Sequence
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+from srcloc.errors import InputError
+from srcloc.fileio import atomic_write
+
+# (translation cm, rotation degrees) thresholds of the recalls the field reports.
+RECALL_THRESHOLDS = ((2.0, 2.0), (5.0, 5.0), (10.0, 10.0))
+
+
+def pose_errors(cam_to_world_est: np.ndarray, cam_to_world_gt: np.ndarray) -> tuple[float, float]:
+    """Translation error (cm, between camera centres) and rotation error (degrees)."""
+    est = np.asarray(cam_to_world_est, dtype=np.float64)
+    gt = np.asarray(cam_to_world_gt, dtype=np.float64)
+    for name, pose in (("cam_to_world_est", est), ("cam_to_world_gt", gt)):
+        if pose.shape != (4, 4):
+            raise InputError(f"{name}: must have shape (4, 4), got {pose.shape}")
+    t_err_cm = 100.0 * float(np.linalg.norm(est[:3, 3] - gt[:3, 3]))
+    r_delta = est[:3, :3].T @ gt[:3, :3]
+    cos_angle = np.clip((np.trace(r_delta) - 1.0) / 2.0, -1.0, 1.0)
+    return t_err_cm, math.degrees(math.acos(cos_angle))
+
+
+@dataclass
+class FrameResult:
+    """One query: its errors (inf when no pose was found) and per-stage times (ms)."""
+
+    name: str
+    t_err_cm: float
+    r_err_deg: float
+    n_inliers: int
+    timings_ms: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def found(self) -> bool:
+        return math.isfinite(self.t_err_cm)
+
+
+@dataclass
+class Report:
+    rows: list[FrameResult]
+
+    def _errors(self) -> tuple[np.ndarray, np.ndarray]:
+        return (
+            np.array([r.t_err_cm for r in self.rows], dtype=np.float64),
+            np.array([r.r_err_deg for r in self.rows], dtype=np.float64),
+        )
+
+    @property
+    def median_t_cm(self) -> float:
+        # Misses count as infinite error, so they raise the median instead of vanishing.
+        return float(np.median(self._errors()[0])) if self.rows else math.nan
+
+    @property
+    def median_r_deg(self) -> float:
+        return float(np.median(self._errors()[1])) if self.rows else math.nan
+
+    def recall(self, t_cm: float, r_deg: float) -> float:
+        """Fraction of ALL queries (misses included) within both thresholds."""
+        if not self.rows:
+            return math.nan
+        t, r = self._errors()
+        return float(np.mean((t <= t_cm) & (r <= r_deg)))
+
+    @property
+    def failures(self) -> int:
+        return sum(not r.found for r in self.rows)
+
+    def median_timings_ms(self) -> dict[str, float]:
+        stages = sorted({s for r in self.rows for s in r.timings_ms})
+        return {
+            s: float(np.median([r.timings_ms[s] for r in self.rows if s in r.timings_ms]))
+            for s in stages
+        }
+
+    def summary(self) -> dict:
+        return {
+            "queries": len(self.rows),
+            "median_t_cm": self.median_t_cm,
+            "median_r_deg": self.median_r_deg,
+            **{f"recall_{t:g}cm_{r:g}deg": self.recall(t, r) for t, r in RECALL_THRESHOLDS},
+            "failures": self.failures,
+            "median_timings_ms": self.median_timings_ms(),
+        }
+
+    def to_json(self, path: str | os.PathLike) -> None:
+        payload = {"summary": self.summary(), "frames": [asdict(r) for r in self.rows]}
+        _write_atomic(path, json.dumps(_finite_or_none(payload), indent=2))
+
+    def to_csv(self, path: str | os.PathLike) -> None:
+        stages = sorted({s for r in self.rows for s in r.timings_ms})
+        with atomic_write(path, "w", newline="") as out:
+            writer = csv.writer(out)
+            writer.writerow(
+                ["name", "t_err_cm", "r_err_deg", "n_inliers", *[f"{s}_ms" for s in stages]]
+            )
+            for r in self.rows:
+                writer.writerow(
+                    [
+                        r.name,
+                        r.t_err_cm,
+                        r.r_err_deg,
+                        r.n_inliers,
+                        *[r.timings_ms.get(s, "") for s in stages],
+                    ]
+                )
+
+    def table(self) -> str:
+        """The summary as a fixed-width text table for terminals."""
+        s = self.summary()
+        lines = [
+            f"queries           {s['queries']}",
+            f"median error      {s['median_t_cm']:.2f} cm / {s['median_r_deg']:.2f} deg",
+        ]
+        lines += [
+            f"recall {t:g} cm/{r:g} deg".ljust(18) + f"{100 * self.recall(t, r):.1f} %"
+            for t, r in RECALL_THRESHOLDS
+        ]
+        lines.append(f"no pose           {s['failures']}")
+        lines += [
+            f"{stage} ms".ljust(18) + f"{ms:.1f} (median)"
+            for stage, ms in s["median_timings_ms"].items()
+        ]
+        return "\n".join(lines)
+
+
+def camera_centres_plot(
+    path: str | os.PathLike,
+    gt_cam_to_world: Sequence[np.ndarray],
+    est_cam_to_world: Sequence[np.ndarray | None],
+    mapping_cam_to_world: Sequence[np.ndarray] = (),
+    title: str = "",
+) -> None:
+    """Top view of camera centres (the two axes of largest spread), as in the paper's Fig. 1."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    gt = np.array([p[:3, 3] for p in gt_cam_to_world]).reshape(-1, 3)
+    axes = np.argsort(-np.ptp(gt, axis=0) if len(gt) else np.zeros(3))[:2]
+    fig, ax = plt.subplots(figsize=(6, 6))
+    if mapping_cam_to_world:
+        mapping = np.array([p[:3, 3] for p in mapping_cam_to_world])
+        ax.scatter(
+            mapping[:, axes[0]],
+            mapping[:, axes[1]],
+            marker="^",
+            s=60,
+            c="tab:green",
+            label="mapping frames",
+        )
+    ax.plot(gt[:, axes[0]], gt[:, axes[1]], ".", c="tab:blue", label="ground truth")
+    for g, e in zip(gt, est_cam_to_world, strict=True):
+        if e is not None:
+            ax.plot(
+                [g[axes[0]], e[axes[0], 3]], [g[axes[1]], e[axes[1], 3]], "-", c="tab:red", lw=0.8
+            )
+    found = np.array([e[:3, 3] for e in est_cam_to_world if e is not None]).reshape(-1, 3)
+    ax.plot(found[:, axes[0]], found[:, axes[1]], "x", c="tab:red", label="estimated")
+    ax.set_xlabel(f"{'xyz'[axes[0]]} (m)")
+    ax.set_ylabel(f"{'xyz'[axes[1]]} (m)")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.legend(loc="best")
+    ax.set_title(title)
+    try:
+        with atomic_write(path, "wb") as out:
+            fig.savefig(out, format="png", dpi=100, bbox_inches="tight")
+    finally:
+        plt.close(fig)
+
+
+def _finite_or_none(value):
+    """JSON has no inf/NaN: a miss's error is written as null."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {k: _finite_or_none(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_finite_or_none(v) for v in value]
+    return value
+
+
+def _write_atomic(path: str | os.PathLike, text: str) -> None:
+    with atomic_write(path, "w", newline="") as out:
+        out.write(text)
+
+
+def rows_from_estimates(
+    names: Iterable[str],
+    cam_to_world_est: Iterable[np.ndarray | None],
+    cam_to_world_gt: Iterable[np.ndarray],
+    n_inliers: Iterable[int],
+    timings_ms: Iterable[dict[str, float]],
+) -> list[FrameResult]:
+    rows = []
+    for name, est, gt, n, times in zip(
+        names, cam_to_world_est, cam_to_world_gt, n_inliers, timings_ms, strict=True
+    ):
+        t_cm, r_deg = (math.inf, math.inf) if est is None else pose_errors(est, gt)
+        rows.append(FrameResult(name, t_cm, r_deg, int(n), dict(times)))
+    return rows
