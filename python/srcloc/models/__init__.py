@@ -1,0 +1,1 @@
+"""Networks of srcloc: frozen feature extractors and the hierarchical scene classifier."""

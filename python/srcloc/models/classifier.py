@@ -1,0 +1,234 @@
+"""The hierarchical scene-region classifier (SRC, §3.2 of the paper; DESIGN.md §1 step 4).
+
+One network per tree level. Level 1: two dilated k×k convolutions and a 1×1 MLP → ``m_1``
+logits. Level ``l ≥ 2``: the same body, with every hidden layer modulated by FiLM
+(``F·γ + β``) whose ``γ, β`` a hyper-network computes from the one-hot labels of the levels
+above. The hyper-network is linear in the concatenated one-hots, i.e. a sum of one embedding
+per ancestor level, which is what a linear layer on the one-hot computes without the dense
+``(B, Σm, H, W)`` input. GroupNorm(1, C) + ReLU follow every layer but the last.
+
+Training feeds the ground-truth parents (teacher forcing, all levels in parallel);
+:meth:`HierarchicalClassifier.predict` decodes level by level with the predicted parents.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from srcloc.errors import InputError
+
+
+@dataclass(frozen=True)
+class ClassifierConfig:
+    """Shape of the classifier. ``branching`` comes from the partition tree.
+
+    The defaults are the CPU configuration chosen by measurement (see ``benches/``): 3×3
+    convolutions 128 wide, dilation 4 at level 1 and 2 below — the paper's 5×5 convs
+    256→512 wide (≈70 GFLOP per map) train far too slowly on 2 cores.
+    """
+
+    in_channels: int = 128
+    branching: tuple[int, ...] = (64, 64)
+    width: int = 128
+    mlp_width: int = 128
+    kernel_size: int = 3
+    dilations: tuple[int, ...] = (4, 2)
+    n_convs: int = 2
+
+    def validate(self) -> ClassifierConfig:
+        if self.in_channels < 1:
+            raise InputError(f"in_channels: must be >= 1, got {self.in_channels}")
+        if not self.branching or any(int(b) < 2 for b in self.branching):
+            raise InputError(f"branching: every level needs >= 2 children, got {self.branching}")
+        if self.width < 1 or self.mlp_width < 1 or self.n_convs < 1:
+            raise InputError("width, mlp_width and n_convs must be >= 1")
+        if self.kernel_size < 1 or self.kernel_size % 2 == 0:
+            raise InputError(f"kernel_size: must be odd and >= 1, got {self.kernel_size}")
+        if len(self.dilations) not in (1, 2, len(self.branching)) or min(self.dilations) < 1:
+            raise InputError(
+                f"dilations: give 1, 2 (level 1, deeper levels) or n_levels values >= 1, "
+                f"got {self.dilations}"
+            )
+        return self
+
+    def dilation_of(self, level: int) -> int:
+        if len(self.dilations) == len(self.branching):
+            return self.dilations[level]
+        return self.dilations[min(level, len(self.dilations) - 1)]
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["branching"] = list(self.branching)
+        d["dilations"] = list(self.dilations)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> ClassifierConfig:
+        d = dict(d)
+        d["branching"] = tuple(int(b) for b in d["branching"])
+        d["dilations"] = tuple(int(b) for b in d["dilations"])
+        return cls(**d).validate()
+
+
+class LevelNet(nn.Module):
+    """One level: ``n_convs`` dilated k×k convs, a hidden 1×1 layer, 1×1 logits; FiLM optional."""
+
+    def __init__(self, cfg: ClassifierConfig, level: int) -> None:
+        super().__init__()
+        k, d = cfg.kernel_size, cfg.dilation_of(level)
+        widths = [cfg.in_channels] + [cfg.width] * cfg.n_convs
+        self.convs = nn.ModuleList(
+            nn.Conv2d(cin, cout, k, padding=d * (k - 1) // 2, dilation=d)
+            for cin, cout in zip(widths[:-1], widths[1:], strict=True)
+        )
+        self.hidden = nn.Conv2d(cfg.width, cfg.mlp_width, 1)
+        self.out = nn.Conv2d(cfg.mlp_width, cfg.branching[level], 1)
+        hidden_widths = [cfg.width] * cfg.n_convs + [cfg.mlp_width]
+        self.norms = nn.ModuleList(nn.GroupNorm(1, c) for c in hidden_widths)
+        self.film_widths = hidden_widths
+        if level > 0:
+            n_film = 2 * sum(hidden_widths)
+            # One embedding per ancestor level; summed, they are a linear map of the
+            # concatenated parent one-hots.
+            self.hyper = nn.ModuleList(nn.Embedding(m, n_film) for m in cfg.branching[:level])
+            for emb in self.hyper:
+                nn.init.normal_(emb.weight, std=0.02)
+        else:
+            self.hyper = None
+
+    def _film(self, parents_BLHW: torch.Tensor) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        params = sum(
+            emb(parents_BLHW[:, i].clamp(min=0)) for i, emb in enumerate(self.hyper)
+        )  # (B, H, W, 2 Σw)
+        params = params.permute(0, 3, 1, 2)
+        out, start = [], 0
+        for w in self.film_widths:
+            # gamma = 1 + delta: at initialisation FiLM is the identity.
+            gamma = 1.0 + params[:, start : start + w]
+            beta = params[:, start + w : start + 2 * w]
+            out.append((gamma, beta))
+            start += 2 * w
+        return out
+
+    def forward(self, feats: torch.Tensor, parents_BLHW: torch.Tensor | None) -> torch.Tensor:
+        film = self._film(parents_BLHW) if self.hyper is not None else None
+        x = feats
+        layers = list(self.convs) + [self.hidden]
+        for i, (layer, norm) in enumerate(zip(layers, self.norms, strict=True)):
+            x = norm(layer(x))
+            if film is not None:
+                gamma, beta = film[i]
+                x = x * gamma.to(x.dtype) + beta.to(x.dtype)
+            x = F.relu(x)
+        return self.out(x)
+
+
+class HierarchicalClassifier(nn.Module):
+    """Per-pixel hierarchical classification of 1/8-grid descriptor maps."""
+
+    def __init__(self, cfg: ClassifierConfig) -> None:
+        super().__init__()
+        self.cfg = cfg.validate()
+        self.levels = nn.ModuleList(LevelNet(cfg, lv) for lv in range(len(cfg.branching)))
+
+    @property
+    def n_levels(self) -> int:
+        return len(self.cfg.branching)
+
+    def forward(self, feats_BCHW: torch.Tensor, paths_BLHW: torch.Tensor) -> list[torch.Tensor]:
+        """Teacher-forced logits: level ``l`` is fed the ground-truth labels of levels ``< l``.
+
+        ``paths_BLHW``: child index per level (``-1`` = unlabelled, any value is fine where the
+        loss is masked). Returns one ``(B, m_l, H, W)`` logit map per level.
+        """
+        self._check(feats_BCHW)
+        if paths_BLHW.shape[1] < self.n_levels - 1:
+            raise InputError(
+                f"paths: need >= {self.n_levels - 1} parent levels, got shape "
+                f"{tuple(paths_BLHW.shape)}"
+            )
+        return [
+            net(feats_BCHW, paths_BLHW[:, :lv] if lv else None)
+            for lv, net in enumerate(self.levels)
+        ]
+
+    def _check(self, feats_BCHW: torch.Tensor) -> None:
+        if feats_BCHW.ndim != 4 or feats_BCHW.shape[1] != self.cfg.in_channels:
+            raise InputError(
+                f"features: expected (B, {self.cfg.in_channels}, H, W), got "
+                f"{tuple(feats_BCHW.shape)}"
+            )
+
+    @torch.inference_mode()
+    def predict(
+        self, feats_BCHW: torch.Tensor, leaf_id_table: np.ndarray | torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Decode level by level, each child net fed the predicted parents.
+
+        Children absent from the tree (``leaf_id_table`` −1 below them) are never predicted.
+        Returns ``(leaf_BHW int64, prob_BHW float32, path_BLHW int64)``; ``prob`` is the
+        product of the per-level softmax probabilities along the decoded path.
+        """
+        self._check(feats_BCHW)
+        table = torch.as_tensor(np.asarray(leaf_id_table), dtype=torch.int64)
+        if tuple(table.shape) != tuple(self.cfg.branching):
+            raise InputError(
+                f"leaf_id_table: shape {tuple(table.shape)} does not match the classifier's "
+                f"branching {self.cfg.branching}"
+            )
+        exists = table >= 0
+        b, _, h, w = feats_BCHW.shape
+        path = torch.zeros((b, self.n_levels, h, w), dtype=torch.int64)
+        prob = torch.ones((b, h, w), dtype=torch.float32)
+        for lv, net in enumerate(self.levels):
+            logits = net(feats_BCHW, path[:, :lv] if lv else None).float()
+            # Which children exist under each pixel's decoded parent prefix.
+            node_exists = exists.flatten(lv + 1).any(-1) if lv + 1 < self.n_levels else exists
+            valid = node_exists[tuple(path[:, i] for i in range(lv))]  # (B, H, W, m) or (m,)
+            if lv == 0:
+                valid = valid.view(1, -1, 1, 1)
+            else:
+                valid = valid.permute(0, 3, 1, 2)
+            logits = logits.masked_fill(~valid, float("-inf"))
+            p, c = logits.softmax(1).max(1)
+            path[:, lv] = c
+            prob *= p
+        leaf = table[tuple(path[:, i] for i in range(self.n_levels))]
+        return leaf, prob, path
+
+
+def masked_hierarchical_loss(
+    logits: list[torch.Tensor], paths_BLHW: torch.Tensor, label_smoothing: float = 0.1
+) -> torch.Tensor:
+    """Sum over levels of the mean cross-entropy over labelled pixels (label ``-1`` ignored)."""
+    total = logits[0].new_zeros((), dtype=torch.float32)
+    for lv, lg in enumerate(logits):
+        target = paths_BLHW[:, lv]
+        if (target >= 0).any():
+            total = total + F.cross_entropy(
+                lg.float(), target, ignore_index=-1, label_smoothing=label_smoothing
+            )
+    return total
+
+
+def leaf_accuracy(path_pred_BLHW: torch.Tensor, path_true_BLHW: torch.Tensor) -> float:
+    """Fraction of labelled pixels whose whole decoded path (i.e. leaf) is right."""
+    mask = (path_true_BLHW >= 0).all(1)
+    if not mask.any():
+        return float("nan")
+    right = (path_pred_BLHW == path_true_BLHW).all(1) & mask
+    return float(right.sum()) / float(mask.sum())
+
+
+__all__ = [
+    "ClassifierConfig",
+    "HierarchicalClassifier",
+    "LevelNet",
+    "leaf_accuracy",
+    "masked_hierarchical_loss",
+]

@@ -1,0 +1,202 @@
+"""`SceneModel`: everything localization needs about one mapped scene, in one file.
+
+The file is a ``torch.save`` archive of plain containers, tensors and bytes only, so it loads
+with ``weights_only=True`` (no code runs on load). It holds the extractor's name and weights
+digest (the classifier is only meaningful on the features it was trained on), the classifier
+config and state dict, the partition tree (its own serialised file, bytes) with the leaf id
+table, leaf candidates and centres as arrays, the mapping config, the per-step training log,
+the format version and the srcloc version that wrote it.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+import tempfile
+import zipfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from srcloc.errors import InputError, ModelFileError
+from srcloc.fileio import atomic_write
+from srcloc.models.classifier import ClassifierConfig, HierarchicalClassifier
+
+FORMAT_VERSION = 1
+MAGIC = "srcloc-scene-model"
+
+
+def _srcloc_version() -> str:
+    import srcloc
+
+    return srcloc.__version__
+
+
+@dataclass
+class SceneModel:
+    """A mapped scene: classifier + partition tree + the extractor they were trained on.
+
+    ``leaf_id_table`` has the tree's branching as shape (−1 for absent children);
+    ``leaf_candidates`` is ``(n_leaves, q, 3)`` world points, NaN-padded.
+    """
+
+    extractor_name: str
+    extractor_digest: str
+    classifier_config: ClassifierConfig
+    classifier_state: dict[str, torch.Tensor]
+    tree_bytes: bytes
+    leaf_id_table: np.ndarray
+    leaf_candidates: np.ndarray
+    leaf_centers: np.ndarray
+    map_config: dict[str, Any] = field(default_factory=dict)
+    training_log: dict[str, list] = field(default_factory=dict)
+    info: dict[str, Any] = field(default_factory=dict)
+    srcloc_version: str = field(default_factory=_srcloc_version)
+    format_version: int = FORMAT_VERSION
+
+    # -- derived objects -------------------------------------------------------------------
+
+    def classifier(self) -> HierarchicalClassifier:
+        """A fresh classifier in eval mode with the trained weights."""
+        net = HierarchicalClassifier(self.classifier_config)
+        net.load_state_dict(self.classifier_state, strict=True)
+        return net.eval()
+
+    def tree(self):
+        """The :class:`srcloc.partition.PartitionTree` (deserialised from ``tree_bytes``)."""
+        from srcloc.partition import PartitionTree
+
+        fd, tmp = tempfile.mkstemp(suffix=".tree")
+        try:
+            with os.fdopen(fd, "wb") as f:
+                f.write(self.tree_bytes)
+            return PartitionTree.load(tmp)
+        finally:
+            os.unlink(tmp)
+
+    def extractor(self, weights_path: str | Path | None = None):
+        """Build the extractor this model was trained on; refuse weights with another digest."""
+        from srcloc.models.extractors import get_extractor
+
+        ex = get_extractor(self.extractor_name, weights_path)
+        if ex.weights_digest != self.extractor_digest:
+            raise ModelFileError(
+                f"extractor {self.extractor_name!r}: weights {ex.weights_path} (sha256 "
+                f"{ex.weights_digest[:12]}…) differ from those the model was trained on "
+                f"({self.extractor_digest[:12]}…)"
+            )
+        return ex
+
+    # -- file I/O ----------------------------------------------------------------------------
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "magic": MAGIC,
+            "format_version": int(self.format_version),
+            "srcloc_version": str(self.srcloc_version),
+            "extractor_name": self.extractor_name,
+            "extractor_digest": self.extractor_digest,
+            "classifier_config": self.classifier_config.to_dict(),
+            "classifier_state": {k: v.detach().cpu() for k, v in self.classifier_state.items()},
+            "tree_bytes": bytes(self.tree_bytes),
+            "leaf_id_table": torch.from_numpy(np.ascontiguousarray(self.leaf_id_table, np.int64)),
+            "leaf_candidates": torch.from_numpy(
+                np.ascontiguousarray(self.leaf_candidates, np.float64)
+            ),
+            "leaf_centers": torch.from_numpy(np.ascontiguousarray(self.leaf_centers, np.float64)),
+            "map_config": dict(self.map_config),
+            "training_log": {k: list(v) for k, v in self.training_log.items()},
+            "info": dict(self.info),
+        }
+
+    def save(self, path: str | os.PathLike) -> None:
+        """Write the model to ``path`` atomically (temp file beside it, then rename)."""
+        buf = io.BytesIO()
+        torch.save(self.to_dict(), buf)
+        with atomic_write(path, "wb") as f:
+            f.write(buf.getbuffer())
+
+    @classmethod
+    def load(cls, path: str | os.PathLike) -> SceneModel:
+        """Read a model file; :class:`srcloc.ModelFileError` saying why if it cannot."""
+        path = Path(path)
+        if not path.is_file():
+            raise ModelFileError(f"{path}: no such model file")
+        if not zipfile.is_zipfile(path):
+            raise ModelFileError(
+                f"{path}: not a srcloc model file (not a torch archive; truncated?)"
+            )
+        try:
+            d = torch.load(path, map_location="cpu", weights_only=True)
+        except Exception as exc:  # torch raises many types for damaged archives
+            raise ModelFileError(f"{path}: corrupt or truncated model file ({exc})") from exc
+        return cls.from_dict(d, str(path))
+
+    @classmethod
+    def from_dict(cls, d: Any, where: str = "model") -> SceneModel:
+        if not isinstance(d, dict) or d.get("magic") != MAGIC:
+            raise ModelFileError(f"{where}: not a srcloc scene model (magic mismatch)")
+        version = d.get("format_version")
+        if not isinstance(version, int):
+            raise ModelFileError(f"{where}: missing format version")
+        if version > FORMAT_VERSION:
+            raise ModelFileError(
+                f"{where}: format version {version} is newer than this srcloc reads "
+                f"({FORMAT_VERSION}); written by srcloc {d.get('srcloc_version')}, upgrade srcloc"
+            )
+        if version < 1:
+            raise ModelFileError(f"{where}: invalid format version {version}")
+        try:
+            cfg = ClassifierConfig.from_dict(d["classifier_config"])
+            model = cls(
+                extractor_name=str(d["extractor_name"]),
+                extractor_digest=str(d["extractor_digest"]),
+                classifier_config=cfg,
+                classifier_state=dict(d["classifier_state"]),
+                tree_bytes=bytes(d["tree_bytes"]),
+                leaf_id_table=d["leaf_id_table"].numpy(),
+                leaf_candidates=d["leaf_candidates"].numpy(),
+                leaf_centers=d["leaf_centers"].numpy(),
+                map_config=dict(d["map_config"]),
+                training_log=dict(d["training_log"]),
+                info=dict(d.get("info", {})),
+                srcloc_version=str(d["srcloc_version"]),
+                format_version=version,
+            )
+        except (KeyError, TypeError, AttributeError, InputError) as exc:
+            raise ModelFileError(f"{where}: incomplete or inconsistent model file ({exc})") from exc
+        model._check(where)
+        return model
+
+    def _check(self, where: str) -> None:
+        branching = tuple(self.classifier_config.branching)
+        if tuple(self.leaf_id_table.shape) != branching:
+            raise ModelFileError(
+                f"{where}: leaf_id_table shape {self.leaf_id_table.shape} does not match the "
+                f"classifier branching {branching}"
+            )
+        n_leaves = int(self.leaf_id_table.max()) + 1
+        if self.leaf_candidates.ndim != 3 or self.leaf_candidates.shape[0] != n_leaves:
+            raise ModelFileError(
+                f"{where}: leaf_candidates shape {self.leaf_candidates.shape} does not match "
+                f"{n_leaves} leaves"
+            )
+        try:
+            HierarchicalClassifier(self.classifier_config).load_state_dict(
+                self.classifier_state, strict=True
+            )
+        except RuntimeError as exc:
+            first = str(exc).splitlines()[0]
+            raise ModelFileError(
+                f"{where}: classifier weights do not fit its config ({first})"
+            ) from exc
+
+    @property
+    def n_leaves(self) -> int:
+        return int(self.leaf_candidates.shape[0])
+
+
+__all__ = ["FORMAT_VERSION", "SceneModel"]
