@@ -1,0 +1,448 @@
+//! Weighted flat K-Means of one tree node: greedy k-means++ seeding, then Lloyd iterations.
+//!
+//! Every reduction over points is formed per fixed chunk of [`CHUNK`] points and the chunk
+//! results are added in chunk order, so a clustering does not depend on how rayon spreads
+//! the chunks over threads.
+
+use rand::Rng;
+use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
+
+pub type Point = [f64; 3];
+
+/// Points per unit of parallel work (and of deterministic partial sums).
+pub(crate) const CHUNK: usize = 4096;
+
+/// When to stop Lloyd's iterations.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct StopRule {
+    pub max_iter: usize,
+    /// Relative inertia change below which the iterations stop.
+    pub tol: f64,
+}
+
+/// Centres, the label of every point (nearest centre, lowest index on ties) and the
+/// weighted inertia of that assignment. Centre ids are dense: no centre is empty.
+#[derive(Debug, Clone)]
+pub(crate) struct Clustering {
+    pub centres: Vec<Point>,
+    pub labels: Vec<u32>,
+    pub inertia: f64,
+}
+
+#[inline]
+pub(crate) fn dist2(a: &Point, b: &Point) -> f64 {
+    let dx = a[0] - b[0];
+    let dy = a[1] - b[1];
+    let dz = a[2] - b[2];
+    dx * dx + dy * dy + dz * dz
+}
+
+/// Centres in structure-of-arrays layout: the distance loop over centres vectorises.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub(crate) struct Soa {
+    pub x: Vec<f64>,
+    pub y: Vec<f64>,
+    pub z: Vec<f64>,
+}
+
+impl Soa {
+    pub fn new(centres: &[Point]) -> Self {
+        Self {
+            x: centres.iter().map(|c| c[0]).collect(),
+            y: centres.iter().map(|c| c[1]).collect(),
+            z: centres.iter().map(|c| c[2]).collect(),
+        }
+    }
+
+    /// Nearest centre among `range` (index relative to its start) and its squared distance.
+    #[inline]
+    pub fn nearest_in(&self, p: &Point, range: std::ops::Range<usize>) -> (u32, f64) {
+        nearest(
+            p,
+            &self.x[range.clone()],
+            &self.y[range.clone()],
+            &self.z[range],
+        )
+    }
+}
+
+/// Arg-min of the squared distance, the first index on ties (as `numpy.argmin`). Blocks of
+/// 8 distances are computed branch-free and only a block that beats the best is scanned.
+#[inline]
+pub(crate) fn nearest(p: &Point, xs: &[f64], ys: &[f64], zs: &[f64]) -> (u32, f64) {
+    const B: usize = 8;
+    let n = xs.len().min(ys.len()).min(zs.len());
+    let (xs, ys, zs) = (&xs[..n], &ys[..n], &zs[..n]);
+    let mut best = f64::INFINITY;
+    let mut best_j = 0usize;
+    let full = n - n % B;
+    let mut j0 = 0;
+    while j0 < full {
+        let mut d = [0.0f64; B];
+        for t in 0..B {
+            let dx = xs[j0 + t] - p[0];
+            let dy = ys[j0 + t] - p[1];
+            let dz = zs[j0 + t] - p[2];
+            d[t] = dx * dx + dy * dy + dz * dz;
+        }
+        let block_min = d.iter().fold(f64::INFINITY, |a, &b| a.min(b));
+        if block_min < best {
+            for (t, &dt) in d.iter().enumerate() {
+                if dt < best {
+                    best = dt;
+                    best_j = j0 + t;
+                }
+            }
+        }
+        j0 += B;
+    }
+    for j in full..n {
+        let dx = xs[j] - p[0];
+        let dy = ys[j] - p[1];
+        let dz = zs[j] - p[2];
+        let dj = dx * dx + dy * dy + dz * dz;
+        if dj < best {
+            best = dj;
+            best_j = j;
+        }
+    }
+    (best_j as u32, best)
+}
+
+#[inline]
+fn weight(weights: Option<&[f64]>, i: usize) -> f64 {
+    weights.map_or(1.0, |w| w[i])
+}
+
+/// Maps `f` over the chunks of `0..n` (in parallel when there is more than one chunk) and
+/// returns the results in chunk order.
+fn map_chunks<R: Send>(n: usize, f: impl Fn(std::ops::Range<usize>) -> R + Sync) -> Vec<R> {
+    let n_chunks = n.div_ceil(CHUNK);
+    let range = |c: usize| c * CHUNK..((c + 1) * CHUNK).min(n);
+    if n_chunks <= 1 {
+        (0..n_chunks).map(|c| f(range(c))).collect()
+    } else {
+        (0..n_chunks).into_par_iter().map(|c| f(range(c))).collect()
+    }
+}
+
+/// Draws an index with probability proportional to `contrib(i)`, given the per-chunk sums
+/// of `contrib` and their total. Only an index with a positive contribution is returned.
+fn sample(
+    contrib: impl Fn(usize) -> f64,
+    chunk_sums: &[f64],
+    total: f64,
+    n: usize,
+    rng: &mut ChaCha8Rng,
+) -> usize {
+    let mut r = rng.random::<f64>() * total;
+    for (c, &s) in chunk_sums.iter().enumerate() {
+        if r < s {
+            let mut acc = 0.0;
+            for i in c * CHUNK..((c + 1) * CHUNK).min(n) {
+                acc += contrib(i);
+                if acc > r && contrib(i) > 0.0 {
+                    return i;
+                }
+            }
+        }
+        r -= s;
+    }
+    // Rounding left `r` past the end: take the last index that can be drawn at all.
+    (0..n).rev().find(|&i| contrib(i) > 0.0).unwrap_or(0)
+}
+
+/// Greedy k-means++ (as scikit-learn: 2 + ⌊ln k⌋ candidates per centre, the one that lowers
+/// the potential most wins). Stops early when every point sits on a centre, so duplicate
+/// points give fewer, always distinct, centres.
+fn kmeans_pp(
+    points: &[Point],
+    weights: Option<&[f64]>,
+    k: usize,
+    rng: &mut ChaCha8Rng,
+) -> Vec<Point> {
+    let n = points.len();
+    let trials = 2 + (k as f64).ln().floor() as usize;
+    let weight_sums = map_chunks(n, |r| r.map(|i| weight(weights, i)).sum::<f64>());
+    let total_weight: f64 = weight_sums.iter().sum();
+    let first = sample(|i| weight(weights, i), &weight_sums, total_weight, n, rng);
+    let mut centres = vec![points[first]];
+    let mut closest: Vec<f64> = points.iter().map(|p| dist2(p, &points[first])).collect();
+    let mut chunk_pot = map_chunks(n, |r| {
+        r.map(|i| weight(weights, i) * closest[i]).sum::<f64>()
+    });
+    while centres.len() < k {
+        let pot: f64 = chunk_pot.iter().sum();
+        if pot <= 0.0 {
+            break;
+        }
+        let candidates: Vec<usize> = (0..trials)
+            .map(|_| sample(|i| weight(weights, i) * closest[i], &chunk_pot, pot, n, rng))
+            .collect();
+        let per_chunk: Vec<Vec<f64>> = map_chunks(n, |r| {
+            candidates
+                .iter()
+                .map(|&c| {
+                    r.clone()
+                        .map(|i| weight(weights, i) * closest[i].min(dist2(&points[i], &points[c])))
+                        .sum::<f64>()
+                })
+                .collect()
+        });
+        let totals: Vec<f64> = (0..trials)
+            .map(|t| per_chunk.iter().map(|v| v[t]).sum())
+            .collect();
+        let best = (0..trials).fold(0, |b, t| if totals[t] < totals[b] { t } else { b });
+        let chosen = points[candidates[best]];
+        closest
+            .par_iter_mut()
+            .zip(points.par_iter())
+            .with_min_len(CHUNK)
+            .for_each(|(d, p)| *d = d.min(dist2(p, &chosen)));
+        chunk_pot = per_chunk.iter().map(|v| v[best]).collect();
+        centres.push(chosen);
+    }
+    centres
+}
+
+/// Per-chunk result of an assignment step: weighted coordinate sums and weight per centre.
+struct Partial {
+    sums: Vec<[f64; 4]>,
+    inertia: f64,
+}
+
+/// Labels every point with its nearest centre, writes the squared distances, and returns
+/// the new weighted sums per centre and the inertia.
+fn assign(
+    points: &[Point],
+    weights: Option<&[f64]>,
+    centres: &[Point],
+    labels: &mut [u32],
+    d2: &mut [f64],
+) -> (Vec<[f64; 4]>, f64) {
+    let soa = Soa::new(centres);
+    let k = centres.len();
+    let work = |(c, (labels, d2)): (usize, (&mut [u32], &mut [f64]))| {
+        let mut part = Partial {
+            sums: vec![[0.0; 4]; k],
+            inertia: 0.0,
+        };
+        let start = c * CHUNK;
+        for (o, (label, dist)) in labels.iter_mut().zip(d2.iter_mut()).enumerate() {
+            let i = start + o;
+            let p = &points[i];
+            let (j, dj) = soa.nearest_in(p, 0..k);
+            let w = weight(weights, i);
+            *label = j;
+            *dist = dj;
+            let s = &mut part.sums[j as usize];
+            s[0] += w * p[0];
+            s[1] += w * p[1];
+            s[2] += w * p[2];
+            s[3] += w;
+            part.inertia += w * dj;
+        }
+        part
+    };
+    let parts: Vec<Partial> = if points.len() <= CHUNK {
+        vec![work((0, (labels, d2)))]
+    } else {
+        labels
+            .par_chunks_mut(CHUNK)
+            .zip(d2.par_chunks_mut(CHUNK))
+            .enumerate()
+            .map(work)
+            .collect()
+    };
+    let mut sums = vec![[0.0; 4]; k];
+    let mut inertia = 0.0;
+    for part in &parts {
+        for (s, p) in sums.iter_mut().zip(&part.sums) {
+            for a in 0..4 {
+                s[a] += p[a];
+            }
+        }
+        inertia += part.inertia;
+    }
+    (sums, inertia)
+}
+
+/// Clusters `points` into at most `k` centres (fewer when there are fewer distinct points).
+/// `points` must be non-empty and finite, `weights` (if any) positive and finite.
+pub(crate) fn kmeans(
+    points: &[Point],
+    weights: Option<&[f64]>,
+    k: usize,
+    stop: StopRule,
+    rng: &mut ChaCha8Rng,
+) -> Clustering {
+    let n = points.len();
+    let mut centres = kmeans_pp(points, weights, k.min(n), rng);
+    let mut labels = vec![0u32; n];
+    let mut d2 = vec![0.0f64; n];
+    let mut previous = f64::INFINITY;
+    let mut iteration = 0;
+    let inertia = loop {
+        let (sums, inertia) = assign(points, weights, &centres, &mut labels, &mut d2);
+        let converged = inertia <= 0.0 || (previous - inertia).abs() < stop.tol * previous;
+        if converged || iteration >= stop.max_iter {
+            break inertia;
+        }
+        previous = inertia;
+        iteration += 1;
+        let mut empty = Vec::new();
+        for (j, (c, s)) in centres.iter_mut().zip(&sums).enumerate() {
+            if s[3] > 0.0 {
+                *c = [s[0] / s[3], s[1] / s[3], s[2] / s[3]];
+            } else {
+                empty.push(j);
+            }
+        }
+        if !empty.is_empty() {
+            reseed_from_farthest(points, &d2, &mut centres, &empty);
+        }
+    };
+    compact(centres, labels, inertia)
+}
+
+/// Moves each empty centre onto one of the points farthest from their centres (distinct
+/// positions, ties by index), as scikit-learn does.
+fn reseed_from_farthest(points: &[Point], d2: &[f64], centres: &mut [Point], empty: &[usize]) {
+    let mut order: Vec<usize> = (0..points.len()).filter(|&i| d2[i] > 0.0).collect();
+    order.sort_unstable_by(|&a, &b| d2[b].total_cmp(&d2[a]).then(a.cmp(&b)));
+    let mut taken: Vec<Point> = Vec::with_capacity(empty.len());
+    let mut far = order.into_iter();
+    for &j in empty {
+        let Some(i) = far.by_ref().find(|&i| !taken.contains(&points[i])) else {
+            // Fewer distinct far points than empty centres: those stay empty and are
+            // dropped by `compact`.
+            return;
+        };
+        taken.push(points[i]);
+        centres[j] = points[i];
+    }
+}
+
+/// Drops centres that no point chose and renumbers the labels densely in centre order.
+fn compact(centres: Vec<Point>, mut labels: Vec<u32>, inertia: f64) -> Clustering {
+    let mut used = vec![false; centres.len()];
+    for &l in &labels {
+        used[l as usize] = true;
+    }
+    if used.iter().all(|&u| u) {
+        return Clustering {
+            centres,
+            labels,
+            inertia,
+        };
+    }
+    let mut new_id = vec![u32::MAX; centres.len()];
+    let mut kept = Vec::new();
+    for (j, c) in centres.into_iter().enumerate() {
+        if used[j] {
+            new_id[j] = kept.len() as u32;
+            kept.push(c);
+        }
+    }
+    for l in &mut labels {
+        *l = new_id[*l as usize];
+    }
+    Clustering {
+        centres: kept,
+        labels,
+        inertia,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::SeedableRng;
+
+    const STOP: StopRule = StopRule {
+        max_iter: 100,
+        tol: 1e-4,
+    };
+
+    fn brute_nearest(p: &Point, centres: &[Point]) -> (u32, f64) {
+        let mut best = (0, f64::INFINITY);
+        for (j, c) in centres.iter().enumerate() {
+            let d = dist2(p, c);
+            if d < best.1 {
+                best = (j as u32, d);
+            }
+        }
+        best
+    }
+
+    #[test]
+    fn blocked_nearest_equals_plain_scan() {
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        for k in [1usize, 7, 8, 9, 64, 70] {
+            let centres: Vec<Point> = (0..k).map(|_| rng.random()).collect();
+            let soa = Soa::new(&centres);
+            for _ in 0..200 {
+                let p: Point = rng.random();
+                assert_eq!(soa.nearest_in(&p, 0..k), brute_nearest(&p, &centres));
+            }
+        }
+    }
+
+    #[test]
+    fn nearest_breaks_ties_by_lowest_index() {
+        let centres = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
+        let soa = Soa::new(&centres);
+        assert_eq!(soa.nearest_in(&[0.0; 3], 0..3).0, 0);
+        assert_eq!(soa.nearest_in(&[0.0; 3], 1..3).0, 0);
+    }
+
+    #[test]
+    fn labels_are_nearest_centres_and_inertia_matches() {
+        let mut rng = ChaCha8Rng::seed_from_u64(1);
+        let points: Vec<Point> = (0..10_000).map(|_| rng.random()).collect();
+        let c = kmeans(&points, None, 16, STOP, &mut ChaCha8Rng::seed_from_u64(5));
+        assert_eq!(c.centres.len(), 16);
+        let mut inertia = 0.0;
+        for (p, &l) in points.iter().zip(&c.labels) {
+            let (j, d) = brute_nearest(p, &c.centres);
+            assert_eq!(j, l);
+            inertia += d;
+        }
+        assert!((inertia - c.inertia).abs() <= 1e-9 * inertia);
+    }
+
+    #[test]
+    fn duplicates_give_fewer_distinct_centres() {
+        let points = vec![[1.0, 2.0, 3.0]; 50]
+            .into_iter()
+            .chain(vec![[4.0, 5.0, 6.0]; 30])
+            .collect::<Vec<_>>();
+        let c = kmeans(&points, None, 10, STOP, &mut ChaCha8Rng::seed_from_u64(0));
+        assert_eq!(c.centres.len(), 2);
+        assert_eq!(c.inertia, 0.0);
+    }
+
+    #[test]
+    fn weights_pull_the_centre() {
+        let points = vec![[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]];
+        let c = kmeans(
+            &points,
+            Some(&[3.0, 1.0]),
+            1,
+            STOP,
+            &mut ChaCha8Rng::seed_from_u64(0),
+        );
+        assert_eq!(c.centres, vec![[0.25, 0.0, 0.0]]);
+        assert!((c.inertia - (3.0 * 0.0625 + 0.5625)).abs() < 1e-12);
+    }
+
+    #[test]
+    fn reseeding_fills_an_empty_centre_with_the_farthest_point() {
+        let points = vec![[0.0; 3], [1.0, 0.0, 0.0], [10.0, 0.0, 0.0]];
+        let d2 = vec![0.0, 1.0, 4.0];
+        let mut centres = vec![[0.5, 0.0, 0.0], [99.0, 0.0, 0.0]];
+        reseed_from_farthest(&points, &d2, &mut centres, &[1]);
+        assert_eq!(centres[1], [10.0, 0.0, 0.0]);
+    }
+}

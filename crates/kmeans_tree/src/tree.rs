@@ -1,0 +1,497 @@
+//! The hierarchical partition tree: build, queries.
+//!
+//! Layout: level `l` has `branching[0] * .. * branching[l]` child *slots*; the children of
+//! the node in slot `s` of level `l - 1` are the slots `s * branching[l] + c`. A node with
+//! fewer points (or distinct points) than `branching[l]` gets fewer children; they are
+//! always the first slots `c = 0..count`, so child indices stay dense. Absent slots have
+//! NaN centres. Leaves (slots of the last level that exist) get dense ids in slot order.
+
+use std::sync::OnceLock;
+
+use kiddo::{ImmutableKdTree, SquaredEuclidean};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
+
+use crate::error::KmeansError;
+use crate::kmeans::{CHUNK, Point, Soa, StopRule, kmeans};
+use crate::voxel::voxel_downsample;
+
+/// Options of [`PartitionTree::build`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct BuildOptions {
+    /// Children per node at each level (paper: `[64, 64]` indoor, `[100, 100]` outdoor).
+    pub branching: Vec<usize>,
+    /// Candidate centres per leaf (`q`, paper: 10).
+    pub leaf_centers: usize,
+    pub seed: u64,
+    /// Voxel edge in metres for a down-sampling step before clustering (`None`: off).
+    pub voxel_m: Option<f64>,
+    /// Lloyd iterations stop after this many updates…
+    pub max_iter: usize,
+    /// …or when the inertia changes by less than this fraction.
+    pub tol: f64,
+    /// Worker threads (`None`: rayon's global pool). Results do not depend on it.
+    pub num_threads: Option<usize>,
+}
+
+impl Default for BuildOptions {
+    fn default() -> Self {
+        Self {
+            branching: vec![64, 64],
+            leaf_centers: 10,
+            seed: 0,
+            voxel_m: None,
+            max_iter: 100,
+            tol: 1e-4,
+            num_threads: None,
+        }
+    }
+}
+
+/// Slot ids are stored as `u32` in queries and leaf ids as `i64` in Python.
+const MAX_SLOTS: usize = 1 << 31;
+
+impl BuildOptions {
+    pub fn validate(&self) -> Result<(), KmeansError> {
+        if self.branching.is_empty() {
+            return Err(KmeansError::invalid(
+                "branching",
+                "needs at least one level",
+            ));
+        }
+        if let Some(m) = self.branching.iter().find(|&&m| m == 0) {
+            return Err(KmeansError::invalid(
+                "branching",
+                format!("every level needs >= 1 children, got {m}"),
+            ));
+        }
+        slot_counts(&self.branching).ok_or_else(|| {
+            KmeansError::invalid("branching", format!("more than {MAX_SLOTS} leaves"))
+        })?;
+        if self.leaf_centers == 0 {
+            return Err(KmeansError::invalid("leaf_centers", "must be >= 1"));
+        }
+        if let Some(v) = self.voxel_m
+            && !(v.is_finite() && v > 0.0)
+        {
+            return Err(KmeansError::invalid(
+                "voxel_m",
+                format!("must be a positive finite length, got {v}"),
+            ));
+        }
+        if self.max_iter == 0 {
+            return Err(KmeansError::invalid("max_iter", "must be >= 1"));
+        }
+        if !(self.tol.is_finite() && self.tol >= 0.0) {
+            return Err(KmeansError::invalid("tol", "must be finite and >= 0"));
+        }
+        if self.num_threads == Some(0) {
+            return Err(KmeansError::invalid("num_threads", "must be >= 1"));
+        }
+        Ok(())
+    }
+}
+
+/// Slots per level (`None` when they overflow [`MAX_SLOTS`]).
+pub(crate) fn slot_counts(branching: &[usize]) -> Option<Vec<usize>> {
+    let mut counts = Vec::with_capacity(branching.len());
+    let mut n = 1usize;
+    for &m in branching {
+        n = n.checked_mul(m).filter(|&n| n <= MAX_SLOTS)?;
+        counts.push(n);
+    }
+    Some(counts)
+}
+
+/// A hierarchical K-Means partition of a point cloud with `q` candidate centres per leaf.
+#[derive(Debug)]
+pub struct PartitionTree {
+    pub(crate) branching: Vec<usize>,
+    pub(crate) leaf_centers: usize,
+    pub(crate) seed: u64,
+    /// Per level, the centre of every slot (NaN where absent).
+    pub(crate) level_centres: Vec<Vec<Point>>,
+    /// Per level, the summed weighted squared distance of the build points to their node.
+    pub(crate) level_inertia: Vec<f64>,
+    /// `leaf_count × q` candidates, NaN after the first `candidate_counts[leaf]`.
+    pub(crate) candidates: Vec<Point>,
+    pub(crate) candidate_counts: Vec<u32>,
+    /// Build points (after voxel down-sampling) in each leaf.
+    pub(crate) leaf_point_counts: Vec<u64>,
+    // Derived from the above by `from_parts`.
+    soa: Vec<Soa>,
+    child_counts: Vec<Vec<u32>>,
+    leaf_ids: Vec<i64>,
+    leaf_slots: Vec<usize>,
+    leaf_kdtree: OnceLock<ImmutableKdTree<f64, 3>>,
+}
+
+impl PartialEq for PartitionTree {
+    fn eq(&self, other: &Self) -> bool {
+        let bits = |v: &[Point]| v.iter().flatten().map(|x| x.to_bits()).collect::<Vec<_>>();
+        self.branching == other.branching
+            && self.leaf_centers == other.leaf_centers
+            && self.seed == other.seed
+            && self.level_centres.len() == other.level_centres.len()
+            && self
+                .level_centres
+                .iter()
+                .zip(&other.level_centres)
+                .all(|(a, b)| bits(a) == bits(b))
+            && self.level_inertia == other.level_inertia
+            && bits(&self.candidates) == bits(&other.candidates)
+            && self.candidate_counts == other.candidate_counts
+            && self.leaf_point_counts == other.leaf_point_counts
+    }
+}
+
+pub(crate) fn check_finite(points: &[Point], arg: &str) -> Result<(), KmeansError> {
+    match points.iter().position(|p| p.iter().any(|v| !v.is_finite())) {
+        Some(row) => Err(KmeansError::invalid(
+            arg,
+            format!("row {row} is not finite: {:?}", points[row]),
+        )),
+        None => Ok(()),
+    }
+}
+
+fn node_rng(seed: u64, level: usize, slot: usize) -> ChaCha8Rng {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    rng.set_stream(((level as u64) << 40) | slot as u64);
+    rng
+}
+
+/// Runs `f` on a pool of `threads` workers, or on the current pool.
+fn with_threads<R: Send>(
+    threads: Option<usize>,
+    f: impl FnOnce() -> R + Send,
+) -> Result<R, KmeansError> {
+    match threads {
+        None => Ok(f()),
+        Some(n) => rayon::ThreadPoolBuilder::new()
+            .num_threads(n)
+            .build()
+            .map(|pool| pool.install(f))
+            .map_err(|e| KmeansError::invalid("num_threads", e.to_string())),
+    }
+}
+
+/// Points (by index) of one node under construction.
+struct Node {
+    slot: usize,
+    members: Vec<u32>,
+}
+
+impl PartitionTree {
+    /// Builds the tree over `points` (optionally weighted, optionally voxel down-sampled).
+    pub fn build(
+        points: &[Point],
+        weights: Option<&[f64]>,
+        opts: &BuildOptions,
+    ) -> Result<Self, KmeansError> {
+        opts.validate()?;
+        if points.is_empty() {
+            return Err(KmeansError::invalid("points", "is empty"));
+        }
+        if points.len() > u32::MAX as usize {
+            return Err(KmeansError::invalid("points", "more than 2^32 - 1 rows"));
+        }
+        check_finite(points, "points")?;
+        if let Some(w) = weights {
+            if w.len() != points.len() {
+                return Err(KmeansError::invalid(
+                    "weights",
+                    format!("has {} values for {} points", w.len(), points.len()),
+                ));
+            }
+            if let Some(row) = w.iter().position(|v| !(v.is_finite() && *v > 0.0)) {
+                return Err(KmeansError::invalid(
+                    "weights",
+                    format!("row {row} is not a positive finite weight: {}", w[row]),
+                ));
+            }
+        }
+        with_threads(opts.num_threads, || {
+            Self::build_checked(points, weights, opts)
+        })
+    }
+
+    fn build_checked(points: &[Point], weights: Option<&[f64]>, opts: &BuildOptions) -> Self {
+        let (points, weights) = match opts.voxel_m {
+            Some(v) => voxel_downsample(points, weights, v),
+            None => (points.to_vec(), weights.map(<[f64]>::to_vec)),
+        };
+        let weights = weights.as_deref();
+        let stop = StopRule {
+            max_iter: opts.max_iter,
+            tol: opts.tol,
+        };
+        let slots = slot_counts(&opts.branching).expect("validated");
+        let gather = |members: &[u32]| -> (Vec<Point>, Option<Vec<f64>>) {
+            let pts = members.iter().map(|&i| points[i as usize]).collect();
+            let ws = weights.map(|w| members.iter().map(|&i| w[i as usize]).collect());
+            (pts, ws)
+        };
+
+        let mut nodes = vec![Node {
+            slot: 0,
+            members: (0..points.len() as u32).collect(),
+        }];
+        let mut level_centres = Vec::with_capacity(opts.branching.len());
+        let mut level_inertia = Vec::with_capacity(opts.branching.len());
+        for (level, &m) in opts.branching.iter().enumerate() {
+            let clusterings: Vec<_> = nodes
+                .par_iter()
+                .map(|node| {
+                    let mut rng = node_rng(opts.seed, level, node.slot);
+                    if node.members.len() == points.len() {
+                        kmeans(&points, weights, m, stop, &mut rng)
+                    } else {
+                        let (pts, ws) = gather(&node.members);
+                        kmeans(&pts, ws.as_deref(), m, stop, &mut rng)
+                    }
+                })
+                .collect();
+            let mut centres = vec![[f64::NAN; 3]; slots[level]];
+            let mut children = Vec::new();
+            for (node, clustering) in nodes.iter().zip(&clusterings) {
+                let base = node.slot * m;
+                centres[base..base + clustering.centres.len()].copy_from_slice(&clustering.centres);
+                let mut members = vec![Vec::new(); clustering.centres.len()];
+                for (&i, &l) in node.members.iter().zip(&clustering.labels) {
+                    members[l as usize].push(i);
+                }
+                children.extend(members.into_iter().enumerate().map(|(c, members)| Node {
+                    slot: base + c,
+                    members,
+                }));
+            }
+            level_inertia.push(clusterings.iter().map(|c| c.inertia).sum());
+            level_centres.push(centres);
+            nodes = children;
+        }
+
+        // `nodes` are the leaves in slot order: their index is the dense leaf id.
+        let q = opts.leaf_centers;
+        let leaf_clusterings: Vec<_> = nodes
+            .par_iter()
+            .map(|node| {
+                let mut rng = node_rng(opts.seed, opts.branching.len(), node.slot);
+                let (pts, ws) = gather(&node.members);
+                kmeans(&pts, ws.as_deref(), q, stop, &mut rng)
+            })
+            .collect();
+        let mut candidates = vec![[f64::NAN; 3]; nodes.len() * q];
+        for (leaf, c) in leaf_clusterings.iter().enumerate() {
+            candidates[leaf * q..leaf * q + c.centres.len()].copy_from_slice(&c.centres);
+        }
+        Self::from_parts(
+            opts.branching.clone(),
+            q,
+            opts.seed,
+            level_centres,
+            level_inertia,
+            candidates,
+            leaf_clusterings
+                .iter()
+                .map(|c| c.centres.len() as u32)
+                .collect(),
+            nodes.iter().map(|n| n.members.len() as u64).collect(),
+        )
+        .expect("a built tree is consistent")
+    }
+
+    /// Assembles a tree and derives its lookup tables; checks the structure (a file may
+    /// hold anything), naming the first inconsistency.
+    #[allow(clippy::too_many_arguments)]
+    pub(crate) fn from_parts(
+        branching: Vec<usize>,
+        leaf_centers: usize,
+        seed: u64,
+        level_centres: Vec<Vec<Point>>,
+        level_inertia: Vec<f64>,
+        candidates: Vec<Point>,
+        candidate_counts: Vec<u32>,
+        leaf_point_counts: Vec<u64>,
+    ) -> Result<Self, String> {
+        let slots = slot_counts(&branching).ok_or("too many slots")?;
+        if branching.is_empty() || leaf_centers == 0 || level_centres.len() != branching.len() {
+            return Err("inconsistent level count".into());
+        }
+        let mut child_counts = Vec::with_capacity(branching.len());
+        let mut parent_present = vec![true];
+        for (level, &m) in branching.iter().enumerate() {
+            let centres = &level_centres[level];
+            if centres.len() != slots[level] {
+                return Err(format!("level {level} has {} slots", centres.len()));
+            }
+            let mut counts = Vec::with_capacity(parent_present.len());
+            for (parent, &present) in parent_present.iter().enumerate() {
+                let kids = &centres[parent * m..(parent + 1) * m];
+                let count = kids.iter().take_while(|c| c[0].is_finite()).count();
+                if kids[count..].iter().any(|c| !c[0].is_nan()) || (present && count == 0) {
+                    return Err(format!("level {level} node {parent}: children not dense"));
+                }
+                if !present && count > 0 {
+                    return Err(format!("level {level} node {parent}: orphan children"));
+                }
+                if kids[..count]
+                    .iter()
+                    .any(|c| c.iter().any(|v| !v.is_finite()))
+                {
+                    return Err(format!("level {level} node {parent}: non-finite centre"));
+                }
+                counts.push(count as u32);
+            }
+            child_counts.push(counts);
+            parent_present = centres.iter().map(|c| c[0].is_finite()).collect();
+        }
+        let mut leaf_ids = vec![-1i64; parent_present.len()];
+        let mut leaf_slots = Vec::new();
+        for (slot, _) in parent_present.iter().enumerate().filter(|(_, p)| **p) {
+            leaf_ids[slot] = leaf_slots.len() as i64;
+            leaf_slots.push(slot);
+        }
+        let n_leaves = leaf_slots.len();
+        if candidates.len() != n_leaves * leaf_centers
+            || candidate_counts.len() != n_leaves
+            || leaf_point_counts.len() != n_leaves
+            || level_inertia.len() != branching.len()
+        {
+            return Err("leaf table sizes do not match the tree".into());
+        }
+        for (leaf, &count) in candidate_counts.iter().enumerate() {
+            let row = &candidates[leaf * leaf_centers..(leaf + 1) * leaf_centers];
+            let count = count as usize;
+            if count == 0
+                || count > leaf_centers
+                || row[..count].iter().flatten().any(|v| !v.is_finite())
+                || row[count..].iter().flatten().any(|v| !v.is_nan())
+            {
+                return Err(format!("leaf {leaf}: bad candidate block"));
+            }
+        }
+        let soa = level_centres.iter().map(|c| Soa::new(c)).collect();
+        Ok(Self {
+            branching,
+            leaf_centers,
+            seed,
+            level_centres,
+            level_inertia,
+            candidates,
+            candidate_counts,
+            leaf_point_counts,
+            soa,
+            child_counts,
+            leaf_ids,
+            leaf_slots,
+            leaf_kdtree: OnceLock::new(),
+        })
+    }
+
+    pub fn branching(&self) -> &[usize] {
+        &self.branching
+    }
+    pub fn n_levels(&self) -> usize {
+        self.branching.len()
+    }
+    pub fn n_leaves(&self) -> usize {
+        self.leaf_slots.len()
+    }
+    /// `q`: the width of the candidate table.
+    pub fn leaf_centers_per_leaf(&self) -> usize {
+        self.leaf_centers
+    }
+    pub fn seed(&self) -> u64 {
+        self.seed
+    }
+    /// Slot centres of `level` (NaN where absent), `branching[0] * .. * branching[level]`.
+    pub fn level_centres(&self, level: usize) -> Option<&[Point]> {
+        self.level_centres.get(level).map(Vec::as_slice)
+    }
+    pub fn level_inertia(&self) -> &[f64] {
+        &self.level_inertia
+    }
+    /// Dense leaf id of every slot of the last level, -1 where absent.
+    pub fn leaf_id_table(&self) -> &[i64] {
+        &self.leaf_ids
+    }
+    /// Centres of the leaves, by dense leaf id.
+    pub fn leaf_centres(&self) -> Vec<Point> {
+        let last = &self.level_centres[self.branching.len() - 1];
+        self.leaf_slots.iter().map(|&s| last[s]).collect()
+    }
+    /// `n_leaves × q` candidate centres, NaN-padded.
+    pub fn candidates(&self) -> &[Point] {
+        &self.candidates
+    }
+    pub fn candidate_counts(&self) -> &[u32] {
+        &self.candidate_counts
+    }
+    pub fn leaf_point_counts(&self) -> &[u64] {
+        &self.leaf_point_counts
+    }
+
+    /// Slot of `p` at every level, descending to the nearest child at each level.
+    #[inline]
+    fn descend(&self, p: &Point, mut visit: impl FnMut(usize, u32)) -> usize {
+        let mut slot = 0usize;
+        for (level, &m) in self.branching.iter().enumerate() {
+            let count = self.child_counts[level][slot] as usize;
+            let base = slot * m;
+            let (child, _) = self.soa[level].nearest_in(p, base..base + count);
+            visit(level, child);
+            slot = base + child as usize;
+        }
+        slot
+    }
+
+    /// Per point, the child index taken at each level (row-major `P × n_levels`).
+    pub fn path_of(&self, points: &[Point]) -> Result<Vec<u32>, KmeansError> {
+        check_finite(points, "points")?;
+        let n_levels = self.n_levels();
+        let mut out = vec![0u32; points.len() * n_levels];
+        out.par_chunks_mut(CHUNK * n_levels)
+            .zip(points.par_chunks(CHUNK))
+            .for_each(|(out, pts)| {
+                for (row, p) in out.chunks_exact_mut(n_levels).zip(pts) {
+                    self.descend(p, |level, child| row[level] = child);
+                }
+            });
+        Ok(out)
+    }
+
+    /// Per point, its dense leaf id: by descending the tree, or (`exact`) the nearest leaf
+    /// centre over all leaves.
+    pub fn leaf_of(&self, points: &[Point], exact: bool) -> Result<Vec<u32>, KmeansError> {
+        check_finite(points, "points")?;
+        let mut out = vec![0u32; points.len()];
+        if exact {
+            let kdtree = self.leaf_kdtree.get_or_init(|| {
+                ImmutableKdTree::new_from_slice(&self.leaf_centres())
+                    .expect("fewer than 2^31 leaves fit u32 items")
+            });
+            out.par_chunks_mut(CHUNK)
+                .zip(points.par_chunks(CHUNK))
+                .for_each(|(out, pts)| {
+                    for (o, p) in out.iter_mut().zip(pts) {
+                        *o = kdtree
+                            .query(p)
+                            .nearest_one::<SquaredEuclidean<f64>>()
+                            .execute()
+                            .item;
+                    }
+                });
+        } else {
+            out.par_chunks_mut(CHUNK)
+                .zip(points.par_chunks(CHUNK))
+                .for_each(|(out, pts)| {
+                    for (o, p) in out.iter_mut().zip(pts) {
+                        *o = self.leaf_ids[self.descend(p, |_, _| {})] as u32;
+                    }
+                });
+        }
+        Ok(out)
+    }
+}
