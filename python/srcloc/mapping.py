@@ -380,16 +380,17 @@ def train_classifier(
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
+            loss_value = float(loss.detach())
             with torch.no_grad():
                 pred = torch.stack([lg.argmax(1) for lg in logits], 1)
                 acc = leaf_accuracy(pred, y)  # teacher-forced: a training-batch estimate
             elapsed = time.perf_counter() - t_start
             log["step"].append(step)
-            log["loss"].append(float(loss))
+            log["loss"].append(loss_value)
             log["acc"].append(acc)
             log["time_s"].append(elapsed)
             bar.update(1)
-            bar.set_postfix(loss=f"{float(loss):.3f}", acc=f"{acc:.2f}", refresh=False)
+            bar.set_postfix(loss=f"{loss_value:.3f}", acc=f"{acc:.2f}", refresh=False)
             last = step == cfg.steps
             out_of_time = cfg.time_budget_s is not None and elapsed > cfg.time_budget_s
             if has_holdout and (step % cfg.eval_every == 0 or last or out_of_time):
@@ -398,7 +399,7 @@ def train_classifier(
                 )
                 log["eval_step"].append(step)
                 log["eval_acc"].append(eval_acc)
-                bar.set_postfix(loss=f"{float(loss):.3f}", acc=f"{acc:.2f}", held=f"{eval_acc:.2f}")
+                bar.set_postfix(loss=f"{loss_value:.3f}", acc=f"{acc:.2f}", held=f"{eval_acc:.2f}")
                 if eval_acc > best_acc:
                     best_acc, bad_evals = eval_acc, 0
                     best_state = copy.deepcopy(net.state_dict())

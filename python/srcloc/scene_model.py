@@ -130,6 +130,14 @@ class SceneModel:
                 f"{path}: not a srcloc model file (not a torch archive; truncated?)"
             )
         try:
+            # torch.load does not check the archive's CRCs: damaged tensor bytes would load.
+            with zipfile.ZipFile(path) as zf:
+                bad = zf.testzip()
+        except (zipfile.BadZipFile, OSError, EOFError) as exc:
+            raise ModelFileError(f"{path}: corrupt or truncated model file ({exc})") from exc
+        if bad is not None:
+            raise ModelFileError(f"{path}: corrupt model file (checksum mismatch in {bad})")
+        try:
             d = torch.load(path, map_location="cpu", weights_only=True)
         except Exception as exc:  # torch raises many types for damaged archives
             raise ModelFileError(f"{path}: corrupt or truncated model file ({exc})") from exc
