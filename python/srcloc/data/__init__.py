@@ -1,0 +1,29 @@
+"""Everything between dataset files on disk and training tensors (DESIGN.md §1, §3, §4).
+
+Readers return lists of :class:`Frame` (pixels loaded lazily, the whole set validated up
+front); :mod:`~srcloc.data.fusion` fuses depth into a world point cloud,
+:mod:`~srcloc.data.labels` labels the 1/8 pixel grid with partition-tree paths and
+:mod:`~srcloc.data.synthetic` renders a textured room for tests and demos.
+"""
+
+from srcloc.data.frame import Frame, FrameList, few_shot
+from srcloc.data.readers import (
+    AceLayout,
+    Cambridge,
+    DepthCamera,
+    SevenScenes,
+    TwelveScenes,
+    read_frames,
+)
+
+__all__ = [
+    "AceLayout",
+    "Cambridge",
+    "DepthCamera",
+    "Frame",
+    "FrameList",
+    "SevenScenes",
+    "TwelveScenes",
+    "few_shot",
+    "read_frames",
+]

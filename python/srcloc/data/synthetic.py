@@ -1,0 +1,470 @@
+"""A procedurally textured synthetic room, ray-cast from any pose: colour + metric depth.
+
+The room (walls, floor, ceiling and several boxes standing on the floor near the walls) is
+textured with seeded multi-octave value noise plus thousands of random shapes, lines and glyphs
+in per-surface colours, so every 8x8 pixel cell of a render holds distinctive structure that
+a pretrained keypoint network (ALIKED) can describe. Rendering is vectorised numpy ray casting
+plus mip-mapped texture look-ups (cv2.remap), well under a second for 480x640.
+
+World frame: metres, z up, floor at z = 0, the room spans [0, Lx] x [0, Ly] x [0, Lz].
+Cameras follow OpenCV (x right, y down, z forward); poses are camera-to-world.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from srcloc.data.frame import Frame, check_intrinsics, check_rigid
+from srcloc.errors import InputError
+
+DEFAULT_K = np.array([[525.0, 0.0, 320.0], [0.0, 525.0, 240.0], [0.0, 0.0, 1.0]])
+TEXEL_M = 0.005
+_PAD = 8  # texels of replicated border around each face in the atlas (bilinear/mip bleed)
+_MIP_LEVELS = 4
+_ATLAS_WIDTH = 4096
+
+
+@dataclass
+class _Face:
+    """A textured rectangle: origin + s axis_s + t axis_t, 0 <= s <= size_s, 0 <= t <= size_t."""
+
+    origin: np.ndarray
+    axis_s: np.ndarray
+    axis_t: np.ndarray
+    normal: np.ndarray  # pointing to the visible side
+    size_s: float
+    size_t: float
+    atlas_xy: tuple[int, int] = (0, 0)  # top-left texel of the face (inside its padding)
+
+
+@dataclass
+class _Box:
+    centre: np.ndarray  # (3,) world
+    half: np.ndarray  # (3,) half extents in the box frame
+    R: np.ndarray  # (3, 3) box-to-world rotation (yaw about z)
+    faces: list[int]  # indices of its faces, ordered by (axis, sign): -x, +x, -y, +y, -z, +z
+
+
+class SyntheticScene:
+    """A seeded textured room. ``render(cam_to_world)`` -> Frame with image, depth, K, pose."""
+
+    def __init__(self, seed: int = 0) -> None:
+        self.seed = int(seed)
+        rng = np.random.default_rng([self.seed, 0x5CE4E])
+        self.room = np.array([rng.uniform(6.5, 7.5), rng.uniform(5.5, 6.5), rng.uniform(2.6, 3.0)])
+        self.faces: list[_Face] = []
+        self._room_faces: dict[tuple[int, int], int] = {}
+        Lx, Ly, Lz = self.room
+        # Room faces seen from inside, indexed by (axis, side): side 0 = the min plane.
+        for axis in range(3):
+            for side in range(2):
+                self._room_faces[(axis, side)] = len(self.faces)
+                self.faces.append(
+                    _box_face(self.room / 2, self.room / 2, np.eye(3), axis, side, inward=True)
+                )
+        self.boxes: list[_Box] = []
+        for _ in range(30):
+            if len(self.boxes) >= 7:
+                break
+            box = _random_box(rng, self.room)
+            if all(not _boxes_overlap(box, other) for other in self.boxes):
+                box.faces = []
+                for axis in range(3):
+                    for side in range(2):
+                        box.faces.append(len(self.faces))
+                        self.faces.append(
+                            _box_face(box.centre, box.half, box.R, axis, side, inward=False)
+                        )
+                self.boxes.append(box)
+        self.light_w = np.array([Lx * 0.5, Ly * 0.5, Lz - 0.2])
+        self._atlas = _build_atlas(self.faces, rng)
+        self._origin = np.array([f.origin for f in self.faces])
+        self._axis_s = np.array([f.axis_s for f in self.faces])
+        self._axis_t = np.array([f.axis_t for f in self.faces])
+        self._normal = np.array([f.normal for f in self.faces])
+        self._size_st = np.array([[f.size_s, f.size_t] for f in self.faces])
+        self._atlas_xy = np.array([f.atlas_xy for f in self.faces], dtype=np.float64)
+
+    # --- rendering -------------------------------------------------------------------------
+
+    def render(
+        self,
+        cam_to_world: np.ndarray,
+        K: np.ndarray | None = None,
+        size: tuple[int, int] = (480, 640),
+        *,
+        name: str = "",
+    ) -> Frame:
+        """Ray-cast the room from `cam_to_world`: a Frame with RGB, depth (metres), K, pose."""
+        T = check_rigid(cam_to_world, "render: cam_to_world")
+        K = DEFAULT_K if K is None else check_intrinsics(K, "render: K")
+        H, W = int(size[0]), int(size[1])
+        if H < 8 or W < 8:
+            raise InputError(f"render: size must be at least 8x8, got {size}")
+        o = T[:3, 3]
+        if not np.all((o > 0.05) & (o < self.room - 0.05)) or self._inside_box(o):
+            raise InputError(
+                f"render: camera centre {o.round(3).tolist()} is outside the free space of the room"
+            )
+        d = _rays(K.tobytes(), H, W) @ T[:3, :3].T  # camera z-component 1: t is depth
+
+        t_best, face_id = self._cast_room(o, d)
+        for box in self.boxes:
+            t_box, f_box = self._cast_box(o, d, box)
+            closer = t_box < t_best
+            t_best = np.where(closer, t_box, t_best)
+            face_id = np.where(closer, f_box, face_id)
+
+        hit = o + d * t_best[:, None]
+        colour = self._shade(hit, d, t_best, face_id, K)
+        image = colour.reshape(H, W, 3)
+        depth = t_best.reshape(H, W).astype(np.float32)
+        return Frame(image, depth, K, T, name or f"synthetic-{self.seed}")
+
+    def _inside_box(self, p: np.ndarray) -> bool:
+        for b in self.boxes:
+            q = b.R.T @ (p - b.centre)
+            if np.all(np.abs(q) < b.half + 0.05):
+                return True
+        return False
+
+    def _cast_room(self, o, d):
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t_max = np.where(d > 0, (self.room - o) / d, np.where(d < 0, -o / d, np.inf))
+        axis = np.argmin(t_max, axis=1)
+        t = t_max[np.arange(len(d)), axis]
+        side = (d[np.arange(len(d)), axis] > 0).astype(np.int64)
+        lut = np.array([[self._room_faces[(a, s)] for s in range(2)] for a in range(3)])
+        return t, lut[axis, side]
+
+    def _cast_box(self, o, d, box: _Box):
+        """(N,) hit depth (inf on a miss) and face ids of rays o + t d against one box."""
+        t_out = np.full(len(d), np.inf)
+        f_out = np.zeros(len(d), dtype=np.int64)
+        # Only rays passing within the bounding sphere can hit: test those (a few %).
+        rel = box.centre - o
+        radius = float(np.linalg.norm(box.half))
+        dn = np.linalg.norm(d, axis=1)
+        along = d @ rel / dn
+        cand = np.flatnonzero((along > 0) & (rel @ rel - along**2 < radius**2))
+        if len(cand) == 0:
+            return t_out, f_out
+        ol = box.R.T @ (o - box.centre)
+        dl = d[cand] @ box.R
+        with np.errstate(divide="ignore", invalid="ignore"):
+            inv = 1.0 / dl
+            t1 = (-box.half - ol) * inv
+            t2 = (box.half - ol) * inv
+        tn = np.nan_to_num(np.minimum(t1, t2), nan=-np.inf)
+        tf = np.nan_to_num(np.maximum(t1, t2), nan=np.inf)
+        axis = np.argmax(tn, axis=1)
+        rows = np.arange(len(cand))
+        t_near = tn[rows, axis]
+        ok = (t_near <= tf.min(axis=1)) & (t_near > 1e-6)
+        side = (dl[rows, axis] < 0).astype(np.int64)  # entering through the far side's face
+        faces = np.asarray(box.faces).reshape(3, 2)
+        t_out[cand[ok]] = t_near[ok]
+        f_out[cand[ok]] = faces[axis, side][ok]
+        return t_out, f_out
+
+    def _shade(self, hit, d, t, face_id, K):
+        origin, axis_s, axis_t = self._origin, self._axis_s, self._axis_t
+        normal, size_st, atlas_xy = self._normal, self._size_st, self._atlas_xy
+        rel = hit - origin[face_id]
+        s = np.einsum("ij,ij->i", rel, axis_s[face_id])
+        tt = np.einsum("ij,ij->i", rel, axis_t[face_id])
+        s = np.clip(s, 0.0, size_st[face_id, 0])
+        tt = np.clip(tt, 0.0, size_st[face_id, 1])
+        tex_x = atlas_xy[face_id, 0] + s / TEXEL_M
+        tex_y = atlas_xy[face_id, 1] + tt / TEXEL_M
+        n = normal[face_id]
+        dist = np.linalg.norm(d, axis=1) * t
+        cos_view = np.abs(np.einsum("ij,ij->i", n, d)) / np.linalg.norm(d, axis=1)
+        # Texels per pixel along the surface: picks the mip level (trilinear filtering).
+        f_px = math.sqrt(K[0, 0] * K[1, 1])
+        footprint = dist / (f_px * np.maximum(cos_view, 0.2) * TEXEL_M)
+        level = np.clip(np.log2(np.maximum(footprint, 1e-6)), 0, _MIP_LEVELS - 1)
+        lo = np.floor(level).astype(np.int64)
+        frac = (level - lo)[:, None]
+        samples = []
+        for lev in range(_MIP_LEVELS):
+            sc = 0.5**lev
+            # remap wants maps under 32767 wide: fold the N samples into rows of 1024.
+            mx = _fold(((tex_x + 0.5) * sc - 0.5).astype(np.float32))
+            my = _fold(((tex_y + 0.5) * sc - 0.5).astype(np.float32))
+            out = cv2.remap(
+                self._atlas[lev], mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
+            )
+            samples.append(out.reshape(-1, 3)[: len(t)].astype(np.float32))
+        stack = np.stack(samples)  # (L, N, 3)
+        idx = np.arange(len(t))
+        hi = np.minimum(lo + 1, _MIP_LEVELS - 1)
+        albedo = stack[lo, idx] * (1 - frac) + stack[hi, idx] * frac
+        to_light = self.light_w - hit
+        ldist = np.linalg.norm(to_light, axis=1)
+        lambert = np.clip(np.einsum("ij,ij->i", n, to_light) / ldist, 0.0, 1.0)
+        shade = 0.35 + 0.75 * lambert / (1.0 + 0.04 * ldist**2)
+        return np.clip(albedo * shade[:, None], 0, 255).astype(np.uint8)
+
+    # --- camera paths ------------------------------------------------------------------------
+
+    def pose_at(self, s: float, seed: int = 0) -> np.ndarray:
+        """cam_to_world at phase `s` (period 1) of a smooth hand-held loop around the room.
+
+        The camera walks an ellipse in the middle of the room at head height, looking outward
+        at the walls and boxes with slowly varying yaw, pitch and roll. `trajectory(n)` samples
+        s = i / n, so trajectory(k * n)[::k] == trajectory(n): views between mapping frames.
+        """
+        rng = np.random.default_rng([self.seed, int(seed), 0x7A1])
+        ph = rng.uniform(0, 2 * np.pi, size=(6, 3))
+        phi = 2 * np.pi * float(s)
+
+        def wobble(row: int, amp: float) -> float:
+            k = np.array([2.0, 3.0, 5.0])
+            return float(amp * np.sum(np.sin(k * phi + ph[row]) / k))
+
+        Lx, Ly, Lz = self.room
+        a, b = Lx / 2 - 2.0, Ly / 2 - 1.9
+        centre = np.array(
+            [
+                Lx / 2 + a * math.cos(phi) + wobble(0, 0.25),
+                Ly / 2 + b * math.sin(phi) + wobble(1, 0.25),
+                1.45 + wobble(2, 0.12),
+            ]
+        )
+        yaw = phi + wobble(3, 0.9)
+        pitch = -0.22 + wobble(4, 0.25)
+        roll = wobble(5, 0.08)
+        fwd = np.array(
+            [math.cos(yaw) * math.cos(pitch), math.sin(yaw) * math.cos(pitch), math.sin(pitch)]
+        )
+        right = np.cross(fwd, [0.0, 0.0, 1.0])
+        right /= np.linalg.norm(right)
+        down = np.cross(fwd, right)
+        cr, sr = math.cos(roll), math.sin(roll)
+        right, down = cr * right + sr * down, -sr * right + cr * down
+        T = np.eye(4)
+        T[:3, :3] = np.column_stack([right, down, fwd])
+        T[:3, 3] = centre
+        return T
+
+    def trajectory(self, n: int, seed: int = 0) -> list[np.ndarray]:
+        """`n` cam_to_world poses evenly spaced around one loop (see `pose_at`)."""
+        if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
+            raise InputError(f"trajectory: n must be a positive integer, got {n!r}")
+        return [self.pose_at(i / n, seed) for i in range(int(n))]
+
+
+@functools.lru_cache(maxsize=4)
+def scene(seed: int = 0) -> SyntheticScene:
+    """A shared SyntheticScene per seed (building one takes about a second)."""
+    return SyntheticScene(seed)
+
+
+def make_frames(
+    n: int,
+    seed: int = 0,
+    *,
+    K: np.ndarray | None = None,
+    size: tuple[int, int] = (480, 640),
+    offset: float = 0.0,
+) -> list[Frame]:
+    """`n` rendered frames around the loop of scene `seed`, at phases (i + offset) / n.
+
+    offset=0 gives the mapping views; e.g. offset=0.5 gives views halfway between them.
+    """
+    sc = scene(int(seed))
+    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
+        raise InputError(f"make_frames: n must be a positive integer, got {n!r}")
+    return [
+        sc.render(
+            sc.pose_at((i + offset) / n, seed),
+            K,
+            size,
+            name=f"synthetic-{seed}-{(i + offset) / n:.6f}",
+        )
+        for i in range(int(n))
+    ]
+
+
+@functools.lru_cache(maxsize=8)
+def _rays(K_bytes: bytes, H: int, W: int) -> np.ndarray:
+    Kinv = np.linalg.inv(np.frombuffer(K_bytes, dtype=np.float64).reshape(3, 3))
+    u, v = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
+    rays = np.stack([u, v, np.ones_like(u)], axis=-1).reshape(-1, 3) @ Kinv.T
+    rays.setflags(write=False)
+    return rays
+
+
+def _fold(x: np.ndarray, width: int = 1024) -> np.ndarray:
+    pad = (-len(x)) % width
+    return np.concatenate([x, np.zeros(pad, dtype=x.dtype)]).reshape(-1, width)
+
+
+# --- scene construction ----------------------------------------------------------------------
+
+
+def _box_face(centre, half, R, axis, side, *, inward: bool) -> _Face:
+    """Face (axis, side) of a box; normal inward (room) or outward (box)."""
+    # Walls: s horizontal, t vertical; floor/ceiling: s along x, t along y.
+    b_ax = 1 if axis == 0 else 0
+    c_ax = 2 if axis < 2 else 1
+    sign = 1.0 if side == 1 else -1.0
+    n_local = np.zeros(3)
+    n_local[axis] = -sign if inward else sign
+    corner = -half.copy()
+    corner[axis] = sign * half[axis]
+    es = np.zeros(3)
+    es[b_ax] = 1.0
+    et = np.zeros(3)
+    et[c_ax] = 1.0
+    origin = centre + R @ corner
+    return _Face(origin, R @ es, R @ et, R @ n_local, 2 * half[b_ax], 2 * half[c_ax])
+
+
+def _random_box(rng, room) -> _Box:
+    Lx, Ly, Lz = room
+    half = np.array([rng.uniform(0.2, 0.6), rng.uniform(0.15, 0.45), rng.uniform(0.2, 0.75)])
+    wall = rng.integers(4)
+    gap = rng.uniform(0.05, 0.5)
+    yaw = rng.uniform(-0.4, 0.4)
+    if wall < 2:  # against the x = 0 or x = Lx wall
+        x = gap + half[1] + 0.1 if wall == 0 else Lx - gap - half[1] - 0.1
+        y = rng.uniform(0.9, Ly - 0.9)
+        yaw += np.pi / 2
+    else:
+        y = gap + half[1] + 0.1 if wall == 2 else Ly - gap - half[1] - 0.1
+        x = rng.uniform(0.9, Lx - 0.9)
+    c, s = math.cos(yaw), math.sin(yaw)
+    R = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    return _Box(np.array([x, y, half[2]]), half, R, [])
+
+
+def _boxes_overlap(a: _Box, b: _Box) -> bool:
+    ra = float(np.linalg.norm(a.half[:2]))
+    rb = float(np.linalg.norm(b.half[:2]))
+    return float(np.linalg.norm(a.centre[:2] - b.centre[:2])) < ra + rb + 0.1
+
+
+def _build_atlas(faces: list[_Face], rng) -> list[np.ndarray]:
+    """Pack every face's texture into one atlas (shelf packing) and its mip pyramid."""
+    dims = [
+        (int(math.ceil(f.size_t / TEXEL_M)) + 1, int(math.ceil(f.size_s / TEXEL_M)) + 1)
+        for f in faces
+    ]
+    order = sorted(range(len(faces)), key=lambda i: -dims[i][0])
+    x = y = shelf_h = 0
+    placed = {}
+    for i in order:
+        h, w = dims[i][0] + 2 * _PAD, dims[i][1] + 2 * _PAD
+        if x + w > _ATLAS_WIDTH:
+            x, y, shelf_h = 0, y + shelf_h, 0
+        placed[i] = (x, y)
+        x += w
+        shelf_h = max(shelf_h, h)
+    height = y + shelf_h
+    height += (-height) % (1 << _MIP_LEVELS)
+    atlas = np.zeros((height, _ATLAS_WIDTH, 3), dtype=np.uint8)
+    for i in range(len(faces)):  # generation order fixed by face index: seed-deterministic
+        h, w = dims[i]
+        tex = _surface_texture(rng, h, w)
+        tex = cv2.copyMakeBorder(tex, _PAD, _PAD, _PAD, _PAD, cv2.BORDER_REPLICATE)
+        px, py = placed[i]
+        atlas[py : py + h + 2 * _PAD, px : px + w + 2 * _PAD] = tex
+        faces[i].atlas_xy = (px + _PAD, py + _PAD)
+    levels = [atlas]
+    for _ in range(_MIP_LEVELS - 1):
+        levels.append(cv2.pyrDown(levels[-1]))
+    return levels
+
+
+_GLYPHS = "ABCDEFGHJKLMNPQRSTUVWXYZ0123456789#%&@?"
+
+
+def _surface_texture(rng, h: int, w: int) -> np.ndarray:
+    """(h, w, 3) uint8 RGB: coloured multi-octave value noise + random shapes, lines, glyphs."""
+    hsv = np.array([[[rng.uniform(0, 180), rng.uniform(60, 200), rng.uniform(110, 200)]]])
+    base = cv2.cvtColor(hsv.astype(np.uint8), cv2.COLOR_HSV2RGB)[0, 0].astype(np.float32)
+    palette = np.clip(base + rng.normal(0, 55, size=(6, 3)), 10, 245).astype(np.float32)
+    img = np.empty((h, w, 3), dtype=np.float32)
+    img[:] = base
+    # Value noise from 1 m blobs down to 1.5 cm grain; each of three fields mixes in one
+    # palette colour.
+    octaves = ((1.0, 0.8), (0.35, 0.7), (0.12, 0.6), (0.04, 0.5), (0.015, 0.35), (0.5, 0.6))
+    for f in range(3):
+        field = np.zeros((h, w), dtype=np.float32)
+        for cell_m, amp in octaves[f::3]:
+            gh = max(2, int(h * TEXEL_M / cell_m) + 2)
+            gw = max(2, int(w * TEXEL_M / cell_m) + 2)
+            g = rng.random((gh, gw), dtype=np.float32) - 0.5
+            field += amp * cv2.resize(g, (w, h), interpolation=cv2.INTER_CUBIC)
+        img += field[..., None] * (palette[f] - base)
+    img = np.clip(img, 0, 255).astype(np.uint8)
+    area_m2 = h * w * TEXEL_M**2
+    n = int(area_m2 * 260) + 5
+    # Draw every random number up front: per-shape generator calls would dominate the time.
+    kinds = rng.integers(0, 6, size=n).tolist()
+    sizes = np.exp(rng.uniform(np.log(0.012), np.log(0.22), size=n)) / TEXEL_M
+    radii = np.maximum(2, (sizes / 2).astype(np.int64)).tolist()
+    xs = rng.uniform(0, w, size=n)
+    ys = rng.uniform(0, h, size=n)
+    cols = palette[rng.integers(len(palette), size=n)] * rng.uniform(0.3, 1.4, size=(n, 1))
+    mono = rng.random(n) < 0.25
+    cols[mono] = np.where(rng.random((int(mono.sum()), 1)) < 0.5, 20.0, 235.0)
+    cols = np.clip(cols, 0, 255).tolist()
+    thick = rng.choice([-1, -1, 1, 2, 3], size=n).tolist()
+    u1 = rng.random(n).tolist()
+    u2 = rng.random(n).tolist()
+    polys = rng.random((n, 2, 6))
+    texts = rng.integers(0, len(_GLYPHS), size=(n, 3))
+    fonts = rng.integers(0, 8, size=n).tolist()
+    for i in range(n):
+        k, r, col, th = kinds[i], radii[i], tuple(cols[i]), thick[i]
+        x0, y0 = float(xs[i]), float(ys[i])
+        centre = (int(x0), int(y0))
+        if k == 0:
+            cv2.circle(img, centre, r, col, th, cv2.LINE_AA)
+        elif k == 1:
+            axes = (r, max(1, int(r * (0.2 + 0.8 * u1[i]))))
+            cv2.ellipse(img, centre, axes, 180 * u2[i], 0, 360, col, th, cv2.LINE_AA)
+        elif k == 2:
+            m = 3 + int(u1[i] * 4)
+            ang = np.sort(polys[i, 0, :m]) * (2 * np.pi)
+            rad = r * (0.4 + 0.6 * polys[i, 1, :m])
+            pts = np.stack([x0 + rad * np.cos(ang), y0 + rad * np.sin(ang)], 1).astype(np.int32)
+            if th < 0:
+                cv2.fillPoly(img, [pts], col, cv2.LINE_AA)
+            else:
+                cv2.polylines(img, [pts], True, col, th, cv2.LINE_AA)
+        elif k == 3:
+            ang = np.pi * u1[i]
+            dx, dy = 2 * r * math.cos(ang), 2 * r * math.sin(ang)
+            cv2.line(
+                img,
+                (int(x0 - dx), int(y0 - dy)),
+                (int(x0 + dx), int(y0 + dy)),
+                col,
+                1 + int(3 * u2[i]),
+                cv2.LINE_AA,
+            )
+        elif k == 4:
+            text = "".join(_GLYPHS[g] for g in texts[i, : 1 + int(3 * u1[i])])
+            scale = max(0.3, float(sizes[i]) / 30.0)
+            cv2.putText(
+                img, text, centre, fonts[i], scale, col, max(1, int(scale * 1.5)), cv2.LINE_AA
+            )
+        else:
+            cv2.rectangle(
+                img,
+                (int(x0 - r), int(y0 - r * (0.3 + 0.7 * u1[i]))),
+                (int(x0 + r), int(y0 + r)),
+                col,
+                th,
+            )
+    grain = rng.integers(-8, 9, size=(h, w, 1), dtype=np.int16)
+    return np.clip(img + grain, 0, 255).astype(np.uint8)
