@@ -22,6 +22,7 @@ import numpy as np
 from srcloc.data.frame import Frame, check_intrinsics, check_rigid
 from srcloc.errors import InputError
 
+DEMO_FRAMES = 20  # mapping frames of `srcloc demo` (the paper's typical few-shot count)
 DEFAULT_K = np.array([[525.0, 0.0, 320.0], [0.0, 525.0, 240.0], [0.0, 0.0, 1.0]])
 TEXEL_M = 0.005
 _PAD = 8  # texels of replicated border around each face in the atlas (bilinear/mip bleed)
@@ -208,7 +209,7 @@ class SyntheticScene:
         to_light = self.light_w - hit
         ldist = np.linalg.norm(to_light, axis=1)
         lambert = np.clip(np.einsum("ij,ij->i", n, to_light) / ldist, 0.0, 1.0)
-        shade = 0.35 + 0.75 * lambert / (1.0 + 0.04 * ldist**2)
+        shade = 0.5 + 0.65 * lambert / (1.0 + 0.04 * ldist**2)
         return np.clip(albedo * shade[:, None], 0, 255).astype(np.uint8)
 
     # --- camera paths ------------------------------------------------------------------------
@@ -237,7 +238,7 @@ class SyntheticScene:
                 1.45 + wobble(2, 0.12),
             ]
         )
-        yaw = phi + wobble(3, 0.9)
+        yaw = phi + wobble(3, 0.45)
         pitch = -0.22 + wobble(4, 0.25)
         roll = wobble(5, 0.08)
         fwd = np.array(
@@ -409,7 +410,7 @@ def _surface_texture(rng, h: int, w: int) -> np.ndarray:
     n = int(area_m2 * 260) + 5
     # Draw every random number up front: per-shape generator calls would dominate the time.
     kinds = rng.integers(0, 6, size=n).tolist()
-    sizes = np.exp(rng.uniform(np.log(0.012), np.log(0.22), size=n)) / TEXEL_M
+    sizes = np.exp(rng.uniform(np.log(0.012), np.log(0.16), size=n)) / TEXEL_M
     radii = np.maximum(2, (sizes / 2).astype(np.int64)).tolist()
     xs = rng.uniform(0, w, size=n)
     ys = rng.uniform(0, h, size=n)
@@ -466,5 +467,13 @@ def _surface_texture(rng, h: int, w: int) -> np.ndarray:
                 col,
                 th,
             )
-    grain = rng.integers(-8, 9, size=(h, w, 1), dtype=np.int16)
-    return np.clip(img + grain, 0, 255).astype(np.uint8)
+    # Modulate everything (the insides of filled shapes too) with 1-3 cm noise, so no 8x8
+    # pixel cell of a render at room scale is flat.
+    mod = np.zeros((h, w), dtype=np.float32)
+    for cell_m, amp in ((0.03, 0.45), (0.012, 0.35)):
+        g = rng.random((int(h * TEXEL_M / cell_m) + 2, int(w * TEXEL_M / cell_m) + 2),
+                       dtype=np.float32)  # fmt: skip
+        mod += amp * (cv2.resize(g, (w, h), interpolation=cv2.INTER_CUBIC) - 0.5)
+    out = img.astype(np.float32) * (1.0 + mod[..., None])
+    out += rng.integers(-8, 9, size=(h, w, 1), dtype=np.int16)
+    return np.clip(out, 0, 255).astype(np.uint8)

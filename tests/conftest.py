@@ -1,0 +1,57 @@
+"""Shared pytest fixtures (data helper's; others may add theirs below)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+SUN3D = Path(__file__).resolve().parents[2] / "shared" / "data" / "sun3d-office"
+if not SUN3D.is_dir():
+    SUN3D = Path("/work/shared/data/sun3d-office")
+
+
+@pytest.fixture(scope="session")
+def sun3d_fragment1() -> Path:
+    """The real SUN3D sample, fragment 1 (50 registered RGB-D frames, "frames" layout)."""
+    folder = SUN3D / "fragment-1-rgbd-frames"
+    if not folder.is_dir():
+        pytest.skip(f"real SUN3D sample not present at {folder}")
+    return folder
+
+
+@pytest.fixture(scope="session")
+def synthetic_scene():
+    """The shared synthetic room of seed 0."""
+    from srcloc.data import synthetic
+
+    return synthetic.scene(0)
+
+
+@pytest.fixture(scope="session")
+def synthetic_frames():
+    """8 rendered 480x640 RGB-D frames around the loop of the seed-0 room."""
+    from srcloc.data import synthetic
+
+    return synthetic.make_frames(8, seed=0)
+
+
+def write_frames_folder(folder: Path, frames, *, ext: str = "png", intrinsics: bool = True):
+    """Write frames in the "frames" layout (uint16 mm depth, camera-to-world pose text)."""
+    folder.mkdir(parents=True, exist_ok=True)
+    for i, f in enumerate(frames):
+        stem = folder / f"frame-{i:06d}"
+        cv2.imwrite(f"{stem}.color.{ext}", cv2.cvtColor(f.image, cv2.COLOR_RGB2BGR))
+        if f.depth is not None:
+            cv2.imwrite(f"{stem}.depth.png", depth_to_png(f.depth))
+        np.savetxt(f"{stem}.pose.txt", f.cam_to_world)
+    if intrinsics:
+        np.savetxt(folder / "camera-intrinsics.txt", frames[0].K)
+    return folder
+
+
+def depth_to_png(depth_m: np.ndarray) -> np.ndarray:
+    """Metres to uint16 millimetres (0 stays 0 = invalid)."""
+    return np.clip(np.rint(depth_m * 1000.0), 0, 65535).astype(np.uint16)
