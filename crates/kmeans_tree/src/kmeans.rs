@@ -110,6 +110,50 @@ pub(crate) fn nearest(p: &Point, xs: &[f64], ys: &[f64], zs: &[f64]) -> (u32, f6
     (best_j as u32, best)
 }
 
+/// Nearest centre, its squared distance and the squared distance of the second nearest
+/// (infinite with one centre); the first index on ties, as [`nearest`].
+#[inline]
+fn nearest2(p: &Point, soa: &Soa) -> (u32, f64, f64) {
+    const B: usize = 8;
+    let (xs, ys, zs) = (&soa.x[..], &soa.y[..soa.x.len()], &soa.z[..soa.x.len()]);
+    let n = xs.len();
+    // (best, second, best index)
+    let mut top = (f64::INFINITY, f64::INFINITY, 0usize);
+    #[inline(always)]
+    fn visit(top: &mut (f64, f64, usize), j: usize, dj: f64) {
+        if dj < top.1 {
+            if dj < top.0 {
+                *top = (dj, top.0, j);
+            } else {
+                top.1 = dj;
+            }
+        }
+    }
+    let full = n - n % B;
+    let mut j0 = 0;
+    while j0 < full {
+        let mut d = [0.0f64; B];
+        for t in 0..B {
+            let dx = xs[j0 + t] - p[0];
+            let dy = ys[j0 + t] - p[1];
+            let dz = zs[j0 + t] - p[2];
+            d[t] = dx * dx + dy * dy + dz * dz;
+        }
+        let block_min = d.iter().fold(f64::INFINITY, |a, &b| a.min(b));
+        if block_min < top.1 {
+            for (t, &dt) in d.iter().enumerate() {
+                visit(&mut top, j0 + t, dt);
+            }
+        }
+        j0 += B;
+    }
+    for j in full..n {
+        visit(&mut top, j, dist2(p, &[xs[j], ys[j], zs[j]]));
+    }
+    let (best, second, best_j) = top;
+    (best_j as u32, best, second)
+}
+
 #[inline]
 fn weight(weights: Option<&[f64]>, i: usize) -> f64 {
     weights.map_or(1.0, |w| w[i])
@@ -212,27 +256,82 @@ struct Partial {
     inertia: f64,
 }
 
+/// Hamerly's test keeps a centre only with this relative margin, far above the rounding
+/// of the bounds, so that its labels are exactly those of a brute-force scan.
+const SAFE: f64 = 1.0 - 1e-9;
+
+/// How an assignment step finds each point's nearest centre.
+enum Step<'a> {
+    /// Scan all centres (and record the second-nearest distance in `lower`).
+    Full,
+    /// Hamerly's test: a point keeps its centre when its exact distance to it is at most
+    /// max(half the distance from that centre to its nearest other centre, a lower bound
+    /// on the distance to any other centre); the bound shrinks by the centres' movement.
+    Bounded {
+        half_gap: &'a [f64],
+        moved: &'a [f64],
+    },
+}
+
 /// Labels every point with its nearest centre, writes the squared distances, and returns
 /// the new weighted sums per centre and the inertia.
 fn assign(
     points: &[Point],
     weights: Option<&[f64]>,
     centres: &[Point],
+    step: &Step<'_>,
     labels: &mut [u32],
     d2: &mut [f64],
+    lower: &mut [f64],
 ) -> (Vec<[f64; 4]>, f64) {
     let soa = Soa::new(centres);
     let k = centres.len();
-    let work = |(c, (labels, d2)): (usize, (&mut [u32], &mut [f64]))| {
+    // The largest and second-largest centre movement: the bound of a point shrinks by the
+    // largest movement of any centre other than its own.
+    let (mut max1, mut max2, mut max_j) = (0.0f64, 0.0f64, usize::MAX);
+    if let Step::Bounded { moved, .. } = step {
+        for (j, &m) in moved.iter().enumerate() {
+            if m > max1 {
+                (max2, max1, max_j) = (max1, m, j);
+            } else if m > max2 {
+                max2 = m;
+            }
+        }
+    }
+    type ChunkIn<'b> = (usize, ((&'b mut [u32], &'b mut [f64]), &'b mut [f64]));
+    let work = |(c, ((labels, d2), lower)): ChunkIn<'_>| {
         let mut part = Partial {
             sums: vec![[0.0; 4]; k],
             inertia: 0.0,
         };
         let start = c * CHUNK;
-        for (o, (label, dist)) in labels.iter_mut().zip(d2.iter_mut()).enumerate() {
+        for (o, ((label, dist), low)) in labels
+            .iter_mut()
+            .zip(d2.iter_mut())
+            .zip(lower.iter_mut())
+            .enumerate()
+        {
             let i = start + o;
             let p = &points[i];
-            let (j, dj) = soa.nearest_in(p, 0..k);
+            let (j, dj) = match step {
+                Step::Full => {
+                    let (j, d1, d2nd) = nearest2(p, &soa);
+                    *low = d2nd.sqrt();
+                    (j, d1)
+                }
+                Step::Bounded { half_gap, .. } => {
+                    let a = *label as usize;
+                    *low -= if a == max_j { max2 } else { max1 };
+                    let da = dist2(p, &centres[a]);
+                    if da.sqrt() <= half_gap[a].max(*low) * SAFE {
+                        (a as u32, da)
+                    } else {
+                        let (j, d1, d2nd) = nearest2(p, &soa);
+                        *low = d2nd.sqrt();
+                        (j, d1)
+                    }
+                }
+            };
             let w = weight(weights, i);
             *label = j;
             *dist = dj;
@@ -246,11 +345,12 @@ fn assign(
         part
     };
     let parts: Vec<Partial> = if points.len() <= CHUNK {
-        vec![work((0, (labels, d2)))]
+        vec![work((0, ((labels, d2), lower)))]
     } else {
         labels
             .par_chunks_mut(CHUNK)
             .zip(d2.par_chunks_mut(CHUNK))
+            .zip(lower.par_chunks_mut(CHUNK))
             .enumerate()
             .map(work)
             .collect()
@@ -268,8 +368,24 @@ fn assign(
     (sums, inertia)
 }
 
+/// Half the distance from each centre to its nearest other centre (infinite for one).
+fn half_gaps(centres: &[Point]) -> Vec<f64> {
+    let mut gap = vec![f64::INFINITY; centres.len()];
+    for a in 0..centres.len() {
+        for b in a + 1..centres.len() {
+            let d = dist2(&centres[a], &centres[b]);
+            gap[a] = gap[a].min(d);
+            gap[b] = gap[b].min(d);
+        }
+    }
+    gap.iter().map(|g| 0.5 * g.sqrt()).collect()
+}
+
 /// Clusters `points` into at most `k` centres (fewer when there are fewer distinct points).
 /// `points` must be non-empty and finite, `weights` (if any) positive and finite.
+///
+/// Lloyd's iterations with Hamerly's bounds: the same labels as a brute-force scan (and the
+/// queries) at every step, with far fewer distance computations once centres settle.
 pub(crate) fn kmeans(
     points: &[Point],
     weights: Option<&[f64]>,
@@ -281,16 +397,37 @@ pub(crate) fn kmeans(
     let mut centres = kmeans_pp(points, weights, k.min(n), rng);
     let mut labels = vec![0u32; n];
     let mut d2 = vec![0.0f64; n];
+    let mut lower = vec![0.0f64; n];
     let mut previous = f64::INFINITY;
+    let mut moved = Vec::new();
     let mut iteration = 0;
     let inertia = loop {
-        let (sums, inertia) = assign(points, weights, &centres, &mut labels, &mut d2);
+        let gaps;
+        let step = if iteration == 0 {
+            Step::Full
+        } else {
+            gaps = half_gaps(&centres);
+            Step::Bounded {
+                half_gap: &gaps,
+                moved: &moved,
+            }
+        };
+        let (sums, inertia) = assign(
+            points,
+            weights,
+            &centres,
+            &step,
+            &mut labels,
+            &mut d2,
+            &mut lower,
+        );
         let converged = inertia <= 0.0 || (previous - inertia).abs() < stop.tol * previous;
-        if converged || iteration >= stop.max_iter {
+        if converged || iteration == stop.max_iter {
             break inertia;
         }
         previous = inertia;
         iteration += 1;
+        let old = centres.clone();
         let mut empty = Vec::new();
         for (j, (c, s)) in centres.iter_mut().zip(&sums).enumerate() {
             if s[3] > 0.0 {
@@ -302,6 +439,11 @@ pub(crate) fn kmeans(
         if !empty.is_empty() {
             reseed_from_farthest(points, &d2, &mut centres, &empty);
         }
+        moved = old
+            .iter()
+            .zip(&centres)
+            .map(|(a, b)| dist2(a, b).sqrt())
+            .collect();
     };
     compact(centres, labels, inertia)
 }
@@ -385,6 +527,11 @@ mod tests {
             for _ in 0..200 {
                 let p: Point = rng.random();
                 assert_eq!(soa.nearest_in(&p, 0..k), brute_nearest(&p, &centres));
+                let (j, d1, d2nd) = nearest2(&p, &soa);
+                assert_eq!((j, d1), brute_nearest(&p, &centres));
+                let mut others: Vec<f64> = centres.iter().map(|c| dist2(&p, c)).collect();
+                others.sort_by(f64::total_cmp);
+                assert_eq!(d2nd, others.get(1).copied().unwrap_or(f64::INFINITY));
             }
         }
     }
