@@ -334,7 +334,7 @@ class TwelveScenes:
             pose = self.data / f"{stem}.pose.txt"
             try:
                 if "inf" in pose.read_text().lower():
-                    lost.append((str(pose), "tracking lost (INF pose)"))
+                    lost.append((stem, f"{pose}: tracking lost (INF pose)"))
                     continue
             except OSError:
                 pass  # reported as a missing pose by _build
@@ -342,7 +342,7 @@ class TwelveScenes:
                 _Spec(stem, self.data / f"{stem}.color.jpg", self.data / f"{stem}.depth.png", pose)
             )
         K_rgb, depth_camera = self._cameras()
-        frames = _build(
+        return _build(
             specs,
             K=K_rgb,
             depth_camera=depth_camera,
@@ -350,10 +350,9 @@ class TwelveScenes:
             image_size=self.image_size,
             K_native=False,
             skip_bad=self.skip_bad,
+            skipped=lost,
             where=f"{self.folder} ({split})",
         )
-        frames.skipped = lost + frames.skipped
-        return frames
 
 
 class Cambridge:
@@ -419,16 +418,15 @@ class Cambridge:
             raise DataError(f"{path}: no image lines (want 'seqN/frameNNNNN.png X Y Z W P Q R')")
         H, W = self.image_size
         K = np.array([[self.focal, 0, W / 2], [0, self.focal, H / 2], [0, 0, 1.0]])
-        frames = _build(
+        return _build(
             specs,
             K=K,
             image_size=self.image_size,
             K_native=False,
             skip_bad=self.skip_bad,
+            skipped=bad,
             where=f"{self.folder} ({split})",
         )
-        frames.skipped = bad + frames.skipped
-        return frames
 
 
 class AceLayout:
@@ -485,11 +483,14 @@ class AceLayout:
                 )
             )
             Ks.append(K)
-        frames = _build(
-            specs, K=Ks, depth_scale=self.depth_scale, skip_bad=self.skip_bad, where=str(folder)
+        return _build(
+            specs,
+            K=Ks,
+            depth_scale=self.depth_scale,
+            skip_bad=self.skip_bad,
+            skipped=bad,
+            where=str(folder),
         )
-        frames.skipped = bad + frames.skipped
-        return frames
 
 
 # --- helpers ---------------------------------------------------------------------------------
@@ -652,6 +653,7 @@ def _build(
     image_size: tuple[int, int] | None = None,
     K_native: bool = True,
     skip_bad: bool = False,
+    skipped: list[tuple[str, str]] | None = None,
     where: str = "",
 ) -> FrameList:
     """Validate every spec, then make lazily loading Frames; DataError or skip on the bad ones.
@@ -670,7 +672,7 @@ def _build(
     rgb_from_depth = np.linalg.inv(depth_camera.depth_to_rgb) if pose_of == "depth" else None
 
     frames: list[Frame] = []
-    skipped: list[tuple[str, str]] = []
+    skipped = list(skipped or [])  # what the reader itself already left out
     common_size: tuple[int, int] | None = None
     for i, s in enumerate(specs):
         try:
