@@ -1,0 +1,355 @@
+//! Soft inlier scoring: score = Σ_j sigmoid(0.5 (e_j − τ)), e_j the smallest
+//! reprojection error over pixel j's candidates.
+//!
+//! This runs h × N × q times per query (256 × 4800 × 10), so hypotheses are scored by a
+//! branch-free f32 kernel over blocks of 16 pixels laid out structure-of-arrays, which the
+//! compiler vectorises; it is compiled for AVX-512 / AVX2 and picked at run time. The
+//! world points are stored relative to their centroid, so f32 keeps sub-millipixel
+//! precision even for large scene coordinates. The exact f64 path ([`best_candidates`])
+//! serves refinement and the final inlier set.
+
+use nalgebra::{Isometry3, Matrix3, Vector3};
+use rayon::prelude::*;
+
+use crate::{Correspondences, Intrinsics};
+
+const LANES: usize = 16;
+/// Blocks between checks of the running score against the best complete score.
+const BLOCKS_PER_CHECK: usize = 16;
+/// Depth below which a point counts as behind the camera.
+const MIN_DEPTH: f32 = 1e-6;
+
+#[derive(Debug, Clone, Copy)]
+#[repr(C, align(64))]
+struct PixelBlock {
+    u: [f32; LANES],
+    v: [f32; LANES],
+    /// 1 for a real pixel, 0 for the padding that fills the last block.
+    weight: [f32; LANES],
+}
+
+#[derive(Debug, Clone, Copy)]
+#[repr(C, align(64))]
+struct PointBlock {
+    x: [f32; LANES],
+    y: [f32; LANES],
+    z: [f32; LANES],
+}
+
+/// The correspondences packed for [`PackedScene::score`].
+#[derive(Debug, Clone)]
+pub struct PackedScene {
+    origin: Vector3<f64>,
+    q: usize,
+    pixels: Vec<PixelBlock>,
+    /// Block-major, then candidate slot.
+    points: Vec<PointBlock>,
+}
+
+impl PackedScene {
+    pub fn new(corr: &Correspondences) -> Self {
+        let n = corr.len();
+        let q = corr.q();
+        let mut origin = Vector3::zeros();
+        for i in 0..n {
+            origin += Vector3::from(corr.slots(i)[0]);
+        }
+        origin /= n.max(1) as f64;
+        let n_blocks = n.div_ceil(LANES);
+        let mut pixels = vec![
+            PixelBlock {
+                u: [0.0; LANES],
+                v: [0.0; LANES],
+                weight: [0.0; LANES],
+            };
+            n_blocks
+        ];
+        // Padding lanes sit at the origin with weight 0: finite, and they add nothing.
+        let mut points = vec![
+            PointBlock {
+                x: [0.0; LANES],
+                y: [0.0; LANES],
+                z: [0.0; LANES],
+            };
+            n_blocks * q
+        ];
+        for i in 0..n {
+            let (b, l) = (i / LANES, i % LANES);
+            let [u, v] = corr.pixel(i);
+            pixels[b].u[l] = u as f32;
+            pixels[b].v[l] = v as f32;
+            pixels[b].weight[l] = 1.0;
+            for (s, p) in corr.slots(i).iter().enumerate() {
+                let block = &mut points[b * q + s];
+                block.x[l] = (p[0] - origin.x) as f32;
+                block.y[l] = (p[1] - origin.y) as f32;
+                block.z[l] = (p[2] - origin.z) as f32;
+            }
+        }
+        Self {
+            origin,
+            q,
+            pixels,
+            points,
+        }
+    }
+
+    /// The soft outlier count of `x_cam = rotation · x + translation`, or `None` as soon
+    /// as it is certain to exceed `give_up_above` (the score only grows pixel by pixel).
+    pub fn score(
+        &self,
+        k: &Intrinsics,
+        rotation: &Matrix3<f64>,
+        translation: &Vector3<f64>,
+        threshold_px: f64,
+        give_up_above: f64,
+    ) -> Option<f64> {
+        // P = K [R | t + R·origin] acts on origin-relative points.
+        let t = translation + rotation * self.origin;
+        let kr = k.k * rotation;
+        let kt = k.k * t;
+        let mut p = [0f32; 12];
+        for r in 0..3 {
+            for c in 0..3 {
+                p[r * 4 + c] = kr[(r, c)] as f32;
+            }
+            p[r * 4 + 3] = kt[r] as f32;
+        }
+        let args = KernelArgs {
+            p,
+            threshold: threshold_px as f32,
+            give_up_above,
+            q: self.q,
+            pixels: &self.pixels,
+            points: &self.points,
+        };
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::arch::is_x86_feature_detected!("avx512f") {
+                // SAFETY: the CPU supports AVX-512F, checked just above.
+                return unsafe { score_avx512(&args) };
+            }
+            if std::arch::is_x86_feature_detected!("avx2")
+                && std::arch::is_x86_feature_detected!("fma")
+            {
+                // SAFETY: the CPU supports AVX2 and FMA, checked just above.
+                return unsafe { score_avx2(&args) };
+            }
+        }
+        score_kernel(&args)
+    }
+}
+
+struct KernelArgs<'a> {
+    p: [f32; 12],
+    threshold: f32,
+    give_up_above: f64,
+    q: usize,
+    pixels: &'a [PixelBlock],
+    points: &'a [PointBlock],
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+fn score_avx512(args: &KernelArgs) -> Option<f64> {
+    score_kernel(args)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+fn score_avx2(args: &KernelArgs) -> Option<f64> {
+    score_kernel(args)
+}
+
+/// Every path runs this same IEEE arithmetic (Rust never contracts to FMA on its own),
+/// so the score does not depend on which instruction set ran it.
+// Lane-index loops over several arrays are what the auto-vectoriser handles best.
+#[allow(clippy::needless_range_loop)]
+#[inline(always)]
+fn score_kernel(args: &KernelArgs) -> Option<f64> {
+    let p = &args.p;
+    let tau = args.threshold;
+    let mut acc = [0f32; LANES];
+    for (b, (pix, pts)) in args
+        .pixels
+        .iter()
+        .zip(args.points.chunks_exact(args.q))
+        .enumerate()
+    {
+        let mut best = [f32::INFINITY; LANES];
+        for pt in pts {
+            for l in 0..LANES {
+                let (x, y, z) = (pt.x[l], pt.y[l], pt.z[l]);
+                let u = p[0] * x + p[1] * y + p[2] * z + p[3];
+                let v = p[4] * x + p[5] * y + p[6] * z + p[7];
+                let w = p[8] * x + p[9] * y + p[10] * z + p[11];
+                let du = u - pix.u[l] * w;
+                let dv = v - pix.v[l] * w;
+                let e2 = (du * du + dv * dv) / (w * w);
+                let e2 = if w > MIN_DEPTH { e2 } else { f32::INFINITY };
+                best[l] = if e2 < best[l] { e2 } else { best[l] };
+            }
+        }
+        for l in 0..LANES {
+            let x = 0.5 * (best[l].sqrt() - tau);
+            acc[l] += pix.weight[l] * sigmoid(x);
+        }
+        if (b + 1) % BLOCKS_PER_CHECK == 0 && lane_sum(&acc) > args.give_up_above {
+            return None;
+        }
+    }
+    let total = lane_sum(&acc);
+    (total <= args.give_up_above).then_some(total)
+}
+
+#[inline(always)]
+fn lane_sum(acc: &[f32; LANES]) -> f64 {
+    acc.iter().map(|&a| a as f64).sum()
+}
+
+/// 1 / (1 + e^−x) with a polynomial e^x (relative error ~1e-7), branch-free.
+#[inline(always)]
+fn sigmoid(x: f32) -> f32 {
+    // Beyond ±80 the sigmoid is 0 or 1 in f32; the clamp also maps ±inf there.
+    let x = if x > 80.0 { 80.0 } else { x };
+    let x = if x < -80.0 { -80.0 } else { x };
+    1.0 / (1.0 + exp_clamped(-x))
+}
+
+/// e^x for |x| ≤ 80: 2^n · 2^f with n = round(x log2 e) and |f| ≤ 1/2.
+#[inline(always)]
+fn exp_clamped(x: f32) -> f32 {
+    // Adding 1.5·2^23 rounds to an integer, which then sits in the low mantissa bits.
+    const ROUNDER: f32 = 12_582_912.0;
+    let t = x * std::f32::consts::LOG2_E;
+    let shifted = t + ROUNDER;
+    let n = shifted - ROUNDER;
+    let y = (t - n) * std::f32::consts::LN_2;
+    let poly = 1.0
+        + y * (1.0
+            + y * (0.5
+                + y * (1.0 / 6.0 + y * (1.0 / 24.0 + y * (1.0 / 120.0 + y * (1.0 / 720.0))))));
+    let exponent = (shifted.to_bits() as i32 - 0x4B40_0000 + 127) as u32;
+    poly * f32::from_bits(exponent << 23)
+}
+
+/// `K [R | t]` as a 3×4 row-major matrix: squared reprojection errors in f64 without
+/// per-point quaternion rotations.
+#[derive(Debug, Clone, Copy)]
+pub struct Projector {
+    p: [f64; 12],
+}
+
+impl Projector {
+    pub fn new(k: &Intrinsics, cam_from_world: &Isometry3<f64>) -> Self {
+        let r = cam_from_world.rotation.to_rotation_matrix();
+        let kr = k.k * r.matrix();
+        let kt = k.k * cam_from_world.translation.vector;
+        let mut p = [0.0; 12];
+        for row in 0..3 {
+            for col in 0..3 {
+                p[row * 4 + col] = kr[(row, col)];
+            }
+            p[row * 4 + 3] = kt[row];
+        }
+        Self { p }
+    }
+
+    /// Squared pixel distance of `x_world`'s projection to `pixel`; infinite behind the camera.
+    #[inline]
+    pub fn error2(&self, x: &[f64; 3], pixel: &[f64; 2]) -> f64 {
+        let p = &self.p;
+        let w = p[8] * x[0] + p[9] * x[1] + p[10] * x[2] + p[11];
+        if w <= 0.0 {
+            return f64::INFINITY;
+        }
+        let u = (p[0] * x[0] + p[1] * x[1] + p[2] * x[2] + p[3]) / w;
+        let v = (p[4] * x[0] + p[5] * x[1] + p[6] * x[2] + p[7]) / w;
+        (u - pixel[0]) * (u - pixel[0]) + (v - pixel[1]) * (v - pixel[1])
+    }
+}
+
+/// Pixels per parallel task of the f64 passes.
+pub(crate) const CHUNK: usize = 256;
+
+/// Squared reprojection error of each usable pixel's best candidate and that candidate's
+/// slot; `f64::INFINITY` when every candidate is behind the camera. Exact (f64).
+pub fn best_candidates(
+    corr: &Correspondences,
+    k: &Intrinsics,
+    cam_from_world: &Isometry3<f64>,
+) -> Vec<(f64, usize)> {
+    let projector = Projector::new(k, cam_from_world);
+    let mut out = vec![(f64::INFINITY, 0); corr.len()];
+    out.par_chunks_mut(CHUNK)
+        .enumerate()
+        .for_each(|(c, chunk)| {
+            for (o, best) in chunk.iter_mut().enumerate() {
+                let i = c * CHUNK + o;
+                let pixel = corr.pixel(i);
+                for (s, x) in corr.candidates(i).iter().enumerate() {
+                    let e2 = projector.error2(x, &pixel);
+                    if e2 < best.0 {
+                        *best = (e2, s);
+                    }
+                }
+            }
+        });
+    out
+}
+
+/// The exact f64 score from [`best_candidates`]' squared errors.
+pub fn exact_score(best: &[(f64, usize)], threshold_px: f64) -> f64 {
+    best.iter()
+        .map(|&(e2, _)| 1.0 / (1.0 + (-0.5 * (e2.sqrt() - threshold_px)).exp()))
+        .sum()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::synthetic::{SyntheticOptions, synthetic_problem};
+
+    #[test]
+    fn fast_exp_matches_std() {
+        for i in -800..=800 {
+            let x = i as f32 * 0.1;
+            let rel = (exp_clamped(x) as f64 / (x as f64).exp() - 1.0).abs();
+            // f32 rounding of x·log2(e) costs ~|x|·6e-8 of relative accuracy.
+            let allowed = 3e-7 + 1e-7 * x.abs() as f64;
+            assert!(rel < allowed, "exp({x}) off by {rel:e}");
+        }
+        assert_eq!(sigmoid(f32::INFINITY), 1.0);
+        assert!(sigmoid(f32::NEG_INFINITY) < 1e-30);
+    }
+
+    #[test]
+    fn packed_f32_score_matches_exact_f64_score() {
+        let problem = synthetic_problem(&SyntheticOptions {
+            seed: 5,
+            ..Default::default()
+        })
+        .unwrap();
+        let corr = problem.correspondences().unwrap();
+        let k = problem.intrinsics();
+        let packed = PackedScene::new(&corr);
+        let truth = problem.cam_from_world;
+        let perturbed = Isometry3::new(
+            Vector3::new(0.05, 0.0, -0.02),
+            Vector3::new(0.0, 0.02, 0.01),
+        ) * truth;
+        for pose in [truth, perturbed] {
+            let exact = exact_score(&best_candidates(&corr, &k, &pose), 10.0);
+            let r = *pose.rotation.to_rotation_matrix().matrix();
+            let fast = packed
+                .score(&k, &r, &pose.translation.vector, 10.0, f64::INFINITY)
+                .unwrap();
+            assert!((fast - exact).abs() < 1e-3 * exact, "{fast} vs {exact}");
+            assert!(
+                packed
+                    .score(&k, &r, &pose.translation.vector, 10.0, 0.5 * exact)
+                    .is_none()
+            );
+        }
+    }
+}
