@@ -13,7 +13,11 @@ pub enum KmeansError {
     BadFile { path: String, reason: String },
     /// The operating system refused to read or write a file.
     #[error("{path}: {reason}")]
-    Io { path: String, reason: String },
+    Io {
+        path: String,
+        kind: std::io::ErrorKind,
+        reason: String,
+    },
 }
 
 impl KmeansError {
@@ -24,16 +28,17 @@ impl KmeansError {
         }
     }
 
-    pub(crate) fn bad_file(path: &std::path::Path, reason: impl Into<String>) -> Self {
+    pub fn bad_file(path: &std::path::Path, reason: impl Into<String>) -> Self {
         Self::BadFile {
             path: path.display().to_string(),
             reason: reason.into(),
         }
     }
 
-    pub(crate) fn io(path: &std::path::Path, err: &std::io::Error) -> Self {
+    pub fn io(path: &std::path::Path, err: &std::io::Error) -> Self {
         Self::Io {
             path: path.display().to_string(),
+            kind: err.kind(),
             reason: err.to_string(),
         }
     }

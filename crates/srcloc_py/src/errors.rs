@@ -26,7 +26,6 @@ pub fn input_error(arg: &str, reason: impl std::fmt::Display) -> PyErr {
 }
 
 /// A file could not be read as what it claims to be: `srcloc.ModelFileError`.
-#[allow(dead_code)] // used once the partition-tree file glue lands
 pub fn model_file_error(message: impl std::fmt::Display) -> PyErr {
     Python::attach(|py| srcloc_exception(py, "ModelFileError", message.to_string()))
 }
@@ -34,6 +33,21 @@ pub fn model_file_error(message: impl std::fmt::Display) -> PyErr {
 pub fn from_ransac(e: ransac_core::RansacError) -> PyErr {
     match e {
         ransac_core::RansacError::InvalidInput { arg, reason } => input_error(arg, reason),
+    }
+}
+
+pub fn from_kmeans(e: kmeans_tree::KmeansError) -> PyErr {
+    use kmeans_tree::KmeansError;
+    use pyo3::exceptions::{PyFileNotFoundError, PyOSError, PyPermissionError};
+    let message = e.to_string();
+    match e {
+        KmeansError::InvalidInput { arg, reason } => input_error(&arg, reason),
+        KmeansError::BadFile { .. } => model_file_error(message),
+        KmeansError::Io { kind, .. } => match kind {
+            std::io::ErrorKind::NotFound => PyFileNotFoundError::new_err(message),
+            std::io::ErrorKind::PermissionDenied => PyPermissionError::new_err(message),
+            _ => PyOSError::new_err(message),
+        },
     }
 }
 
@@ -45,6 +59,18 @@ fn raise_core_error(core: &str, variant: &str) -> PyResult<()> {
         ("ransac_core", "InvalidInput") => {
             from_ransac(ransac_core::RansacError::invalid("K", "is not invertible"))
         }
+        ("kmeans_tree", "InvalidInput") => from_kmeans(kmeans_tree::KmeansError::invalid(
+            "points",
+            "row 3 is not finite",
+        )),
+        ("kmeans_tree", "BadFile") => from_kmeans(kmeans_tree::KmeansError::bad_file(
+            std::path::Path::new("tree.bin"),
+            "wrong magic bytes",
+        )),
+        ("kmeans_tree", "Io") => from_kmeans(kmeans_tree::KmeansError::io(
+            std::path::Path::new("tree.bin"),
+            &std::io::Error::from(std::io::ErrorKind::NotFound),
+        )),
         _ => {
             return Err(input_error(
                 "variant",
