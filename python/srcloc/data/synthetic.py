@@ -115,14 +115,15 @@ class SyntheticScene:
         d = _rays(K.tobytes(), H, W) @ T[:3, :3].T  # camera z-component 1: t is depth
 
         t_best, face_id = self._cast_room(o, d)
+        d_norm = np.sqrt(np.einsum("ij,ij->i", d, d))
         for box in self.boxes:
-            t_box, f_box = self._cast_box(o, d, box)
-            closer = t_box < t_best
-            t_best = np.where(closer, t_box, t_best)
-            face_id = np.where(closer, f_box, face_id)
+            idx, t_box, f_box = self._cast_box(o, d, d_norm, box)
+            closer = t_box < t_best[idx]
+            t_best[idx[closer]] = t_box[closer]
+            face_id[idx[closer]] = f_box[closer]
 
         hit = o + d * t_best[:, None]
-        colour = self._shade(hit, d, t_best, face_id, K)
+        colour = self._shade(hit, d, d_norm, t_best, face_id, K)
         image = colour.reshape(H, W, 3)
         depth = t_best.reshape(H, W).astype(np.float32)
         return Frame(image, depth, K, T, name or f"synthetic-{self.seed}")
@@ -143,18 +144,15 @@ class SyntheticScene:
         lut = np.array([[self._room_faces[(a, s)] for s in range(2)] for a in range(3)])
         return t, lut[axis, side]
 
-    def _cast_box(self, o, d, box: _Box):
-        """(N,) hit depth (inf on a miss) and face ids of rays o + t d against one box."""
-        t_out = np.full(len(d), np.inf)
-        f_out = np.zeros(len(d), dtype=np.int64)
+    def _cast_box(self, o, d, d_norm, box: _Box):
+        """Rays o + t d that hit one box: (their indices, hit depths, face ids)."""
         # Only rays passing within the bounding sphere can hit: test those (a few %).
         rel = box.centre - o
         radius = float(np.linalg.norm(box.half))
-        dn = np.linalg.norm(d, axis=1)
-        along = d @ rel / dn
+        along = d @ rel / d_norm
         cand = np.flatnonzero((along > 0) & (rel @ rel - along**2 < radius**2))
         if len(cand) == 0:
-            return t_out, f_out
+            return cand, np.zeros(0), np.zeros(0, dtype=np.int64)
         ol = box.R.T @ (o - box.centre)
         dl = d[cand] @ box.R
         with np.errstate(divide="ignore", invalid="ignore"):
@@ -169,11 +167,9 @@ class SyntheticScene:
         ok = (t_near <= tf.min(axis=1)) & (t_near > 1e-6)
         side = (dl[rows, axis] < 0).astype(np.int64)  # entering through the far side's face
         faces = np.asarray(box.faces).reshape(3, 2)
-        t_out[cand[ok]] = t_near[ok]
-        f_out[cand[ok]] = faces[axis, side][ok]
-        return t_out, f_out
+        return cand[ok], t_near[ok], faces[axis[ok], side[ok]]
 
-    def _shade(self, hit, d, t, face_id, K):
+    def _shade(self, hit, d, d_norm, t, face_id, K):
         origin, axis_s, axis_t = self._origin, self._axis_s, self._axis_t
         normal, size_st, atlas_xy = self._normal, self._size_st, self._atlas_xy
         rel = hit - origin[face_id]
@@ -184,30 +180,31 @@ class SyntheticScene:
         tex_x = atlas_xy[face_id, 0] + s / TEXEL_M
         tex_y = atlas_xy[face_id, 1] + tt / TEXEL_M
         n = normal[face_id]
-        dist = np.linalg.norm(d, axis=1) * t
-        cos_view = np.abs(np.einsum("ij,ij->i", n, d)) / np.linalg.norm(d, axis=1)
+        dist = d_norm * t
+        cos_view = np.abs(np.einsum("ij,ij->i", n, d)) / d_norm
         # Texels per pixel along the surface: picks the mip level (trilinear filtering).
         f_px = math.sqrt(K[0, 0] * K[1, 1])
         footprint = dist / (f_px * np.maximum(cos_view, 0.2) * TEXEL_M)
         level = np.clip(np.log2(np.maximum(footprint, 1e-6)), 0, _MIP_LEVELS - 1)
         lo = np.floor(level).astype(np.int64)
-        frac = (level - lo)[:, None]
-        samples = []
+        frac = (level - lo).astype(np.float32)
+        hi = np.minimum(lo + 1, _MIP_LEVELS - 1)
+        albedo = np.zeros((len(t), 3), dtype=np.float32)
         for lev in range(_MIP_LEVELS):
+            sel = np.flatnonzero((lo == lev) | (hi == lev))
+            if len(sel) == 0:
+                continue
+            w = np.where(lo[sel] == lev, 1 - frac[sel], 0) + np.where(hi[sel] == lev, frac[sel], 0)
             sc = 0.5**lev
-            # remap wants maps under 32767 wide: fold the N samples into rows of 1024.
-            mx = _fold(((tex_x + 0.5) * sc - 0.5).astype(np.float32))
-            my = _fold(((tex_y + 0.5) * sc - 0.5).astype(np.float32))
+            # remap wants maps under 32767 wide: fold the samples into rows of 1024.
+            mx = _fold(((tex_x[sel] + 0.5) * sc - 0.5).astype(np.float32))
+            my = _fold(((tex_y[sel] + 0.5) * sc - 0.5).astype(np.float32))
             out = cv2.remap(
                 self._atlas[lev], mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
             )
-            samples.append(out.reshape(-1, 3)[: len(t)].astype(np.float32))
-        stack = np.stack(samples)  # (L, N, 3)
-        idx = np.arange(len(t))
-        hi = np.minimum(lo + 1, _MIP_LEVELS - 1)
-        albedo = stack[lo, idx] * (1 - frac) + stack[hi, idx] * frac
+            albedo[sel] += out.reshape(-1, 3)[: len(sel)] * w[:, None]
         to_light = self.light_w - hit
-        ldist = np.linalg.norm(to_light, axis=1)
+        ldist = np.sqrt(np.einsum("ij,ij->i", to_light, to_light))
         lambert = np.clip(np.einsum("ij,ij->i", n, to_light) / ldist, 0.0, 1.0)
         shade = 0.5 + 0.65 * lambert / (1.0 + 0.04 * ldist**2)
         return np.clip(albedo * shade[:, None], 0, 255).astype(np.uint8)
