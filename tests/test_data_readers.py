@@ -66,6 +66,17 @@ def test_frames_round_trip(tmp_path, small_frames):
     np.testing.assert_allclose(half[0].K[:2, 2], [31.5, 23.5])
 
 
+def test_frames_jpg_colour_and_png_preferred(tmp_path, small_frames):
+    folder = write_frames_folder(tmp_path / "jpg", small_frames, ext="jpg")
+    frames = read_frames(folder)
+    assert len(frames) == 4
+    diff = np.abs(frames[1].image.astype(int) - small_frames[1].image.astype(int))
+    assert diff.mean() < 12  # lossy, but the same picture
+    # Both present: the lossless PNG is read.
+    cv2.imwrite(str(folder / "frame-000001.color.png"), small_frames[1].image[..., ::-1])
+    np.testing.assert_array_equal(read_frames(folder)[1].image, small_frames[1].image)
+
+
 def _break(folder: Path, how: str) -> Path:
     """Damage one file of a frames folder; return the file that the error must name."""
     f = folder / "frame-000002"
