@@ -156,9 +156,7 @@ class PartitionTree:
         return flat.reshape(self.branching[: int(level) + 1] + (3,))
 
     def __repr__(self) -> str:
-        return (
-            f"PartitionTree(branching={self.branching}, n_leaves={self.n_leaves}, q={self.q})"
-        )
+        return f"PartitionTree(branching={self.branching}, n_leaves={self.n_leaves}, q={self.q})"
 
 
 def _input_error(arg: str, reason: str) -> Exception:
