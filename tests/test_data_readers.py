@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import shutil
 import warnings
 from pathlib import Path
 
@@ -203,10 +204,17 @@ def registered_fraction(depth_reg, depth_true, tol_m=2e-3):
     return float(ok.mean()), float(m.mean())
 
 
-def test_seven_scenes_calibration_registers_depth_to_colour(tmp_path, synthetic_scene):
+@pytest.fixture(scope="module")
+def seven_scenes_root(tmp_path_factory, synthetic_scene):
+    root = tmp_path_factory.mktemp("7scenes")
+    poses = synthetic_scene.trajectory(40)[::10]
+    _write_seven_scenes(root, synthetic_scene, poses)
+    return root, poses
+
+
+def test_seven_scenes_calibration_registers_depth_to_colour(seven_scenes_root, synthetic_scene):
     sc = synthetic_scene
-    poses = sc.trajectory(40)[::10]
-    _write_seven_scenes(tmp_path, sc, poses)
+    tmp_path, poses = seven_scenes_root
     ds = SevenScenes(tmp_path, "chess")
     assert ds.few_shot_count == 20 and ds.sequences("test") == ["seq-02"]
     train = ds.split("train")
@@ -241,10 +249,10 @@ def test_seven_scenes_errors(tmp_path, synthetic_scene):
         SevenScenes(tmp_path, "fire").split("val")
 
 
-def test_seven_scenes_calibrated_depth_folder(tmp_path, synthetic_scene):
+def test_seven_scenes_calibrated_depth_folder(tmp_path, seven_scenes_root, synthetic_scene):
     sc = synthetic_scene
-    poses = sc.trajectory(40)[::10]
-    d = _write_seven_scenes(tmp_path, sc, poses)
+    shutil.copytree(seven_scenes_root[0] / "chess", tmp_path / "chess")
+    d = tmp_path / "chess"
     cali = d / "depth_cali"
     cali.mkdir()
     for seq in ("seq-01", "seq-02"):
