@@ -154,6 +154,15 @@ def test_frames_folder_errors(tmp_path, small_frames):
         frames[1].image  # noqa: B018
 
 
+def test_odd_first_frame_is_the_inconsistent_one(tmp_path, small_frames):
+    folder = write_frames_folder(tmp_path / "seq", small_frames)
+    cv2.imwrite(str(folder / "frame-000000.color.png"), np.zeros((50, 60, 3), np.uint8))
+    with pytest.raises(DataError, match="frame-000000.color.png.*inconsistent"):
+        read_frames(folder)
+    with pytest.warns(UserWarning):
+        assert len(read_frames(folder, skip_bad=True)) == 3
+
+
 def test_few_shot_is_uniform_and_deterministic(small_frames):
     frames = list(range(100))
     picked = few_shot(frames, 5)

@@ -673,18 +673,26 @@ def _build(
 
     frames: list[Frame] = []
     skipped = list(skipped or [])  # what the reader itself already left out
-    common_size: tuple[int, int] | None = None
+    headers: list[tuple[int, int] | DataError] = []
+    for s in specs:
+        try:
+            headers.append(_image_header(s.color)[0])
+        except DataError as exc:
+            headers.append(exc)
+    sizes = [h for h in headers if not isinstance(h, DataError)]
+    # The odd one out is the inconsistent frame, whichever position it has.
+    common = max(set(sizes), key=sizes.count) if sizes else None
     for i, s in enumerate(specs):
         try:
-            native, _ = _image_header(s.color)
-            out_size = tuple(image_size) if image_size is not None else native
-            if common_size is None:
-                common_size = out_size
-            elif out_size != common_size:
+            native = headers[i]
+            if isinstance(native, DataError):
+                raise native
+            if image_size is None and native != common:
                 raise DataError(
-                    f"{s.color}: image is {native[1]}x{native[0]}, the set's first "
-                    f"is {common_size[1]}x{common_size[0]} (inconsistent set)"
+                    f"{s.color}: image is {native[1]}x{native[0]}, the others are "
+                    f"{common[1]}x{common[0]} (inconsistent set)"
                 )
+            out_size = tuple(image_size) if image_size is not None else native
             K_i = np.asarray(K[i] if isinstance(K, list) else K, dtype=np.float64)
             if K_native and native != out_size:
                 K_i = scale_intrinsics(K_i, native, out_size)
