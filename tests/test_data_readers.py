@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import pickle
 import shutil
 import warnings
 from pathlib import Path
@@ -60,6 +61,10 @@ def test_frames_round_trip(tmp_path, small_frames):
         np.testing.assert_allclose(got.depth, want.depth, atol=5e-4)
         np.testing.assert_allclose(got.cam_to_world, want.cam_to_world, atol=1e-9)
         np.testing.assert_allclose(got.K, K_SMALL)
+    # Lazily loading frames survive pickling (e.g. into DataLoader worker processes).
+    again = pickle.loads(pickle.dumps(frames[2]))
+    np.testing.assert_array_equal(again.image, small_frames[2].image)
+    np.testing.assert_array_equal(again.depth, frames[2].depth)
     # Resized on load, K scaled with the image: a pixel's ray through K must not move.
     half = read_frames(folder, image_size=(48, 64))
     assert half[0].image.shape == (48, 64, 3) and half[0].depth.shape == (48, 64)

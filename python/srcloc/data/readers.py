@@ -606,16 +606,20 @@ def _image_header(path: Path) -> tuple[tuple[int, int], str]:
     return size, mode
 
 
-def _load_color(path: Path, out_size: tuple[int, int]):
-    def load() -> np.ndarray:
-        img = cv2.imread(str(path), cv2.IMREAD_COLOR)
-        if img is None:
-            raise DataError(f"{path}: cannot decode image")
-        if img.shape[:2] != out_size:
-            img = cv2.resize(img, (out_size[1], out_size[0]), interpolation=cv2.INTER_AREA)
-        return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+class _ColorLoader:
+    """Loads one colour image as RGB at `out_size` (a class, not a closure: picklable)."""
 
-    return load
+    def __init__(self, path: Path, out_size: tuple[int, int]) -> None:
+        self.path, self.out_size = path, out_size
+
+    def __call__(self) -> np.ndarray:
+        img = cv2.imread(str(self.path), cv2.IMREAD_COLOR)
+        if img is None:
+            raise DataError(f"{self.path}: cannot decode image")
+        if img.shape[:2] != self.out_size:
+            H, W = self.out_size
+            img = cv2.resize(img, (W, H), interpolation=cv2.INTER_AREA)
+        return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
 
 
 def _read_depth_file(path: Path, depth_scale: float) -> np.ndarray:
@@ -631,16 +635,22 @@ def _read_depth_file(path: Path, depth_scale: float) -> np.ndarray:
     raise DataError(f"{path}: depth must be uint16 (mm) or float32 (m), got {raw.dtype}")
 
 
-def _load_depth(path, depth_scale, K_rgb, out_size, depth_camera):
-    def load() -> np.ndarray:
-        depth = _read_depth_file(path, depth_scale)
-        if depth_camera is not None:
-            return register_depth(depth, depth_camera.K, K_rgb, depth_camera.depth_to_rgb, out_size)
-        if depth.shape != out_size:
-            depth = cv2.resize(depth, (out_size[1], out_size[0]), interpolation=cv2.INTER_NEAREST)
-        return depth
+class _DepthLoader:
+    """Loads one depth map in metres, registered to the colour camera (picklable)."""
 
-    return load
+    def __init__(self, path, depth_scale, K_rgb, out_size, depth_camera) -> None:
+        self.path, self.depth_scale, self.K_rgb = path, depth_scale, K_rgb
+        self.out_size, self.depth_camera = out_size, depth_camera
+
+    def __call__(self) -> np.ndarray:
+        depth = _read_depth_file(self.path, self.depth_scale)
+        cam = self.depth_camera
+        if cam is not None:
+            return register_depth(depth, cam.K, self.K_rgb, cam.depth_to_rgb, self.out_size)
+        if depth.shape != self.out_size:
+            H, W = self.out_size
+            depth = cv2.resize(depth, (W, H), interpolation=cv2.INTER_NEAREST)
+        return depth
 
 
 def _build(
@@ -714,9 +724,9 @@ def _build(
                         f"{s.depth}: depth map is {dsize[1]}x{dsize[0]}, expected "
                         f"{expect[1]}x{expect[0]}"
                     )
-                depth = _load_depth(s.depth, depth_scale, K_i, out_size, depth_camera)
+                depth = _DepthLoader(s.depth, depth_scale, K_i, out_size, depth_camera)
             frames.append(
-                Frame(_load_color(s.color, out_size), depth, K_i, pose, s.name, size=out_size)
+                Frame(_ColorLoader(s.color, out_size), depth, K_i, pose, s.name, size=out_size)
             )
         except DataError as exc:
             if not skip_bad:
