@@ -217,6 +217,8 @@ class SyntheticScene:
         The camera walks an ellipse in the middle of the room at head height, looking outward
         at the walls and boxes with slowly varying yaw, pitch and roll. `trajectory(n)` samples
         s = i / n, so trajectory(k * n)[::k] == trajectory(n): views between mapping frames.
+        `seed` picks the wobble: another seed is another walk around the same room, up to
+        ~0.5 m and ~40 deg away from seed 0's view at the same s (queries far from mapping).
         """
         rng = np.random.default_rng([self.seed, int(seed), 0x7A1])
         ph = rng.uniform(0, 2 * np.pi, size=(6, 3))
