@@ -54,3 +54,37 @@ class PartitionTree:
     @property
     def leaf_centers(self) -> npt.NDArray[np.float64]: ...
     def level_centers(self, level: int) -> npt.NDArray[np.float64]: ...
+
+# --- pnp (crates/srcloc_py/src/pnp.rs); wrapped by srcloc.pnp ---
+
+def pnp_ransac(
+    pixels_N2: npt.ArrayLike,
+    candidates: npt.ArrayLike,
+    K_33: npt.ArrayLike,
+    hypotheses: int,
+    threshold_px: float,
+    refine_iters: int,
+    seed: int,
+    num_threads: int | None,
+    soft_px: float,
+    max_sample_tries: int,
+    local_optimization: int,
+) -> dict[str, object]:
+    """One-to-many PnP-RANSAC; see srcloc.pnp.ransac."""
+
+def pnp_refine(
+    pixels_N2: npt.ArrayLike,
+    candidates: npt.ArrayLike,
+    K_33: npt.ArrayLike,
+    cam_from_world: npt.ArrayLike,
+    threshold_px: float,
+    refine_iters: int,
+    soft_px: float,
+    num_threads: int | None,
+) -> dict[str, object]:
+    """Pose refinement; see srcloc.pnp.refine."""
+
+def pnp_synthetic_problem(
+    seed: int, inlier_ratio: float, q: int, scene_seed: int, noise_px: float
+) -> dict[str, np.ndarray]:
+    """Synthetic room problem; see srcloc.pnp.synthetic_problem."""

@@ -1,5 +1,225 @@
-use pyo3::prelude::*;
+//! `srcloc.pnp` glue: one-to-many PnP-RANSAC, refinement, the synthetic generator.
 
-pub fn register(_m: &Bound<'_, PyModule>) -> PyResult<()> {
-    Ok(())
+use nalgebra::Isometry3;
+use numpy::ndarray::{Array1, Array2, Array3};
+use numpy::{IntoPyArray, PyReadonlyArrayDyn, PyUntypedArrayMethods};
+use pyo3::prelude::*;
+use pyo3::types::PyDict;
+use ransac_core::synthetic::{SyntheticOptions, synthetic_problem};
+use ransac_core::{
+    Correspondences, Estimate, Intrinsics, MAX_CANDIDATES, RansacOptions, RefineOptions,
+};
+
+use crate::arrays::{as_f64_array, isometry, matrix3, rows};
+use crate::errors::{from_ransac, input_error};
+
+/// Candidates as `(N, 3)` (one per pixel) or `(N, q, 3)`: flat rows and q.
+fn candidate_rows(
+    py: Python<'_>,
+    obj: &Bound<'_, PyAny>,
+    n_pixels: usize,
+) -> PyResult<(Vec<[f64; 3]>, usize)> {
+    const ARG: &str = "candidates";
+    let arr = as_f64_array(py, obj, ARG)?;
+    let arr: PyReadonlyArrayDyn<f64> = arr
+        .extract()
+        .map_err(|_| input_error(ARG, "must be a float array of shape (N, 3) or (N, q, 3)"))?;
+    let shape = arr.shape().to_vec();
+    let q = match shape.as_slice() {
+        [_, 3] => 1,
+        [_, q, 3] => *q,
+        _ => {
+            return Err(input_error(
+                ARG,
+                format!("must have shape (N, 3) or (N, q, 3), got {shape:?}"),
+            ));
+        }
+    };
+    if shape[0] != n_pixels {
+        return Err(input_error(
+            ARG,
+            format!("has {} rows but pixels has {n_pixels}", shape[0]),
+        ));
+    }
+    if q == 0 || q > MAX_CANDIDATES {
+        return Err(input_error(
+            ARG,
+            format!("must have 1..={MAX_CANDIDATES} candidates per pixel, got q = {q}"),
+        ));
+    }
+    let flat = arr.as_slice().map_err(|e| input_error(ARG, e))?;
+    let rows = flat
+        .chunks_exact(3)
+        .map(|c| [c[0], c[1], c[2]])
+        .collect();
+    Ok((rows, q))
+}
+
+fn problem(
+    py: Python<'_>,
+    pixels_N2: &Bound<'_, PyAny>,
+    candidates: &Bound<'_, PyAny>,
+    K_33: &Bound<'_, PyAny>,
+) -> PyResult<(Correspondences, Intrinsics)> {
+    let pixels = rows::<2>(py, pixels_N2, "pixels")?;
+    let (cands, q) = candidate_rows(py, candidates, pixels.len())?;
+    let k = Intrinsics::new(matrix3(py, K_33, "K")?).map_err(from_ransac)?;
+    let corr = py
+        .detach(|| Correspondences::new(&pixels, &cands, q))
+        .map_err(from_ransac)?;
+    Ok((corr, k))
+}
+
+fn at_least(value: i64, min: i64, arg: &str) -> PyResult<usize> {
+    if value < min {
+        return Err(input_error(arg, format!("must be at least {min}, got {value}")));
+    }
+    Ok(value as usize)
+}
+
+fn threads(num_threads: Option<i64>) -> PyResult<Option<usize>> {
+    num_threads
+        .map(|n| at_least(n, 1, "num_threads"))
+        .transpose()
+}
+
+fn pose_array<'py>(py: Python<'py>, pose: &Isometry3<f64>) -> Bound<'py, PyAny> {
+    let m = pose.to_homogeneous();
+    Array2::from_shape_fn((4, 4), |(r, c)| m[(r, c)])
+        .into_pyarray(py)
+        .into_any()
+}
+
+fn estimate_dict<'py>(py: Python<'py>, est: Estimate) -> PyResult<Bound<'py, PyDict>> {
+    let out = PyDict::new(py);
+    match &est.cam_from_world {
+        Some(pose) => out.set_item("cam_from_world", pose_array(py, pose))?,
+        None => out.set_item("cam_from_world", py.None())?,
+    }
+    out.set_item("inliers", Array1::from(est.inliers).into_pyarray(py))?;
+    out.set_item("n_inliers", est.n_inliers)?;
+    out.set_item("score", est.score)?;
+    out.set_item(
+        "best_candidate",
+        Array1::from(est.best_candidate).into_pyarray(py),
+    )?;
+    let stats = PyDict::new(py);
+    stats.set_item("hypotheses_scored", est.stats.hypotheses_scored)?;
+    stats.set_item("hypotheses_failed", est.stats.hypotheses_failed)?;
+    stats.set_item("samples_drawn", est.stats.samples_drawn)?;
+    stats.set_item("samples_rejected", est.stats.samples_rejected)?;
+    stats.set_item("refine_iterations", est.stats.refine_iterations)?;
+    stats.set_item("time_ms", est.stats.time_ms)?;
+    out.set_item("stats", stats)?;
+    Ok(out)
+}
+
+/// `_core.pnp_ransac(pixels_N2, candidates, K_33, ...) -> dict` (see `srcloc.pnp.ransac`).
+#[pyfunction]
+#[pyo3(signature = (pixels_N2, candidates, K_33, hypotheses, threshold_px, refine_iters,
+                    seed, num_threads, soft_px, max_sample_tries, local_optimization))]
+#[allow(clippy::too_many_arguments)] // mirrors the keyword arguments of srcloc.pnp.ransac
+fn pnp_ransac<'py>(
+    py: Python<'py>,
+    pixels_N2: &Bound<'py, PyAny>,
+    candidates: &Bound<'py, PyAny>,
+    K_33: &Bound<'py, PyAny>,
+    hypotheses: i64,
+    threshold_px: f64,
+    refine_iters: i64,
+    seed: i64,
+    num_threads: Option<i64>,
+    soft_px: f64,
+    max_sample_tries: i64,
+    local_optimization: i64,
+) -> PyResult<Bound<'py, PyDict>> {
+    let options = RansacOptions {
+        hypotheses: at_least(hypotheses, 1, "hypotheses")?,
+        threshold_px,
+        refine_iters: at_least(refine_iters, 0, "refine_iters")?,
+        soft_px,
+        seed: at_least(seed, 0, "seed")? as u64,
+        max_sample_tries: at_least(max_sample_tries, 1, "max_sample_tries")?,
+        local_optimization: at_least(local_optimization, 0, "local_optimization")?,
+        num_threads: threads(num_threads)?,
+    };
+    options.validate().map_err(from_ransac)?;
+    let (corr, k) = problem(py, pixels_N2, candidates, K_33)?;
+    let est = py
+        .detach(|| ransac_core::ransac(&corr, &k, &options))
+        .map_err(from_ransac)?;
+    estimate_dict(py, est)
+}
+
+/// `_core.pnp_refine(pixels_N2, candidates, K_33, cam_from_world, ...) -> dict`.
+#[pyfunction]
+#[pyo3(signature = (pixels_N2, candidates, K_33, cam_from_world, threshold_px, refine_iters,
+                    soft_px, num_threads))]
+#[allow(clippy::too_many_arguments)] // mirrors the keyword arguments of srcloc.pnp.refine
+fn pnp_refine<'py>(
+    py: Python<'py>,
+    pixels_N2: &Bound<'py, PyAny>,
+    candidates: &Bound<'py, PyAny>,
+    K_33: &Bound<'py, PyAny>,
+    cam_from_world: &Bound<'py, PyAny>,
+    threshold_px: f64,
+    refine_iters: i64,
+    soft_px: f64,
+    num_threads: Option<i64>,
+) -> PyResult<Bound<'py, PyDict>> {
+    let options = RefineOptions {
+        threshold_px,
+        refine_iters: at_least(refine_iters, 0, "refine_iters")?,
+        soft_px,
+    };
+    options.validate().map_err(from_ransac)?;
+    let num_threads = threads(num_threads)?;
+    let init = isometry(py, cam_from_world, "cam_from_world")?;
+    let (corr, k) = problem(py, pixels_N2, candidates, K_33)?;
+    let est = py
+        .detach(|| ransac_core::refine(&corr, &k, &init, &options, num_threads))
+        .map_err(from_ransac)?;
+    estimate_dict(py, est)
+}
+
+/// `_core.pnp_synthetic_problem(seed, inlier_ratio, q, scene_seed, noise_px) -> dict`.
+#[pyfunction]
+#[pyo3(signature = (seed, inlier_ratio, q, scene_seed, noise_px))]
+fn pnp_synthetic_problem<'py>(
+    py: Python<'py>,
+    seed: i64,
+    inlier_ratio: f64,
+    q: i64,
+    scene_seed: i64,
+    noise_px: f64,
+) -> PyResult<Bound<'py, PyDict>> {
+    let options = SyntheticOptions {
+        seed: at_least(seed, 0, "seed")? as u64,
+        inlier_ratio,
+        q: at_least(q, 1, "q")?,
+        scene_seed: at_least(scene_seed, 0, "scene_seed")? as u64,
+        noise_px,
+    };
+    let p = py
+        .detach(|| synthetic_problem(&options))
+        .map_err(from_ransac)?;
+    let n = p.pixels.len();
+    let out = PyDict::new(py);
+    let pixels = Array2::from_shape_fn((n, 2), |(i, c)| p.pixels[i][c]);
+    let candidates = Array3::from_shape_fn((n, p.q, 3), |(i, s, c)| p.candidates[i * p.q + s][c]);
+    let points = Array2::from_shape_fn((n, 3), |(i, c)| p.points_world[i][c]);
+    let k = Array2::from_shape_fn((3, 3), |(r, c)| p.k[(r, c)]);
+    out.set_item("pixels_N2", pixels.into_pyarray(py))?;
+    out.set_item("candidates_NQ3", candidates.into_pyarray(py))?;
+    out.set_item("K_33", k.into_pyarray(py))?;
+    out.set_item("cam_from_world", pose_array(py, &p.cam_from_world))?;
+    out.set_item("is_inlier", Array1::from(p.is_inlier).into_pyarray(py))?;
+    out.set_item("points_N3", points.into_pyarray(py))?;
+    Ok(out)
+}
+
+pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add_function(wrap_pyfunction!(pnp_ransac, m)?)?;
+    m.add_function(wrap_pyfunction!(pnp_refine, m)?)?;
+    m.add_function(wrap_pyfunction!(pnp_synthetic_problem, m)?)
 }

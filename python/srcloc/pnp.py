@@ -1,0 +1,142 @@
+"""One-to-many PnP-RANSAC (Rust core ``ransac_core``), the geometric step of SRC localization.
+
+Poses are ``cam_from_world`` (world → camera, OpenCV convention): a pixel is
+``x ≃ K (R X + t)``. Each pixel carries 1..q candidate world points (``(N, q, 3)``, NaN rows
+are padding, or ``(N, 3)`` for one-to-one); a pixel without a finite candidate is ignored.
+Float32 and non-contiguous arrays are accepted. Bad input raises :class:`srcloc.InputError`
+naming the argument; "no pose" is ``Estimate.cam_from_world is None``, not an error.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from srcloc import _core
+
+__all__ = ["Estimate", "ransac", "refine", "synthetic_problem"]
+
+
+@dataclass(frozen=True)
+class Estimate:
+    """A pose estimate.
+
+    ``cam_from_world`` is (4, 4) float64 world→camera, or None when no pose has 4 inliers.
+    ``inliers`` (N,) bool: the pixel's best candidate reprojects within ``threshold_px``.
+    ``score`` is Σ sigmoid(0.5 (e_j − τ)) at the returned pose (lower is better; NaN without
+    a pose). ``best_candidate`` (N,) int64: slot of each pixel's best candidate (−1 if none).
+    ``stats``: hypotheses_scored, hypotheses_failed, samples_drawn, samples_rejected,
+    refine_iterations, time_ms.
+    """
+
+    cam_from_world: npt.NDArray[np.float64] | None
+    inliers: npt.NDArray[np.bool_]
+    n_inliers: int
+    score: float
+    best_candidate: npt.NDArray[np.int64]
+    stats: dict[str, Any] = field(default_factory=dict)
+
+    @classmethod
+    def _from_core(cls, d: dict[str, Any]) -> Estimate:
+        return cls(
+            cam_from_world=d["cam_from_world"],
+            inliers=d["inliers"],
+            n_inliers=int(d["n_inliers"]),
+            score=float(d["score"]),
+            best_candidate=d["best_candidate"],
+            stats=dict(d["stats"]),
+        )
+
+
+def ransac(
+    pixels_N2: npt.ArrayLike,
+    candidates_NQ3: npt.ArrayLike,
+    K_33: npt.ArrayLike,
+    *,
+    hypotheses: int = 256,
+    threshold_px: float = 10.0,
+    refine_iters: int = 20,
+    seed: int = 0,
+    num_threads: int | None = None,
+    soft_px: float = 10.0,
+    max_sample_tries: int = 100,
+    local_optimization: int = 4,
+) -> Estimate:
+    """Robust pose from one-to-many 2D–3D correspondences (paper §3.3).
+
+    ``hypotheses`` minimal sets of 4 distinct pixels, a random candidate each, must all
+    reproject within ``threshold_px`` (up to ``max_sample_tries`` draws per hypothesis);
+    the lowest soft outlier count wins after the ``local_optimization`` best are briefly
+    polished; then up to ``refine_iters`` rounds of inlier selection + Levenberg–Marquardt
+    (``soft_px`` = 0 matches each inlier to its best candidate as in the paper; the default
+    matches it to a soft candidate average, which does not drift). Deterministic for a
+    ``seed`` whatever ``num_threads`` (None: all cores). The GIL is released.
+    """
+    return Estimate._from_core(
+        _core.pnp_ransac(
+            pixels_N2,
+            candidates_NQ3,
+            K_33,
+            hypotheses,
+            threshold_px,
+            refine_iters,
+            seed,
+            num_threads,
+            soft_px,
+            max_sample_tries,
+            local_optimization,
+        )
+    )
+
+
+def refine(
+    pixels_N2: npt.ArrayLike,
+    candidates_NQ3: npt.ArrayLike,
+    K_33: npt.ArrayLike,
+    cam_from_world: npt.ArrayLike,
+    *,
+    threshold_px: float = 10.0,
+    refine_iters: int = 20,
+    soft_px: float = 10.0,
+    num_threads: int | None = None,
+) -> Estimate:
+    """Refines ``cam_from_world`` (4, 4) as :func:`ransac` refines its winner.
+
+    ``Estimate.cam_from_world`` is None when fewer than 4 pixels are inliers of it.
+    """
+    return Estimate._from_core(
+        _core.pnp_refine(
+            pixels_N2,
+            candidates_NQ3,
+            K_33,
+            cam_from_world,
+            threshold_px,
+            refine_iters,
+            soft_px,
+            num_threads,
+        )
+    )
+
+
+def synthetic_problem(
+    seed: int = 0,
+    inlier_ratio: float = 0.3,
+    q: int = 10,
+    *,
+    scene_seed: int = 0,
+    noise_px: float = 1.0,
+) -> dict[str, np.ndarray]:
+    """A realistic one-to-many problem, for tests, benchmarks and examples.
+
+    A 4 × 3 × 3 m room with furniture, split by a 64 × 64 K-Means into 4096 compact leaves
+    of ``q`` centres each (cached per ``scene_seed``, q); a 640 × 480 camera (f = 525) at a
+    random pose sees the 60 × 80 grid. Inlier pixels (``inlier_ratio``) get their true
+    leaf's centres as candidates, outliers a random other leaf's; pixels carry
+    ``noise_px`` Gaussian noise. Returns ``pixels_N2``, ``candidates_NQ3`` (NaN-padded),
+    ``K_33``, ``cam_from_world`` (ground truth), ``is_inlier`` and ``points_N3`` (the true
+    surface point of each pixel).
+    """
+    return dict(_core.pnp_synthetic_problem(seed, inlier_ratio, q, scene_seed, noise_px))
