@@ -245,7 +245,11 @@ def prepare_scene(
         )
     t0 = time.perf_counter()
     tree = PartitionTree.build(
-        points_P3, branching=tuple(cfg.branching), leaf_centers=cfg.leaf_centers, seed=cfg.seed
+        points_P3,
+        branching=tuple(cfg.branching),
+        leaf_centers=cfg.leaf_centers,
+        seed=cfg.seed,
+        num_threads=cfg.num_threads,
     )
     timings["partition_s"] = time.perf_counter() - t0
 

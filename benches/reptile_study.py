@@ -1,0 +1,100 @@
+"""Reptile study: does a meta-learned initialisation reach a leaf accuracy in fewer steps?
+
+Pre-trains with :func:`srcloc.mapping.reptile` on synthetic scenes of several seeds, then maps
+an unseen synthetic scene from the Reptile initialisation and from random initialisation
+(same pool, same batches, same seed) and prints the held-out leaf accuracy every
+``--eval-every`` steps and the first step at which each reaches the thresholds.
+
+    OMP_WAIT_POLICY=PASSIVE python benches/reptile_study.py --threads 2
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import srcloc  # noqa: F401  (sets OMP_WAIT_POLICY before torch loads)
+
+
+def _first_step(log: dict, threshold: float) -> int | None:
+    for step, acc in zip(log["eval_step"], log["eval_acc"], strict=True):
+        if acc >= threshold:
+            return step
+    return None
+
+
+def main() -> None:
+    import torch
+
+    from srcloc.data.synthetic import make_frames
+    from srcloc.mapping import MapConfig, prepare_scene, reptile, train_classifier
+    from srcloc.models.extractors import get_extractor
+
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--pretrain-seeds", type=int, nargs="+", default=[1, 2, 3, 4])
+    p.add_argument("--test-seed", type=int, default=0)
+    p.add_argument("--frames", type=int, default=12)
+    p.add_argument("--size", type=int, nargs=2, default=[240, 320])
+    p.add_argument("--branching", type=int, nargs="+", default=[8, 8])
+    p.add_argument("--width", type=int, default=64)
+    p.add_argument("--outer-steps", type=int, default=200)
+    p.add_argument("--inner-lr", type=float, default=0.05)
+    p.add_argument("--epsilon", type=float, default=5e-4)
+    p.add_argument("--steps", type=int, default=300)
+    p.add_argument("--eval-every", type=int, default=25)
+    p.add_argument("--thresholds", type=float, nargs="+", default=[0.3, 0.5, 0.6])
+    p.add_argument("--threads", type=int, default=2)
+    a = p.parse_args()
+
+    cfg = MapConfig(
+        branching=tuple(a.branching),
+        width=a.width,
+        mlp_width=a.width,
+        steps=a.steps,
+        eval_every=a.eval_every,
+        patience=10**6,
+        aug_views=2,
+        holdout_frames=2,
+        progress=False,
+        num_threads=a.threads,
+    )
+    torch.set_num_threads(a.threads)
+    extractor = get_extractor(cfg.extractor)
+    t0 = time.perf_counter()
+    pools = [
+        prepare_scene(make_frames(a.frames, seed=s, size=tuple(a.size)), cfg, extractor)
+        for s in a.pretrain_seeds
+    ]
+    test_pool = prepare_scene(
+        make_frames(a.frames, seed=a.test_seed, size=tuple(a.size)), cfg, extractor
+    )
+    t_prep = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    init = reptile(
+        pools,
+        cfg,
+        outer_steps=a.outer_steps,
+        inner_lr=a.inner_lr,
+        epsilon=a.epsilon,
+        seed=1,
+    )
+    t_meta = time.perf_counter() - t0
+    _, log_rand = train_classifier(test_pool, cfg)
+    _, log_meta = train_classifier(test_pool, cfg, init)
+    result = {
+        "prepare_s": round(t_prep, 1),
+        "reptile_s": round(t_meta, 1),
+        "threads": a.threads,
+        "config": vars(a),
+        "curve_random": [round(x, 3) for x in log_rand["eval_acc"]],
+        "curve_reptile": [round(x, 3) for x in log_meta["eval_acc"]],
+        "eval_steps": log_rand["eval_step"],
+        "first_step_random": {t: _first_step(log_rand, t) for t in a.thresholds},
+        "first_step_reptile": {t: _first_step(log_meta, t) for t in a.thresholds},
+    }
+    print(json.dumps(result))
+
+
+if __name__ == "__main__":
+    main()
