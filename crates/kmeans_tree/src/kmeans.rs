@@ -110,48 +110,68 @@ pub(crate) fn nearest(p: &Point, xs: &[f64], ys: &[f64], zs: &[f64]) -> (u32, f6
     (best_j as u32, best)
 }
 
-/// Nearest centre, its squared distance and the squared distance of the second nearest
-/// (infinite with one centre); the first index on ties, as [`nearest`].
+/// Points per block of the candidate filter: with spatially sorted points (see
+/// `tree::spatial_order`) a block is compact and only a few centres can be nearest to it.
+pub(crate) const BLOCK: usize = 64;
+
+/// The centres that can be the nearest or second-nearest of some point of `block`: those
+/// whose distance to the block's bounding box is at most the second-smallest farthest
+/// distance of a centre from the box (with a margin for rounding), in index order.
+fn block_candidates(block: &[Point], soa: &Soa, out: &mut Vec<u32>) {
+    let mut lo = [f64::INFINITY; 3];
+    let mut hi = [f64::NEG_INFINITY; 3];
+    for p in block {
+        for a in 0..3 {
+            lo[a] = lo[a].min(p[a]);
+            hi[a] = hi[a].max(p[a]);
+        }
+    }
+    let k = soa.x.len();
+    let mut near = Vec::with_capacity(k);
+    let (mut far1, mut far2) = (f64::INFINITY, f64::INFINITY);
+    for j in 0..k {
+        let c = [soa.x[j], soa.y[j], soa.z[j]];
+        let (mut dn, mut df) = (0.0, 0.0);
+        for a in 0..3 {
+            let below = lo[a] - c[a];
+            let above = c[a] - hi[a];
+            let gap = below.max(above).max(0.0);
+            let span = (c[a] - lo[a]).abs().max((c[a] - hi[a]).abs());
+            dn += gap * gap;
+            df += span * span;
+        }
+        near.push(dn);
+        if df < far1 {
+            (far2, far1) = (far1, df);
+        } else if df < far2 {
+            far2 = df;
+        }
+    }
+    let limit = far2 * (1.0 + 1e-9);
+    out.clear();
+    out.extend((0..k as u32).filter(|&j| near[j as usize] <= limit));
+}
+
+/// Nearest of the `candidates` (index order), its squared distance and the squared distance
+/// of the second nearest (infinite with one); the first index on ties, as [`nearest`].
 #[inline]
-fn nearest2(p: &Point, soa: &Soa) -> (u32, f64, f64) {
-    const B: usize = 8;
-    let (xs, ys, zs) = (&soa.x[..], &soa.y[..soa.x.len()], &soa.z[..soa.x.len()]);
-    let n = xs.len();
-    // (best, second, best index)
-    let mut top = (f64::INFINITY, f64::INFINITY, 0usize);
-    #[inline(always)]
-    fn visit(top: &mut (f64, f64, usize), j: usize, dj: f64) {
-        if dj < top.1 {
-            if dj < top.0 {
-                *top = (dj, top.0, j);
+fn nearest2_among(p: &Point, soa: &Soa, candidates: &[u32]) -> (u32, f64, f64) {
+    let (mut best, mut second, mut best_j) = (f64::INFINITY, f64::INFINITY, 0u32);
+    for &j in candidates {
+        let jj = j as usize;
+        let dx = soa.x[jj] - p[0];
+        let dy = soa.y[jj] - p[1];
+        let dz = soa.z[jj] - p[2];
+        let dj = dx * dx + dy * dy + dz * dz;
+        if dj < second {
+            if dj < best {
+                (second, best, best_j) = (best, dj, j);
             } else {
-                top.1 = dj;
+                second = dj;
             }
         }
     }
-    let full = n - n % B;
-    let mut j0 = 0;
-    while j0 < full {
-        let mut d = [0.0f64; B];
-        for t in 0..B {
-            let dx = xs[j0 + t] - p[0];
-            let dy = ys[j0 + t] - p[1];
-            let dz = zs[j0 + t] - p[2];
-            d[t] = dx * dx + dy * dy + dz * dz;
-        }
-        let block_min = d.iter().fold(f64::INFINITY, |a, &b| a.min(b));
-        if block_min < top.1 {
-            for (t, &dt) in d.iter().enumerate() {
-                visit(&mut top, j0 + t, dt);
-            }
-        }
-        j0 += B;
-    }
-    for j in full..n {
-        visit(&mut top, j, dist2(p, &[xs[j], ys[j], zs[j]]));
-    }
-    let (best, second, best_j) = top;
-    (best_j as u32, best, second)
+    (best_j, best, second)
 }
 
 #[inline]
@@ -159,32 +179,20 @@ fn weight(weights: Option<&[f64]>, i: usize) -> f64 {
     weights.map_or(1.0, |w| w[i])
 }
 
-/// Maps `f` over the chunks of `0..n` (in parallel when there is more than one chunk) and
-/// returns the results in chunk order.
-fn map_chunks<R: Send>(n: usize, f: impl Fn(std::ops::Range<usize>) -> R + Sync) -> Vec<R> {
-    let n_chunks = n.div_ceil(CHUNK);
-    let range = |c: usize| c * CHUNK..((c + 1) * CHUNK).min(n);
-    if n_chunks <= 1 {
-        (0..n_chunks).map(|c| f(range(c))).collect()
-    } else {
-        (0..n_chunks).into_par_iter().map(|c| f(range(c))).collect()
-    }
-}
-
-/// Draws an index with probability proportional to `contrib(i)`, given the per-chunk sums
+/// Draws an index with probability proportional to `contrib(i)`, given the per-block sums
 /// of `contrib` and their total. Only an index with a positive contribution is returned.
 fn sample(
     contrib: impl Fn(usize) -> f64,
-    chunk_sums: &[f64],
+    block_sums: &[f64],
     total: f64,
     n: usize,
     rng: &mut ChaCha8Rng,
 ) -> usize {
     let mut r = rng.random::<f64>() * total;
-    for (c, &s) in chunk_sums.iter().enumerate() {
+    for (b, &s) in block_sums.iter().enumerate() {
         if r < s {
             let mut acc = 0.0;
-            for i in c * CHUNK..((c + 1) * CHUNK).min(n) {
+            for i in b * BLOCK..((b + 1) * BLOCK).min(n) {
                 acc += contrib(i);
                 if acc > r && contrib(i) > 0.0 {
                     return i;
@@ -197,9 +205,50 @@ fn sample(
     (0..n).rev().find(|&i| contrib(i) > 0.0).unwrap_or(0)
 }
 
+/// Bounding box of a block of points.
+fn bounding_box(block: &[Point]) -> (Point, Point) {
+    let mut lo = [f64::INFINITY; 3];
+    let mut hi = [f64::NEG_INFINITY; 3];
+    for p in block {
+        for a in 0..3 {
+            lo[a] = lo[a].min(p[a]);
+            hi[a] = hi[a].max(p[a]);
+        }
+    }
+    (lo, hi)
+}
+
+/// Squared distance from `p` to the box (0 inside).
+#[inline]
+fn box_dist2(p: &Point, (lo, hi): &(Point, Point)) -> f64 {
+    (0..3)
+        .map(|a| {
+            let gap = (lo[a] - p[a]).max(p[a] - hi[a]).max(0.0);
+            gap * gap
+        })
+        .sum()
+}
+
+/// Fills `out` (one row of `width` values per block) with `f(block, row)`, in parallel for
+/// many blocks.
+fn per_block(out: &mut [f64], width: usize, f: impl Fn(usize, &mut [f64]) + Sync) {
+    if out.len() <= 64 * width {
+        out.chunks_mut(width)
+            .enumerate()
+            .for_each(|(b, row)| f(b, row));
+    } else {
+        out.par_chunks_mut(width)
+            .with_min_len(64)
+            .enumerate()
+            .for_each(|(b, row)| f(b, row));
+    }
+}
+
 /// Greedy k-means++ (as scikit-learn: 2 + ⌊ln k⌋ candidates per centre, the one that lowers
 /// the potential most wins). Stops early when every point sits on a centre, so duplicate
-/// points give fewer, always distinct, centres.
+/// points give fewer, always distinct, centres. A block of points whose bounding box is
+/// farther from a candidate than all its points are from their closest centre keeps its
+/// potential without a distance computation.
 fn kmeans_pp(
     points: &[Point],
     weights: Option<&[f64]>,
@@ -207,44 +256,68 @@ fn kmeans_pp(
     rng: &mut ChaCha8Rng,
 ) -> Vec<Point> {
     let n = points.len();
+    let n_blocks = n.div_ceil(BLOCK);
+    let range = |b: usize| b * BLOCK..((b + 1) * BLOCK).min(n);
+    let boxes: Vec<(Point, Point)> = (0..n_blocks)
+        .map(|b| bounding_box(&points[range(b)]))
+        .collect();
     let trials = 2 + (k as f64).ln().floor() as usize;
-    let weight_sums = map_chunks(n, |r| r.map(|i| weight(weights, i)).sum::<f64>());
+    let weight_sums: Vec<f64> = (0..n_blocks)
+        .map(|b| range(b).map(|i| weight(weights, i)).sum())
+        .collect();
     let total_weight: f64 = weight_sums.iter().sum();
     let first = sample(|i| weight(weights, i), &weight_sums, total_weight, n, rng);
     let mut centres = vec![points[first]];
     let mut closest: Vec<f64> = points.iter().map(|p| dist2(p, &points[first])).collect();
-    let mut chunk_pot = map_chunks(n, |r| {
-        r.map(|i| weight(weights, i) * closest[i]).sum::<f64>()
-    });
+    // Per block: potential (sum of weight × closest) and the largest `closest`.
+    let mut block_pot = vec![0.0; n_blocks];
+    let mut block_max = vec![0.0; n_blocks];
+    for b in 0..n_blocks {
+        block_pot[b] = range(b).map(|i| weight(weights, i) * closest[i]).sum();
+        block_max[b] = range(b).map(|i| closest[i]).fold(0.0, f64::max);
+    }
+    let mut trial_pot = vec![0.0; n_blocks * trials];
     while centres.len() < k {
-        let pot: f64 = chunk_pot.iter().sum();
+        let pot: f64 = block_pot.iter().sum();
         if pot <= 0.0 {
             break;
         }
-        let candidates: Vec<usize> = (0..trials)
-            .map(|_| sample(|i| weight(weights, i) * closest[i], &chunk_pot, pot, n, rng))
+        let candidates: Vec<Point> = (0..trials)
+            .map(|_| points[sample(|i| weight(weights, i) * closest[i], &block_pot, pot, n, rng)])
             .collect();
-        let per_chunk: Vec<Vec<f64>> = map_chunks(n, |r| {
-            candidates
-                .iter()
-                .map(|&c| {
-                    r.clone()
-                        .map(|i| weight(weights, i) * closest[i].min(dist2(&points[i], &points[c])))
-                        .sum::<f64>()
-                })
-                .collect()
+        per_block(&mut trial_pot, trials, |b, row| {
+            for (t, cand) in candidates.iter().enumerate() {
+                row[t] = if box_dist2(cand, &boxes[b]) >= block_max[b] {
+                    block_pot[b]
+                } else {
+                    range(b)
+                        .map(|i| weight(weights, i) * closest[i].min(dist2(&points[i], cand)))
+                        .sum()
+                };
+            }
         });
         let totals: Vec<f64> = (0..trials)
-            .map(|t| per_chunk.iter().map(|v| v[t]).sum())
+            .map(|t| trial_pot.chunks(trials).map(|row| row[t]).sum())
             .collect();
         let best = (0..trials).fold(0, |b, t| if totals[t] < totals[b] { t } else { b });
-        let chosen = points[candidates[best]];
+        let chosen = candidates[best];
+        for b in 0..n_blocks {
+            block_pot[b] = trial_pot[b * trials + best];
+        }
         closest
-            .par_iter_mut()
-            .zip(points.par_iter())
-            .with_min_len(CHUNK)
-            .for_each(|(d, p)| *d = d.min(dist2(p, &chosen)));
-        chunk_pot = per_chunk.iter().map(|v| v[best]).collect();
+            .par_chunks_mut(BLOCK)
+            .zip(block_max.par_iter_mut())
+            .enumerate()
+            .with_min_len(64)
+            .for_each(|(b, (closest, max))| {
+                if box_dist2(&chosen, &boxes[b]) < *max {
+                    let start = b * BLOCK;
+                    for (o, d) in closest.iter_mut().enumerate() {
+                        *d = d.min(dist2(&points[start + o], &chosen));
+                    }
+                    *max = closest.iter().copied().fold(0.0, f64::max);
+                }
+            });
         centres.push(chosen);
     }
     centres
@@ -305,6 +378,17 @@ fn assign(
             inertia: 0.0,
         };
         let start = c * CHUNK;
+        let mut candidates = Vec::with_capacity(k);
+        let mut candidates_of = usize::MAX;
+        let mut scan = |i: usize| {
+            let block = i / BLOCK;
+            if block != candidates_of {
+                let end = ((block + 1) * BLOCK).min(points.len());
+                block_candidates(&points[block * BLOCK..end], &soa, &mut candidates);
+                candidates_of = block;
+            }
+            nearest2_among(&points[i], &soa, &candidates)
+        };
         for (o, ((label, dist), low)) in labels
             .iter_mut()
             .zip(d2.iter_mut())
@@ -315,7 +399,7 @@ fn assign(
             let p = &points[i];
             let (j, dj) = match step {
                 Step::Full => {
-                    let (j, d1, d2nd) = nearest2(p, &soa);
+                    let (j, d1, d2nd) = scan(i);
                     *low = d2nd.sqrt();
                     (j, d1)
                 }
@@ -326,7 +410,7 @@ fn assign(
                     if da.sqrt() <= half_gap[a].max(*low) * SAFE {
                         (a as u32, da)
                     } else {
-                        let (j, d1, d2nd) = nearest2(p, &soa);
+                        let (j, d1, d2nd) = scan(i);
                         *low = d2nd.sqrt();
                         (j, d1)
                     }
@@ -527,11 +611,30 @@ mod tests {
             for _ in 0..200 {
                 let p: Point = rng.random();
                 assert_eq!(soa.nearest_in(&p, 0..k), brute_nearest(&p, &centres));
-                let (j, d1, d2nd) = nearest2(&p, &soa);
-                assert_eq!((j, d1), brute_nearest(&p, &centres));
-                let mut others: Vec<f64> = centres.iter().map(|c| dist2(&p, c)).collect();
-                others.sort_by(f64::total_cmp);
-                assert_eq!(d2nd, others.get(1).copied().unwrap_or(f64::INFINITY));
+            }
+        }
+    }
+
+    #[test]
+    fn block_filter_keeps_the_two_nearest_centres() {
+        let mut rng = ChaCha8Rng::seed_from_u64(4);
+        for k in [1usize, 2, 9, 64] {
+            let centres: Vec<Point> = (0..k).map(|_| rng.random()).collect();
+            let soa = Soa::new(&centres);
+            for size in [0.01, 0.1, 1.0] {
+                let corner: Point = rng.random();
+                let block: Vec<Point> = (0..BLOCK)
+                    .map(|_| [0, 1, 2].map(|a| corner[a] + size * rng.random::<f64>()))
+                    .collect();
+                let mut cands = Vec::new();
+                block_candidates(&block, &soa, &mut cands);
+                for p in &block {
+                    let (j, d1, d2nd) = nearest2_among(p, &soa, &cands);
+                    assert_eq!((j, d1), brute_nearest(p, &centres));
+                    let mut all: Vec<f64> = centres.iter().map(|c| dist2(p, c)).collect();
+                    all.sort_by(f64::total_cmp);
+                    assert_eq!(d2nd, all.get(1).copied().unwrap_or(f64::INFINITY));
+                }
             }
         }
     }

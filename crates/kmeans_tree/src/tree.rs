@@ -177,6 +177,44 @@ fn with_threads<R: Send>(
     }
 }
 
+/// A Morton (Z-order) permutation of `points`, ties by index: consecutive points are close.
+pub(crate) fn spatial_order(points: &[Point]) -> Vec<u32> {
+    let mut lo = [f64::INFINITY; 3];
+    let mut hi = [f64::NEG_INFINITY; 3];
+    for p in points {
+        for a in 0..3 {
+            lo[a] = lo[a].min(p[a]);
+            hi[a] = hi[a].max(p[a]);
+        }
+    }
+    let extent = (0..3).map(|a| hi[a] - lo[a]).fold(0.0, f64::max);
+    let scale = if extent > 0.0 {
+        2_097_151.0 / extent
+    } else {
+        0.0
+    };
+    // Spreads the low 21 bits of `v` to every third bit.
+    let spread = |v: u64| {
+        let mut x = v & 0x1f_ffff;
+        x = (x | (x << 32)) & 0x001f_0000_0000_ffff;
+        x = (x | (x << 16)) & 0x001f_0000_ff00_00ff;
+        x = (x | (x << 8)) & 0x100f_00f0_0f00_f00f;
+        x = (x | (x << 4)) & 0x10c3_0c30_c30c_30c3;
+        (x | (x << 2)) & 0x1249_2492_4924_9249
+    };
+    let code = |p: &Point| {
+        let q = |a: usize| ((p[a] - lo[a]) * scale) as u64;
+        spread(q(0)) | (spread(q(1)) << 1) | (spread(q(2)) << 2)
+    };
+    let mut keyed: Vec<(u64, u32)> = points
+        .iter()
+        .enumerate()
+        .map(|(i, p)| (code(p), i as u32))
+        .collect();
+    keyed.par_sort_unstable();
+    keyed.into_iter().map(|(_, i)| i).collect()
+}
+
 /// Points (by index) of one node under construction.
 struct Node {
     slot: usize,
@@ -222,6 +260,10 @@ impl PartitionTree {
             Some(v) => voxel_downsample(points, weights, v),
             None => (points.to_vec(), weights.map(<[f64]>::to_vec)),
         };
+        // Clustering works on spatially sorted points (`kmeans::BLOCK` filtering relies on it).
+        let order = spatial_order(&points);
+        let points: Vec<Point> = order.iter().map(|&i| points[i as usize]).collect();
+        let weights = weights.map(|w| order.iter().map(|&i| w[i as usize]).collect::<Vec<_>>());
         let weights = weights.as_deref();
         let stop = StopRule {
             max_iter: opts.max_iter,
