@@ -25,3 +25,18 @@ __all__ = [
     "SrclocError",
     "__version__",
 ]
+
+# The pipeline entry points load torch; import them on first use so `import srcloc` stays fast.
+_LAZY = {
+    "MapConfig": "srcloc.mapping",
+    "map_scene": "srcloc.mapping",
+    "SceneModel": "srcloc.scene_model",
+}
+
+
+def __getattr__(name: str):
+    if name in _LAZY:
+        import importlib
+
+        return getattr(importlib.import_module(_LAZY[name]), name)
+    raise AttributeError(f"module 'srcloc' has no attribute {name!r}")
