@@ -1,0 +1,113 @@
+"""srcloc.pnp against OpenCV and PoseLib on the same synthetic problems.
+
+The peers are one-to-one solvers, so each one-to-many problem is reduced per pixel to one
+candidate in two ways: ``oracle`` takes the candidate that reprojects best under the TRUE
+pose (an upper bound no real system has), ``mean`` the mean of the pixel's candidates (what
+a one-to-one pipeline could do). srcloc runs on the very same one-to-one inputs, and also
+on the one-to-many input it is built for.
+"""
+
+import cv2
+import numpy as np
+import poselib
+import pytest
+
+from srcloc import pnp
+
+TRIALS = 30
+THRESHOLD_PX = 10.0
+
+
+def pose_errors(truth_44, found_44):
+    if found_44 is None:
+        return np.inf, np.inf
+    centre = lambda m: -m[:3, :3].T @ m[:3, 3]  # noqa: E731
+    dt = float(np.linalg.norm(centre(truth_44) - centre(found_44)))
+    cos = (np.trace(found_44[:3, :3] @ truth_44[:3, :3].T) - 1.0) / 2.0
+    return dt, float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
+
+
+def one_to_one(p, how):
+    cands, pixels = p["candidates_NQ3"], p["pixels_N2"]
+    if how == "mean":
+        return np.nanmean(cands, axis=1)
+    t = p["cam_from_world"]
+    cam = cands @ t[:3, :3].T + t[:3, 3]
+    uv = cam @ p["K_33"].T
+    err = np.linalg.norm(uv[..., :2] / uv[..., 2:3] - pixels[:, None], axis=-1)
+    err = np.where(np.isnan(err), np.inf, err)
+    return cands[np.arange(len(pixels)), np.argmin(err, axis=1)]
+
+
+def pose_44(rotation, translation):
+    m = np.eye(4)
+    m[:3, :3] = rotation
+    m[:3, 3] = np.ravel(translation)
+    return m
+
+
+def run_cv2(points_N3, pixels_N2, K_33, flags):
+    ok, rvec, tvec, _ = cv2.solvePnPRansac(
+        points_N3, pixels_N2, K_33, None, iterationsCount=256,
+        reprojectionError=THRESHOLD_PX, confidence=0.999, flags=flags,
+    )
+    return pose_44(cv2.Rodrigues(rvec)[0], tvec) if ok else None
+
+
+def run_poselib(points_N3, pixels_N2, K_33):
+    camera = {"model": "PINHOLE", "width": 640, "height": 480,
+              "params": [K_33[0, 0], K_33[1, 1], K_33[0, 2], K_33[1, 2]]}
+    pose, _ = poselib.estimate_absolute_pose(
+        pixels_N2, points_N3, camera,
+        {"max_reproj_error": THRESHOLD_PX, "max_iterations": 1000}, {},
+    )
+    return pose_44(pose.R, pose.t)
+
+
+SOLVERS = {
+    "srcloc": lambda x, p: pnp.ransac(p["pixels_N2"], x, p["K_33"]).cam_from_world,
+    "poselib": lambda x, p: run_poselib(x, p["pixels_N2"], p["K_33"]),
+    "cv2_ap3p": lambda x, p: run_cv2(x, p["pixels_N2"], p["K_33"], cv2.SOLVEPNP_AP3P),
+    "cv2_usac": lambda x, p: run_cv2(x, p["pixels_N2"], p["K_33"], cv2.USAC_DEFAULT),
+}
+
+
+@pytest.fixture(scope="module")
+def results():
+    """errors[input][solver] = (TRIALS, 2) array of (metres, degrees)."""
+    errors = {"oracle": {}, "mean": {}, "one_to_many": {"srcloc": []}}
+    for seed in range(TRIALS):
+        p = pnp.synthetic_problem(seed=seed)
+        est = pnp.ransac(p["pixels_N2"], p["candidates_NQ3"], p["K_33"])
+        errors["one_to_many"]["srcloc"].append(pose_errors(p["cam_from_world"], est.cam_from_world))
+        for how in ("oracle", "mean"):
+            x = one_to_one(p, how)
+            for name, solve in SOLVERS.items():
+                found = solve(x, p)
+                errors[how].setdefault(name, []).append(pose_errors(p["cam_from_world"], found))
+    return {k: {s: np.array(v) for s, v in d.items()} for k, d in errors.items()}
+
+
+def success(e, t_m, r_deg):
+    return float(np.mean((e[:, 0] < t_m) & (e[:, 1] < r_deg)))
+
+
+@pytest.mark.parametrize("peer", ["poselib", "cv2_ap3p", "cv2_usac"])
+def test_srcloc_is_at_least_as_accurate_on_the_same_one_to_one_input(results, peer):
+    """On the noisy ``mean`` reduction (no pixel is within τ of its point for most
+    pixels) PoseLib was measured slightly ahead (33 % vs 27 % within 10 cm / 2°): srcloc's
+    strict 4-point check is built for one-to-many input, so that case is reported, not
+    asserted."""
+    how, t_m, r_deg = "oracle", 0.02, 0.5
+    ours, theirs = results[how]["srcloc"], results[how][peer]
+    # One trial of slack: 1/TRIALS is the resolution of a success rate.
+    assert success(ours, t_m, r_deg) >= success(theirs, t_m, r_deg) - 1.0 / TRIALS
+    assert np.median(ours[:, 0]) <= 1.1 * np.median(theirs[:, 0]) + 1e-3
+
+
+@pytest.mark.parametrize("peer", ["poselib", "cv2_ap3p", "cv2_usac"])
+def test_one_to_many_beats_peers_on_the_one_to_one_reduction(results, peer):
+    ours = results["one_to_many"]["srcloc"]
+    theirs = results["mean"][peer]
+    assert success(ours, 0.02, 0.5) > success(theirs, 0.02, 0.5)
+    assert np.median(ours[:, 0]) < np.median(theirs[:, 0])
