@@ -143,8 +143,8 @@ def test_no_consistent_minimal_set_is_no_pose_not_an_error():
 def test_refine_from_a_perturbed_pose_returns_to_the_truth(problem):
     p = problem
     truth = p["cam_from_world"]
-    angle = np.radians(1.0)
-    rz = np.array([[np.cos(angle), -np.sin(angle), 0], [np.sin(angle), np.cos(angle), 0], [0, 0, 1]])
+    c, s = np.cos(np.radians(1.0)), np.sin(np.radians(1.0))
+    rz = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
     start = truth.copy()
     start[:3, :3] = rz @ truth[:3, :3]
     start[:3, 3] += [0.03, -0.02, 0.02]
