@@ -156,16 +156,16 @@ def sun3d_points() -> np.ndarray:
 
 @pytest.mark.parametrize("cloud", ["blobs", "sun3d"])
 def test_level_inertia_within_two_percent_of_sklearn(cloud, request):
-    points = (
-        gaussian_blobs(20_000, 40, seed=0)
-        if cloud == "blobs"
-        else request.getfixturevalue("sun3d_points")
-    )
-    seeds = range(4)  # single runs of either reach different local optima: compare means
+    if cloud == "blobs":
+        points, branching = gaussian_blobs(20_000, 200, seed=0), (64, 4)
+    else:
+        points, branching = request.getfixturevalue("sun3d_points"), (16, 8)
+    # Single runs of either reach different local optima (±2-10 % here): compare means.
+    seeds = range(6)
     ours = np.zeros((len(seeds), 2))
     ref = np.zeros((len(seeds), 2))
     for s in seeds:
-        tree = PartitionTree.build(points, branching=(16, 8), leaf_centers=5, seed=s)
+        tree = PartitionTree.build(points, branching=branching, leaf_centers=5, seed=s)
         for level in range(2):
             ours[s, level] = tree.level_inertia[level]
             assert ours[s, level] == pytest.approx(level_inertia(tree, points, level), rel=1e-9)

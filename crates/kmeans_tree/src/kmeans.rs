@@ -117,34 +117,28 @@ pub(crate) const BLOCK: usize = 64;
 /// The centres that can be the nearest or second-nearest of some point of `block`: those
 /// whose distance to the block's bounding box is at most the second-smallest farthest
 /// distance of a centre from the box (with a margin for rounding), in index order.
-fn block_candidates(block: &[Point], soa: &Soa, out: &mut Vec<u32>) {
-    let mut lo = [f64::INFINITY; 3];
-    let mut hi = [f64::NEG_INFINITY; 3];
-    for p in block {
-        for a in 0..3 {
-            lo[a] = lo[a].min(p[a]);
-            hi[a] = hi[a].max(p[a]);
-        }
-    }
+fn block_candidates(block: &[Point], soa: &Soa, near: &mut Vec<f64>, out: &mut Vec<u32>) {
+    let (lo, hi) = bounding_box(block);
     let k = soa.x.len();
-    let mut near = Vec::with_capacity(k);
+    near.clear();
+    near.resize(k, 0.0);
     let (mut far1, mut far2) = (f64::INFINITY, f64::INFINITY);
-    for j in 0..k {
+    for (j, near_j) in near.iter_mut().enumerate() {
         let c = [soa.x[j], soa.y[j], soa.z[j]];
         let (mut dn, mut df) = (0.0, 0.0);
         for a in 0..3 {
-            let below = lo[a] - c[a];
-            let above = c[a] - hi[a];
-            let gap = below.max(above).max(0.0);
+            let gap = (lo[a] - c[a]).max(c[a] - hi[a]).max(0.0);
             let span = (c[a] - lo[a]).abs().max((c[a] - hi[a]).abs());
             dn += gap * gap;
             df += span * span;
         }
-        near.push(dn);
-        if df < far1 {
-            (far2, far1) = (far1, df);
-        } else if df < far2 {
-            far2 = df;
+        *near_j = dn;
+        if df < far2 {
+            if df < far1 {
+                (far2, far1) = (far1, df);
+            } else {
+                far2 = df;
+            }
         }
     }
     let limit = far2 * (1.0 + 1e-9);
@@ -379,12 +373,18 @@ fn assign(
         };
         let start = c * CHUNK;
         let mut candidates = Vec::with_capacity(k);
+        let mut near = Vec::with_capacity(k);
         let mut candidates_of = usize::MAX;
         let mut scan = |i: usize| {
             let block = i / BLOCK;
             if block != candidates_of {
                 let end = ((block + 1) * BLOCK).min(points.len());
-                block_candidates(&points[block * BLOCK..end], &soa, &mut candidates);
+                block_candidates(
+                    &points[block * BLOCK..end],
+                    &soa,
+                    &mut near,
+                    &mut candidates,
+                );
                 candidates_of = block;
             }
             nearest2_among(&points[i], &soa, &candidates)
@@ -627,7 +627,7 @@ mod tests {
                     .map(|_| [0, 1, 2].map(|a| corner[a] + size * rng.random::<f64>()))
                     .collect();
                 let mut cands = Vec::new();
-                block_candidates(&block, &soa, &mut cands);
+                block_candidates(&block, &soa, &mut Vec::new(), &mut cands);
                 for p in &block {
                     let (j, d1, d2nd) = nearest2_among(p, &soa, &cands);
                     assert_eq!((j, d1), brute_nearest(p, &centres));
