@@ -3,7 +3,8 @@ vs scikit-learn ``KMeans`` per node vs ``MiniBatchKMeans`` per node, at 1 and 2 
 
     OMP_WAIT_POLICY=PASSIVE python benches/peers_partition.py [--points 300000] [--quick]
 
-Prints one table: build time and the inertia of every level (sum of squared distances of
+Prints one table: build wall time, CPU time of all threads (the host is shared: wall time
+includes waiting for a core), and the inertia of every level (sum of squared distances of
 the points to their node centre; for "leaf q" to the nearest candidate of their leaf), with
 the ratio to scikit-learn's ``KMeans`` at the same thread count.
 """
@@ -46,9 +47,9 @@ def candidate_inertia(points: np.ndarray, leaf: np.ndarray, cand_LQ3: np.ndarray
 
 
 def srcloc_tree(points, branching, q, threads):
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     tree = PartitionTree.build(points, branching, q, seed=0, num_threads=threads)
-    seconds = time.perf_counter() - t0
+    seconds = (time.perf_counter() - t0, time.process_time() - c0)
     path = tree.path_of(points)
     labels, centres, flat = [], [], np.zeros(len(points), np.int64)
     for level, m in enumerate(branching):
@@ -62,7 +63,7 @@ def srcloc_tree(points, branching, q, threads):
 
 def sklearn_tree(points, branching, q, make):
     """The per-node recursion with a scikit-learn estimator ``make(k, seed)``."""
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     nodes = [np.arange(len(points))]
     labels, centres = [], []
     for m in branching:
@@ -86,7 +87,7 @@ def sklearn_tree(points, branching, q, make):
         sub = points[members]
         k = min(q, len(np.unique(sub, axis=0)))
         cand[lf, :k] = make(k, lf).fit(sub).cluster_centers_
-    seconds = time.perf_counter() - t0
+    seconds = (time.perf_counter() - t0, time.process_time() - c0)
     inertia = tree_inertia(points, labels, centres)
     inertia.append(candidate_inertia(points, labels[-1], cand))
     return seconds, inertia
@@ -132,14 +133,14 @@ def main() -> None:
         f"\n{len(points)} points (SUN3D office, {args.frames} frames fused at 1 cm), "
         f"tree {'x'.join(map(str, branching))} + q={args.q}\n"
     )
-    head = "| method | threads | build s | speed-up | " + " | ".join(
+    head = "| method | threads | wall s | CPU s | speed-up (wall) | " + " | ".join(
         f"inertia {lv} (ratio)" for lv in levels
     )
     print(head + " |")
-    print("|" + "---|" * (4 + len(levels)))
-    for name, threads, secs, inertia, (ref_s, ref_in) in rows:
+    print("|" + "---|" * (5 + len(levels)))
+    for name, threads, (wall, cpu), inertia, ((ref_wall, _), ref_in) in rows:
         cells = " | ".join(f"{v:.1f} ({v / r:.3f})" for v, r in zip(inertia, ref_in, strict=True))
-        print(f"| {name} | {threads} | {secs:.2f} | {ref_s / secs:.1f}x | {cells} |")
+        print(f"| {name} | {threads} | {wall:.2f} | {cpu:.2f} | {ref_wall / wall:.1f}x | {cells} |")
 
 
 if __name__ == "__main__":

@@ -28,6 +28,7 @@ import numpy as np
 import numpy.typing as npt
 
 from srcloc import _core
+from srcloc.errors import InputError
 
 __all__ = ["PartitionTree"]
 
@@ -60,11 +61,11 @@ class PartitionTree:
         branching = tuple(int(m) for m in np.atleast_1d(np.asarray(branching)))
         for name, value in (("leaf_centers", leaf_centers), ("seed", seed)):
             if int(value) < 0:
-                raise _input_error(name, f"must be >= 0, got {value}")
+                raise InputError(f"{name}: must be >= 0, got {value}")
         if any(m < 0 for m in branching):
-            raise _input_error("branching", f"must be positive, got {branching}")
+            raise InputError(f"branching: must be positive, got {branching}")
         if num_threads is not None and int(num_threads) < 1:
-            raise _input_error("num_threads", f"must be >= 1, got {num_threads}")
+            raise InputError(f"num_threads: must be >= 1, got {num_threads}")
         core = _core.PartitionTree.build(
             points_P3,
             list(branching),
@@ -151,15 +152,9 @@ class PartitionTree:
         """Centres of the nodes of ``level``, shape ``branching[:level + 1] + (3,)``, NaN
         for absent children."""
         if not 0 <= int(level) < self.n_levels:
-            raise _input_error("level", f"must be in [0, {self.n_levels}), got {level}")
+            raise InputError(f"level: must be in [0, {self.n_levels}), got {level}")
         flat = self._core.level_centers(int(level))
         return flat.reshape(self.branching[: int(level) + 1] + (3,))
 
     def __repr__(self) -> str:
         return f"PartitionTree(branching={self.branching}, n_leaves={self.n_leaves}, q={self.q})"
-
-
-def _input_error(arg: str, reason: str) -> Exception:
-    from srcloc.errors import InputError
-
-    return InputError(f"{arg}: {reason}")
