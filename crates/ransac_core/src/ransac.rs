@@ -325,15 +325,18 @@ fn sample_hypothesis(
         let solutions = p3p(&rays, &[points[0], points[1], points[2]]);
         let mut best: Option<(f64, usize)> = None;
         for (s, sol) in solutions.as_slice().iter().enumerate() {
+            // The fourth point first: the other three fit by construction, up to rounding.
             let mut worst = 0f64;
-            for j in 0..4 {
+            for j in [3, 0, 1, 2] {
                 let p_cam = Point3::from(sol.rotation * points[j] + sol.translation);
-                let Some(uv) = k.project(&p_cam) else {
-                    worst = f64::INFINITY;
+                let e2 = k.project(&p_cam).map_or(f64::INFINITY, |uv| {
+                    let [u, v] = corr.pixel(pick[j]);
+                    (uv.x - u).powi(2) + (uv.y - v).powi(2)
+                });
+                worst = worst.max(e2);
+                if worst >= tau2 {
                     break;
-                };
-                let [u, v] = corr.pixel(pick[j]);
-                worst = worst.max((uv.x - u).powi(2) + (uv.y - v).powi(2));
+                }
             }
             if worst < tau2 && best.is_none_or(|(b, _)| worst < b) {
                 best = Some((worst, s));

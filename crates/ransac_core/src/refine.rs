@@ -341,10 +341,14 @@ fn select_targets(
                     }
                     Target::Soft(sigma) => {
                         let (mut sum, mut total) = (Vector3::zeros(), 0.0);
+                        // Weights below e^-30 change nothing; skipping them saves the exp.
+                        let cutoff = e2_min + 60.0 * sigma * sigma;
                         for (x, e2) in cands.iter().zip(&e2s) {
-                            let w = (-(e2 - e2_min) / (2.0 * sigma * sigma)).exp();
-                            sum += Vector3::from(*x) * w;
-                            total += w;
+                            if *e2 < cutoff {
+                                let w = (-(e2 - e2_min) / (2.0 * sigma * sigma)).exp();
+                                sum += Vector3::from(*x) * w;
+                                total += w;
+                            }
                         }
                         (sum / total).into()
                     }
