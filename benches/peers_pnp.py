@@ -1,0 +1,127 @@
+"""srcloc.pnp.ransac vs OpenCV (AP3P, USAC) and PoseLib on the same synthetic problems.
+
+One run, one table: for each thread count, median / p90 wall time per call, the share of
+trials within 2 cm and 0.5°, median errors, and each time as a ratio to srcloc's on the same
+problems. Problems: `srcloc.pnp.synthetic_problem` (N = 4800, 30 % inliers). At q = 1 every
+solver gets the same one-to-one input; at q = 10 srcloc gets the one-to-many input and the
+one-to-one peers the candidate that reprojects best under the TRUE pose (an oracle
+reduction that favours them). Peers run 256 iterations, as srcloc runs h = 256.
+
+    python benches/peers_pnp.py --trials 50 --threads 1 2
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+import cv2  # noqa: E402
+import numpy as np  # noqa: E402
+import poselib  # noqa: E402
+
+from srcloc import pnp  # noqa: E402
+
+THRESHOLD_PX = 10.0
+ITERATIONS = 256
+
+
+def pose_errors(truth_44, found_44):
+    if found_44 is None:
+        return np.inf, np.inf
+    centre = lambda m: -m[:3, :3].T @ m[:3, 3]  # noqa: E731
+    dt = float(np.linalg.norm(centre(truth_44) - centre(found_44)))
+    cos = (np.trace(found_44[:3, :3] @ truth_44[:3, :3].T) - 1.0) / 2.0
+    return dt, float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
+
+
+def oracle_one_to_one(p):
+    cands, pixels, t = p["candidates_NQ3"], p["pixels_N2"], p["cam_from_world"]
+    cam = cands @ t[:3, :3].T + t[:3, 3]
+    uv = cam @ p["K_33"].T
+    err = np.linalg.norm(uv[..., :2] / uv[..., 2:3] - pixels[:, None], axis=-1)
+    err = np.where(np.isnan(err), np.inf, err)
+    return cands[np.arange(len(pixels)), np.argmin(err, axis=1)]
+
+
+def pose_44(rotation, translation):
+    m = np.eye(4)
+    m[:3, :3] = rotation
+    m[:3, 3] = np.ravel(translation)
+    return m
+
+
+def cv2_solver(flags):
+    def solve(points_N3, pixels_N2, K_33, threads):
+        cv2.setNumThreads(threads)
+        ok, rvec, tvec, _ = cv2.solvePnPRansac(
+            points_N3, pixels_N2, K_33, None, iterationsCount=ITERATIONS,
+            reprojectionError=THRESHOLD_PX, confidence=0.999, flags=flags,
+        )
+        return pose_44(cv2.Rodrigues(rvec)[0], tvec) if ok else None
+
+    return solve
+
+
+def poselib_solve(points_N3, pixels_N2, K_33, threads):
+    del threads  # PoseLib's RANSAC is single-threaded
+    camera = {"model": "PINHOLE", "width": 640, "height": 480,
+              "params": [K_33[0, 0], K_33[1, 1], K_33[0, 2], K_33[1, 2]]}
+    options = {"max_reproj_error": THRESHOLD_PX, "min_iterations": ITERATIONS,
+               "max_iterations": ITERATIONS}
+    pose, _ = poselib.estimate_absolute_pose(pixels_N2, points_N3, camera, options, {})
+    return pose_44(pose.R, pose.t)
+
+
+PEERS = {"cv2 AP3P": cv2_solver(cv2.SOLVEPNP_AP3P), "cv2 USAC": cv2_solver(cv2.USAC_DEFAULT),
+         "poselib": poselib_solve}
+
+
+def timed(fn, *args, **kwargs):
+    start = time.perf_counter()
+    out = fn(*args, **kwargs)
+    return out, (time.perf_counter() - start) * 1e3
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--trials", type=int, default=50)
+    parser.add_argument("--threads", type=int, nargs="+", default=[1, 2])
+    args = parser.parse_args()
+
+    problems = {q: [pnp.synthetic_problem(seed=s, q=q) for s in range(args.trials)]
+                for q in (1, 10)}
+    rows = []
+    for threads in args.threads:
+        for q, batch in problems.items():
+            runs: dict[str, list[tuple[float, float, float]]] = {}
+            for seed, p in enumerate(batch):
+                x, k, truth = p["pixels_N2"], p["K_33"], p["cam_from_world"]
+                cands = p["candidates_NQ3"][:, 0] if q == 1 else p["candidates_NQ3"]
+                est, ms = timed(pnp.ransac, x, cands, k, seed=seed, num_threads=threads)
+                runs.setdefault("srcloc", []).append((ms, *pose_errors(truth, est.cam_from_world)))
+                one = cands if q == 1 else oracle_one_to_one(p)
+                for name, solve in PEERS.items():
+                    found, ms = timed(solve, one, x, k, threads)
+                    runs.setdefault(name, []).append((ms, *pose_errors(truth, found)))
+            base = np.median([r[0] for r in runs["srcloc"]])
+            for name, r in runs.items():
+                ms, t, deg = np.array(r).T
+                rows.append((threads, q, name, np.median(ms), np.quantile(ms, 0.9),
+                             np.mean((t < 0.02) & (deg < 0.5)), np.median(t) * 100,
+                             np.median(deg), np.median(ms) / base))
+    print(f"srcloc.pnp peers: N = 4800, 30 % inliers, {args.trials} trials, "
+          f"{os.cpu_count()} CPUs, load {os.getloadavg()[0]:.1f}")
+    print("| threads | q | solver | median ms | p90 ms | ok (2 cm, 0.5°) | median cm | "
+          "median ° | time / srcloc |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for threads, q, name, med, p90, ok, t_cm, deg, ratio in rows:
+        input_kind = "" if q == 1 or name == "srcloc" else " (oracle 1:1)"
+        print(f"| {threads} | {q} | {name}{input_kind} | {med:.1f} | {p90:.1f} | {ok:.0%} | "
+              f"{t_cm:.2f} | {deg:.3f} | {ratio:.2f} |")
+
+
+if __name__ == "__main__":
+    main()
