@@ -48,10 +48,7 @@ fn candidate_rows(
         ));
     }
     let flat = arr.as_slice().map_err(|e| input_error(ARG, e))?;
-    let rows = flat
-        .chunks_exact(3)
-        .map(|c| [c[0], c[1], c[2]])
-        .collect();
+    let rows = flat.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect();
     Ok((rows, q))
 }
 
@@ -72,7 +69,10 @@ fn problem(
 
 fn at_least(value: i64, min: i64, arg: &str) -> PyResult<usize> {
     if value < min {
-        return Err(input_error(arg, format!("must be at least {min}, got {value}")));
+        return Err(input_error(
+            arg,
+            format!("must be at least {min}, got {value}"),
+        ));
     }
     Ok(value as usize)
 }
