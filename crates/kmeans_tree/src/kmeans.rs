@@ -224,9 +224,9 @@ fn box_dist2(p: &Point, (lo, hi): &(Point, Point)) -> f64 {
 }
 
 /// Fills `out` (one row of `width` values per block) with `f(block, row)`, in parallel for
-/// many blocks.
-fn per_block(out: &mut [f64], width: usize, f: impl Fn(usize, &mut [f64]) + Sync) {
-    if out.len() <= 64 * width {
+/// many blocks when `parallel`.
+fn per_block(out: &mut [f64], width: usize, parallel: bool, f: impl Fn(usize, &mut [f64]) + Sync) {
+    if !parallel || out.len() <= 64 * width {
         out.chunks_mut(width)
             .enumerate()
             .for_each(|(b, row)| f(b, row));
@@ -247,6 +247,7 @@ fn kmeans_pp(
     points: &[Point],
     weights: Option<&[f64]>,
     k: usize,
+    parallel: bool,
     rng: &mut ChaCha8Rng,
 ) -> Vec<Point> {
     let n = points.len();
@@ -279,7 +280,7 @@ fn kmeans_pp(
         let candidates: Vec<Point> = (0..trials)
             .map(|_| points[sample(|i| weight(weights, i) * closest[i], &block_pot, pot, n, rng)])
             .collect();
-        per_block(&mut trial_pot, trials, |b, row| {
+        per_block(&mut trial_pot, trials, parallel, |b, row| {
             for (t, cand) in candidates.iter().enumerate() {
                 row[t] = if box_dist2(cand, &boxes[b]) >= block_max[b] {
                     block_pot[b]
@@ -298,20 +299,29 @@ fn kmeans_pp(
         for b in 0..n_blocks {
             block_pot[b] = trial_pot[b * trials + best];
         }
-        closest
-            .par_chunks_mut(BLOCK)
-            .zip(block_max.par_iter_mut())
-            .enumerate()
-            .with_min_len(64)
-            .for_each(|(b, (closest, max))| {
-                if box_dist2(&chosen, &boxes[b]) < *max {
-                    let start = b * BLOCK;
-                    for (o, d) in closest.iter_mut().enumerate() {
-                        *d = d.min(dist2(&points[start + o], &chosen));
-                    }
-                    *max = closest.iter().copied().fold(0.0, f64::max);
+        let update = |(b, (closest, max)): (usize, (&mut [f64], &mut f64))| {
+            if box_dist2(&chosen, &boxes[b]) < *max {
+                let start = b * BLOCK;
+                for (o, d) in closest.iter_mut().enumerate() {
+                    *d = d.min(dist2(&points[start + o], &chosen));
                 }
-            });
+                *max = closest.iter().copied().fold(0.0, f64::max);
+            }
+        };
+        if parallel {
+            closest
+                .par_chunks_mut(BLOCK)
+                .zip(block_max.par_iter_mut())
+                .enumerate()
+                .with_min_len(64)
+                .for_each(update);
+        } else {
+            closest
+                .chunks_mut(BLOCK)
+                .zip(block_max.iter_mut())
+                .enumerate()
+                .for_each(update);
+        }
         centres.push(chosen);
     }
     centres
@@ -340,6 +350,14 @@ enum Step<'a> {
     },
 }
 
+/// Per point: its label, squared distance to its centre, and a lower bound on its distance
+/// to every other centre.
+struct PointState {
+    labels: Vec<u32>,
+    d2: Vec<f64>,
+    lower: Vec<f64>,
+}
+
 /// Labels every point with its nearest centre, writes the squared distances, and returns
 /// the new weighted sums per centre and the inertia.
 fn assign(
@@ -347,10 +365,10 @@ fn assign(
     weights: Option<&[f64]>,
     centres: &[Point],
     step: &Step<'_>,
-    labels: &mut [u32],
-    d2: &mut [f64],
-    lower: &mut [f64],
+    parallel: bool,
+    state: &mut PointState,
 ) -> (Vec<[f64; 4]>, f64) {
+    let PointState { labels, d2, lower } = state;
     let soa = Soa::new(centres);
     let k = centres.len();
     // The largest and second-largest centre movement: the bound of a point shrinks by the
@@ -428,8 +446,14 @@ fn assign(
         }
         part
     };
-    let parts: Vec<Partial> = if points.len() <= CHUNK {
-        vec![work((0, ((labels, d2), lower)))]
+    let parts: Vec<Partial> = if !parallel || points.len() <= CHUNK {
+        labels
+            .chunks_mut(CHUNK)
+            .zip(d2.chunks_mut(CHUNK))
+            .zip(lower.chunks_mut(CHUNK))
+            .enumerate()
+            .map(work)
+            .collect()
     } else {
         labels
             .par_chunks_mut(CHUNK)
@@ -466,7 +490,8 @@ fn half_gaps(centres: &[Point]) -> Vec<f64> {
 }
 
 /// Clusters `points` into at most `k` centres (fewer when there are fewer distinct points).
-/// `points` must be non-empty and finite, `weights` (if any) positive and finite.
+/// `points` must be non-empty and finite, `weights` (if any) positive and finite. With
+/// `parallel` the work on points is spread over the rayon pool; the result is the same.
 ///
 /// Lloyd's iterations with Hamerly's bounds: the same labels as a brute-force scan (and the
 /// queries) at every step, with far fewer distance computations once centres settle.
@@ -475,13 +500,16 @@ pub(crate) fn kmeans(
     weights: Option<&[f64]>,
     k: usize,
     stop: StopRule,
+    parallel: bool,
     rng: &mut ChaCha8Rng,
 ) -> Clustering {
     let n = points.len();
-    let mut centres = kmeans_pp(points, weights, k.min(n), rng);
-    let mut labels = vec![0u32; n];
-    let mut d2 = vec![0.0f64; n];
-    let mut lower = vec![0.0f64; n];
+    let mut centres = kmeans_pp(points, weights, k.min(n), parallel, rng);
+    let mut state = PointState {
+        labels: vec![0; n],
+        d2: vec![0.0; n],
+        lower: vec![0.0; n],
+    };
     let mut previous = f64::INFINITY;
     let mut moved = Vec::new();
     let mut iteration = 0;
@@ -496,15 +524,7 @@ pub(crate) fn kmeans(
                 moved: &moved,
             }
         };
-        let (sums, inertia) = assign(
-            points,
-            weights,
-            &centres,
-            &step,
-            &mut labels,
-            &mut d2,
-            &mut lower,
-        );
+        let (sums, inertia) = assign(points, weights, &centres, &step, parallel, &mut state);
         let converged = inertia <= 0.0 || (previous - inertia).abs() < stop.tol * previous;
         if converged || iteration == stop.max_iter {
             break inertia;
@@ -521,7 +541,7 @@ pub(crate) fn kmeans(
             }
         }
         if !empty.is_empty() {
-            reseed_from_farthest(points, &d2, &mut centres, &empty);
+            reseed_from_farthest(points, &state.d2, &mut centres, &empty);
         }
         moved = old
             .iter()
@@ -529,7 +549,7 @@ pub(crate) fn kmeans(
             .map(|(a, b)| dist2(a, b).sqrt())
             .collect();
     };
-    compact(centres, labels, inertia)
+    compact(centres, state.labels, inertia)
 }
 
 /// Moves each empty centre onto one of the points farthest from their centres (distinct
@@ -651,7 +671,14 @@ mod tests {
     fn labels_are_nearest_centres_and_inertia_matches() {
         let mut rng = ChaCha8Rng::seed_from_u64(1);
         let points: Vec<Point> = (0..10_000).map(|_| rng.random()).collect();
-        let c = kmeans(&points, None, 16, STOP, &mut ChaCha8Rng::seed_from_u64(5));
+        let c = kmeans(
+            &points,
+            None,
+            16,
+            STOP,
+            true,
+            &mut ChaCha8Rng::seed_from_u64(5),
+        );
         assert_eq!(c.centres.len(), 16);
         let mut inertia = 0.0;
         for (p, &l) in points.iter().zip(&c.labels) {
@@ -663,12 +690,34 @@ mod tests {
     }
 
     #[test]
+    fn parallel_and_sequential_agree_bit_for_bit() {
+        let mut rng = ChaCha8Rng::seed_from_u64(8);
+        let points: Vec<Point> = (0..20_000).map(|_| rng.random()).collect();
+        let weights: Vec<f64> = (0..points.len()).map(|i| 1.0 + (i % 5) as f64).collect();
+        let run = |parallel| {
+            let mut rng = ChaCha8Rng::seed_from_u64(2);
+            kmeans(&points, Some(&weights), 24, STOP, parallel, &mut rng)
+        };
+        let (a, b) = (run(true), run(false));
+        assert_eq!(a.centres, b.centres);
+        assert_eq!(a.labels, b.labels);
+        assert_eq!(a.inertia.to_bits(), b.inertia.to_bits());
+    }
+
+    #[test]
     fn duplicates_give_fewer_distinct_centres() {
         let points = vec![[1.0, 2.0, 3.0]; 50]
             .into_iter()
             .chain(vec![[4.0, 5.0, 6.0]; 30])
             .collect::<Vec<_>>();
-        let c = kmeans(&points, None, 10, STOP, &mut ChaCha8Rng::seed_from_u64(0));
+        let c = kmeans(
+            &points,
+            None,
+            10,
+            STOP,
+            false,
+            &mut ChaCha8Rng::seed_from_u64(0),
+        );
         assert_eq!(c.centres.len(), 2);
         assert_eq!(c.inertia, 0.0);
     }
@@ -681,6 +730,7 @@ mod tests {
             Some(&[3.0, 1.0]),
             1,
             STOP,
+            false,
             &mut ChaCha8Rng::seed_from_u64(0),
         );
         assert_eq!(c.centres, vec![[0.25, 0.0, 0.0]]);

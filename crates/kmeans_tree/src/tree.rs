@@ -283,15 +283,17 @@ impl PartitionTree {
         let mut level_centres = Vec::with_capacity(opts.branching.len());
         let mut level_inertia = Vec::with_capacity(opts.branching.len());
         for (level, &m) in opts.branching.iter().enumerate() {
+            // Few nodes: parallel inside each; many: one node per task (less synchronisation).
+            let inner = nodes.len() < 2 * rayon::current_num_threads();
             let clusterings: Vec<_> = nodes
                 .par_iter()
                 .map(|node| {
                     let mut rng = node_rng(opts.seed, level, node.slot);
                     if node.members.len() == points.len() {
-                        kmeans(&points, weights, m, stop, &mut rng)
+                        kmeans(&points, weights, m, stop, inner, &mut rng)
                     } else {
                         let (pts, ws) = gather(&node.members);
-                        kmeans(&pts, ws.as_deref(), m, stop, &mut rng)
+                        kmeans(&pts, ws.as_deref(), m, stop, inner, &mut rng)
                     }
                 })
                 .collect();
@@ -321,7 +323,7 @@ impl PartitionTree {
             .map(|node| {
                 let mut rng = node_rng(opts.seed, opts.branching.len(), node.slot);
                 let (pts, ws) = gather(&node.members);
-                kmeans(&pts, ws.as_deref(), q, stop, &mut rng)
+                kmeans(&pts, ws.as_deref(), q, stop, false, &mut rng)
             })
             .collect();
         let mut candidates = vec![[f64::NAN; 3]; nodes.len() * q];
