@@ -80,9 +80,11 @@ PEERS = {"cv2 AP3P": cv2_solver(cv2.SOLVEPNP_AP3P), "cv2 USAC": cv2_solver(cv2.U
 
 
 def timed(fn, *args, **kwargs):
-    start = time.perf_counter()
+    """Result, wall ms and process CPU ms (all threads): on a shared, loaded machine the
+    single-thread CPU time is the better estimate of the wall time on an idle one."""
+    start, cpu = time.perf_counter(), time.process_time()
     out = fn(*args, **kwargs)
-    return out, (time.perf_counter() - start) * 1e3
+    return out, ((time.perf_counter() - start) * 1e3, (time.process_time() - cpu) * 1e3)
 
 
 def main() -> None:
@@ -96,31 +98,31 @@ def main() -> None:
     rows = []
     for threads in args.threads:
         for q, batch in problems.items():
-            runs: dict[str, list[tuple[float, float, float]]] = {}
+            runs: dict[str, list[tuple[float, float, float, float]]] = {}
             for seed, p in enumerate(batch):
                 x, k, truth = p["pixels_N2"], p["K_33"], p["cam_from_world"]
                 cands = p["candidates_NQ3"][:, 0] if q == 1 else p["candidates_NQ3"]
                 est, ms = timed(pnp.ransac, x, cands, k, seed=seed, num_threads=threads)
-                runs.setdefault("srcloc", []).append((ms, *pose_errors(truth, est.cam_from_world)))
+                runs.setdefault("srcloc", []).append((*ms, *pose_errors(truth, est.cam_from_world)))
                 one = cands if q == 1 else oracle_one_to_one(p)
                 for name, solve in PEERS.items():
                     found, ms = timed(solve, one, x, k, threads)
-                    runs.setdefault(name, []).append((ms, *pose_errors(truth, found)))
+                    runs.setdefault(name, []).append((*ms, *pose_errors(truth, found)))
             base = np.median([r[0] for r in runs["srcloc"]])
             for name, r in runs.items():
-                ms, t, deg = np.array(r).T
+                ms, cpu, t, deg = np.array(r).T
                 rows.append((threads, q, name, np.median(ms), np.quantile(ms, 0.9),
-                             np.mean((t < 0.02) & (deg < 0.5)), np.median(t) * 100,
-                             np.median(deg), np.median(ms) / base))
+                             np.median(cpu), np.mean((t < 0.02) & (deg < 0.5)),
+                             np.median(t) * 100, np.median(deg), np.median(ms) / base))
     print(f"srcloc.pnp peers: N = 4800, 30 % inliers, {args.trials} trials, "
           f"{os.cpu_count()} CPUs, load {os.getloadavg()[0]:.1f}")
-    print("| threads | q | solver | median ms | p90 ms | ok (2 cm, 0.5°) | median cm | "
-          "median ° | time / srcloc |")
-    print("|---|---|---|---|---|---|---|---|---|")
-    for threads, q, name, med, p90, ok, t_cm, deg, ratio in rows:
+    print("| threads | q | solver | median ms | p90 ms | median CPU ms | ok (2 cm, 0.5°) | "
+          "median cm | median ° | time / srcloc |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    for threads, q, name, med, p90, cpu, ok, t_cm, deg, ratio in rows:
         input_kind = "" if q == 1 or name == "srcloc" else " (oracle 1:1)"
-        print(f"| {threads} | {q} | {name}{input_kind} | {med:.1f} | {p90:.1f} | {ok:.0%} | "
-              f"{t_cm:.2f} | {deg:.3f} | {ratio:.2f} |")
+        print(f"| {threads} | {q} | {name}{input_kind} | {med:.1f} | {p90:.1f} | {cpu:.1f} | "
+              f"{ok:.0%} | {t_cm:.2f} | {deg:.3f} | {ratio:.2f} |")
 
 
 if __name__ == "__main__":

@@ -59,6 +59,16 @@ impl P3pSolutions {
 /// Degenerate input (collinear world points, coincident points or bearings) yields no
 /// solution rather than NaN: every returned pose is finite.
 pub fn p3p(bearings: &[Vector3<f64>; 3], points: &[Vector3<f64>; 3]) -> P3pSolutions {
+    p3p_with(bearings, points, true)
+}
+
+/// [`p3p`] with the Gauss–Newton polish of the depths optional: RANSAC hypotheses only
+/// need pixel accuracy, which the closed form already has, and are refined later anyway.
+pub fn p3p_with(
+    bearings: &[Vector3<f64>; 3],
+    points: &[Vector3<f64>; 3],
+    polish: bool,
+) -> P3pSolutions {
     let mut out = P3pSolutions::empty();
     let [y1, y2, y3] = bearings;
     let [x1, x2, x3] = points;
@@ -169,7 +179,11 @@ pub fn p3p(bearings: &[Vector3<f64>; 3], points: &[Vector3<f64>; 3]) -> P3pSolut
             if !(l1 > 0.0 && l2 > 0.0 && l3 > 0.0) {
                 continue;
             }
-            let (l1, l2, l3) = refine_depths([l1, l2, l3], [a12, a13, a23], [b12, b13, b23]);
+            let (l1, l2, l3) = if polish {
+                refine_depths([l1, l2, l3], [a12, a13, a23], [b12, b13, b23])
+            } else {
+                (l1, l2, l3)
+            };
             let v1 = y1 * l1 - y2 * l2;
             let v2 = y1 * l1 - y3 * l3;
             let rotation = Matrix3::from_columns(&[v1, v2, v1.cross(&v2)]) * world_basis_inv;
@@ -372,6 +386,34 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn unpolished_solutions_are_within_a_micro_radian() {
+        let mut rng = ChaCha8Rng::seed_from_u64(8);
+        let mut worst = Vec::new();
+        for _ in 0..2000 {
+            let (r, t, bearings, points) = random_problem(&mut rng);
+            let best = p3p_with(&bearings, &points, false)
+                .as_slice()
+                .iter()
+                .map(|s| {
+                    (s.rotation - r)
+                        .abs()
+                        .max()
+                        .max((s.translation - t).abs().max())
+                })
+                .fold(f64::INFINITY, f64::min);
+            worst.push(best);
+        }
+        worst.sort_by(f64::total_cmp);
+        // Median and 99th percentile: ill-conditioned random triangles exist.
+        assert!(
+            worst[1000] < 1e-9 && worst[1980] < 1e-6,
+            "{} {}",
+            worst[1000],
+            worst[1980]
+        );
     }
 
     #[test]

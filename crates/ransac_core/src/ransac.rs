@@ -9,7 +9,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 
-use crate::p3p::p3p;
+use crate::p3p::p3p_with;
 use crate::refine::{RefineOptions, coarse_refine, refine_pose};
 use crate::score::{PackedScene, best_candidates, exact_score};
 use crate::{Correspondences, Intrinsics, RansacError};
@@ -192,7 +192,8 @@ pub fn refine(
     }
     let start = Instant::now();
     let mut estimate = in_pool(num_threads, || {
-        let refined = refine_pose(corr, k, cam_from_world, options);
+        let packed = PackedScene::new(corr);
+        let refined = refine_pose(corr, &packed, k, cam_from_world, options);
         let rounds = refined.as_ref().map_or(0, |r| r.rounds);
         let pose = refined.map(|r| orthonormalized(&r.cam_from_world));
         let mut estimate = Estimate::at(corr, k, pose, options.threshold_px);
@@ -263,11 +264,16 @@ fn run(corr: &Correspondences, k: &Intrinsics, options: &RansacOptions) -> Estim
             .iter()
             .take(options.local_optimization)
             .map(|&(i, _)| {
-                let p = coarse_refine(corr, k, &to_pose(i), options.threshold_px, 2);
-                (
-                    exact_score(&best_candidates(corr, k, &p), options.threshold_px),
-                    p,
-                )
+                let p = coarse_refine(corr, &packed, k, &to_pose(i), options.threshold_px, 2);
+                let r = *p.rotation.to_rotation_matrix().matrix();
+                let score = packed.score(
+                    k,
+                    &r,
+                    &p.translation.vector,
+                    options.threshold_px,
+                    f64::INFINITY,
+                );
+                (score.unwrap_or(f64::INFINITY), p)
             })
             .collect();
         pose = polished
@@ -276,7 +282,7 @@ fn run(corr: &Correspondences, k: &Intrinsics, options: &RansacOptions) -> Estim
             .map(|&(_, p)| p);
     }
     if let Some(p) = pose.filter(|_| options.refine_iters > 0) {
-        let refined = refine_pose(corr, k, &p, &options.refine_options());
+        let refined = refine_pose(corr, &packed, k, &p, &options.refine_options());
         stats.refine_iterations = refined.as_ref().map_or(0, |r| r.rounds);
         // Refinement only loses the pose if its inliers vanish; keep the hypothesis then.
         if let Some(r) = refined {
@@ -322,7 +328,7 @@ fn sample_hypothesis(
             Vector3::from(cands[rng.random_range(0..cands.len())])
         });
         let rays = [bearings[pick[0]], bearings[pick[1]], bearings[pick[2]]];
-        let solutions = p3p(&rays, &[points[0], points[1], points[2]]);
+        let solutions = p3p_with(&rays, &[points[0], points[1], points[2]], false);
         let mut best: Option<(f64, usize)> = None;
         for (s, sol) in solutions.as_slice().iter().enumerate() {
             // The fourth point first: the other three fit by construction, up to rounding.

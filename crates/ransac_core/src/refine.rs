@@ -3,12 +3,12 @@
 use nalgebra::{Isometry3, Matrix2x6, Matrix3, Matrix6, Vector2, Vector3, Vector6};
 use rayon::prelude::*;
 
-use crate::score::{CHUNK, Projector};
+use crate::score::{CHUNK, PackedScene, Projector};
 use crate::{Correspondences, Intrinsics, MAX_CANDIDATES, RansacError};
 
 /// Refinement stops once a round moves the pose by less than this (rad and scene units).
 pub const POSE_CHANGE_TOLERANCE: f64 = 1e-4;
-const LM_ITERATIONS: usize = 4;
+const LM_ITERATIONS: usize = 2;
 
 /// Options of [`refine_pose`].
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -226,6 +226,7 @@ enum Target {
 /// them to a soft (σ = `soft_px`) average of their candidates.
 pub fn refine_pose(
     corr: &Correspondences,
+    packed: &PackedScene,
     k: &Intrinsics,
     init: &Isometry3<f64>,
     options: &RefineOptions,
@@ -248,6 +249,7 @@ pub fn refine_pose(
         while stage_rounds < max_rounds && rounds < options.refine_iters {
             select_targets(
                 corr,
+                packed,
                 k,
                 &pose,
                 options.threshold_px,
@@ -278,6 +280,7 @@ pub fn refine_pose(
 /// into its basin, so that competing hypotheses can be compared after it.
 pub(crate) fn coarse_refine(
     corr: &Correspondences,
+    packed: &PackedScene,
     k: &Intrinsics,
     init: &Isometry3<f64>,
     threshold_px: f64,
@@ -288,6 +291,7 @@ pub(crate) fn coarse_refine(
     for _ in 0..rounds {
         select_targets(
             corr,
+            packed,
             k,
             &pose,
             threshold_px,
@@ -303,8 +307,10 @@ pub(crate) fn coarse_refine(
     pose
 }
 
+#[allow(clippy::too_many_arguments)] // internal; the buffers are reused across rounds
 fn select_targets(
     corr: &Correspondences,
+    packed: &PackedScene,
     k: &Intrinsics,
     pose: &Isometry3<f64>,
     threshold_px: f64,
@@ -314,13 +320,21 @@ fn select_targets(
 ) {
     let projector = Projector::new(k, pose);
     let tau2 = threshold_px * threshold_px;
+    // The f32 screen keeps every pixel that can be an inlier in exact f64 arithmetic.
+    let screen = (tau2 * (1.0 + 1e-3) + 1e-2) as f32;
+    let candidates: Vec<usize> = packed
+        .min_errors2(k, pose)
+        .iter()
+        .enumerate()
+        .filter_map(|(i, &e2)| (e2 < screen).then_some(i))
+        .collect();
     // Fixed chunks concatenated in order: the same targets whatever the thread count.
-    let chunks: Vec<Vec<([f64; 3], [f64; 2])>> = (0..corr.len().div_ceil(CHUNK))
-        .into_par_iter()
-        .map(|c| {
+    let chunks: Vec<Vec<([f64; 3], [f64; 2])>> = candidates
+        .par_chunks(CHUNK)
+        .map(|chunk| {
             let mut out = Vec::new();
             let mut e2s = [0.0; MAX_CANDIDATES];
-            for i in c * CHUNK..((c + 1) * CHUNK).min(corr.len()) {
+            for &i in chunk {
                 let pixel = corr.pixel(i);
                 let cands = corr.candidates(i);
                 let (mut e2_min, mut slot) = (f64::INFINITY, 0);
@@ -440,7 +454,8 @@ mod tests {
             Vector3::new(0.03, -0.02, 0.04),
             Vector3::new(0.01, 0.015, -0.01),
         ) * truth;
-        let refined = refine_pose(&corr, &k, &start, &RefineOptions::default()).unwrap();
+        let packed = PackedScene::new(&corr);
+        let refined = refine_pose(&corr, &packed, &k, &start, &RefineOptions::default()).unwrap();
         let angle = refined.cam_from_world.rotation.angle_to(&truth.rotation);
         let centre = |p: &Isometry3<f64>| p.inverse().translation.vector;
         let shift = (centre(&refined.cam_from_world) - centre(&truth)).norm();

@@ -39,6 +39,7 @@ struct PointBlock {
 /// The correspondences packed for [`PackedScene::score`].
 #[derive(Debug, Clone)]
 pub struct PackedScene {
+    n: usize,
     origin: Vector3<f64>,
     q: usize,
     pixels: Vec<PixelBlock>,
@@ -87,10 +88,42 @@ impl PackedScene {
             }
         }
         Self {
+            n,
             origin,
             q,
             pixels,
             points,
+        }
+    }
+
+    /// The soft outlier count of `x_cam = rotation · x + translation`, or `None` as soon
+    /// as it is certain to exceed `give_up_above` (the score only grows pixel by pixel).
+    fn kernel_args(
+        &self,
+        k: &Intrinsics,
+        rotation: &Matrix3<f64>,
+        translation: &Vector3<f64>,
+        threshold_px: f64,
+        give_up_above: f64,
+    ) -> KernelArgs<'_> {
+        // P = K [R | t + R·origin] acts on origin-relative points.
+        let t = translation + rotation * self.origin;
+        let kr = k.k * rotation;
+        let kt = k.k * t;
+        let mut p = [0f32; 12];
+        for r in 0..3 {
+            for c in 0..3 {
+                p[r * 4 + c] = kr[(r, c)] as f32;
+            }
+            p[r * 4 + 3] = kt[r] as f32;
+        }
+        KernelArgs {
+            p,
+            threshold: threshold_px as f32,
+            give_up_above,
+            q: self.q,
+            pixels: &self.pixels,
+            points: &self.points,
         }
     }
 
@@ -104,25 +137,7 @@ impl PackedScene {
         threshold_px: f64,
         give_up_above: f64,
     ) -> Option<f64> {
-        // P = K [R | t + R·origin] acts on origin-relative points.
-        let t = translation + rotation * self.origin;
-        let kr = k.k * rotation;
-        let kt = k.k * t;
-        let mut p = [0f32; 12];
-        for r in 0..3 {
-            for c in 0..3 {
-                p[r * 4 + c] = kr[(r, c)] as f32;
-            }
-            p[r * 4 + 3] = kt[r] as f32;
-        }
-        let args = KernelArgs {
-            p,
-            threshold: threshold_px as f32,
-            give_up_above,
-            q: self.q,
-            pixels: &self.pixels,
-            points: &self.points,
-        };
+        let args = self.kernel_args(k, rotation, translation, threshold_px, give_up_above);
         #[cfg(target_arch = "x86_64")]
         {
             if std::arch::is_x86_feature_detected!("avx512f") {
@@ -137,6 +152,31 @@ impl PackedScene {
             }
         }
         score_kernel(&args)
+    }
+
+    /// Per usable pixel, the f32 squared reprojection error of its best candidate: a fast
+    /// screen before exact f64 work (about 1e-4 px off for image-sized errors).
+    pub fn min_errors2(&self, k: &Intrinsics, cam_from_world: &Isometry3<f64>) -> Vec<f32> {
+        let rotation = *cam_from_world.rotation.to_rotation_matrix().matrix();
+        let args = self.kernel_args(k, &rotation, &cam_from_world.translation.vector, 1.0, 0.0);
+        let mut out = vec![f32::INFINITY; self.n];
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::arch::is_x86_feature_detected!("avx512f") {
+                // SAFETY: the CPU supports AVX-512F, checked just above.
+                unsafe { min_errors_avx512(&args, &mut out) };
+                return out;
+            }
+            if std::arch::is_x86_feature_detected!("avx2")
+                && std::arch::is_x86_feature_detected!("fma")
+            {
+                // SAFETY: the CPU supports AVX2 and FMA, checked just above.
+                unsafe { min_errors_avx2(&args, &mut out) };
+                return out;
+            }
+        }
+        min_error_kernel(&args, &mut out);
+        out
     }
 }
 
@@ -176,20 +216,7 @@ fn score_kernel(args: &KernelArgs) -> Option<f64> {
         .zip(args.points.chunks_exact(args.q))
         .enumerate()
     {
-        let mut best = [f32::INFINITY; LANES];
-        for pt in pts {
-            for l in 0..LANES {
-                let (x, y, z) = (pt.x[l], pt.y[l], pt.z[l]);
-                let u = p[0] * x + p[1] * y + p[2] * z + p[3];
-                let v = p[4] * x + p[5] * y + p[6] * z + p[7];
-                let w = p[8] * x + p[9] * y + p[10] * z + p[11];
-                let du = u - pix.u[l] * w;
-                let dv = v - pix.v[l] * w;
-                let e2 = (du * du + dv * dv) / (w * w);
-                let e2 = if w > MIN_DEPTH { e2 } else { f32::INFINITY };
-                best[l] = if e2 < best[l] { e2 } else { best[l] };
-            }
-        }
+        let best = block_min(p, pix, pts);
         for l in 0..LANES {
             let x = 0.5 * (best[l].sqrt() - tau);
             acc[l] += pix.weight[l] * sigmoid(x);
@@ -200,6 +227,52 @@ fn score_kernel(args: &KernelArgs) -> Option<f64> {
     }
     let total = lane_sum(&acc);
     (total <= args.give_up_above).then_some(total)
+}
+
+/// Per lane: the smallest squared reprojection error over the block's candidate slots.
+#[allow(clippy::needless_range_loop)]
+#[inline(always)]
+fn block_min(p: &[f32; 12], pix: &PixelBlock, pts: &[PointBlock]) -> [f32; LANES] {
+    let mut best = [f32::INFINITY; LANES];
+    for pt in pts {
+        for l in 0..LANES {
+            let (x, y, z) = (pt.x[l], pt.y[l], pt.z[l]);
+            let u = p[0] * x + p[1] * y + p[2] * z + p[3];
+            let v = p[4] * x + p[5] * y + p[6] * z + p[7];
+            let w = p[8] * x + p[9] * y + p[10] * z + p[11];
+            let du = u - pix.u[l] * w;
+            let dv = v - pix.v[l] * w;
+            let e2 = (du * du + dv * dv) / (w * w);
+            let e2 = if w > MIN_DEPTH { e2 } else { f32::INFINITY };
+            best[l] = if e2 < best[l] { e2 } else { best[l] };
+        }
+    }
+    best
+}
+
+#[inline(always)]
+fn min_error_kernel(args: &KernelArgs, out: &mut [f32]) {
+    for ((pix, pts), o) in args
+        .pixels
+        .iter()
+        .zip(args.points.chunks_exact(args.q))
+        .zip(out.chunks_mut(LANES))
+    {
+        let best = block_min(&args.p, pix, pts);
+        o.copy_from_slice(&best[..o.len()]);
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+fn min_errors_avx512(args: &KernelArgs, out: &mut [f32]) {
+    min_error_kernel(args, out)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+fn min_errors_avx2(args: &KernelArgs, out: &mut [f32]) {
+    min_error_kernel(args, out)
 }
 
 #[inline(always)]
