@@ -39,10 +39,10 @@ TEST_CONFIG = baselines.HlocConfig(max_keypoints=512)
 def split():
     if not FRAGMENT.is_dir():
         pytest.fail(f"{FRAGMENT}: the SUN3D sample is missing")
-    frames = [f.loaded() for f in read_frames(FRAGMENT)]
+    frames = read_frames(FRAGMENT)
     mapping = frames[::5]
     others = [f for i, f in enumerate(frames) if i % 5]
-    return mapping, others[::4]
+    return [f.loaded() for f in mapping], [f.loaded() for f in others[::4]]
 
 
 @pytest.fixture(scope="module")
@@ -120,26 +120,41 @@ def test_hloc_pose_is_poselib_on_the_depth_lifted_matches(hloc, hloc_results, sp
     assert reproj_px(res.cam_to_world) < 0.5 * reproj_px(mapping[i].cam_to_world)
 
 
-def test_nearest_frame_returns_a_mapping_pose(split, hloc_results):
+def test_nearest_frame_returns_a_mapping_pose(split):
     mapping, queries = split
-    results = baselines.nearest_frame_baseline(mapping, queries, num_threads=THREADS)
+    # Half resolution keeps the test fast; it retrieves as well as full resolution here.
+    results = baselines.nearest_frame_baseline(
+        mapping, queries, image_scale=0.5, num_threads=THREADS
+    )
     assert len(results) == len(queries)
-    for r, q, h in zip(results, queries, hloc_results, strict=True):
+    for r, q in zip(results, queries, strict=True):
         (best,) = r.retrieved
         assert np.array_equal(r.cam_to_world, mapping[best].cam_to_world)
         assert r.cam_to_world is not mapping[best].cam_to_world
-        t_cm, r_deg = pose_errors(r.cam_to_world, q.cam_to_world)
-        centre_gap_cm = 100 * np.linalg.norm(
-            mapping[best].cam_to_world[:3, 3] - q.cam_to_world[:3, 3]
-        )
-        assert t_cm == pytest.approx(centre_gap_cm)
-        # Same descriptor as the HLoc retrieval, so the same first-ranked frame.
-        assert best == h.retrieved[0]
-    # The retrieval is nearly the oracle: the median camera gap is within 1.5x of the gap to
-    # the truly nearest mapping camera (measured here: 0.89 vs 0.87 cm).
+        t_cm, _ = pose_errors(r.cam_to_world, q.cam_to_world)
+        gap = mapping[best].cam_to_world[:3, 3] - q.cam_to_world[:3, 3]
+        assert t_cm == pytest.approx(100 * np.linalg.norm(gap))
+    # The retrieval is nearly the oracle: the median camera gap is within 1.25x of the gap to
+    # the truly nearest mapping camera (measured here: equal, 0.89 cm; mean-pooling instead of
+    # the 4x4 grid picks a farther frame for some queries on this split's 40 queries).
     err = _errors(results, queries)
     oracle = [min(pose_errors(m.cam_to_world, q.cam_to_world)[0] for m in mapping) for q in queries]
-    assert np.median(err[:, 0]) <= 1.5 * np.median(oracle)
+    assert np.median(err[:, 0]) <= 1.25 * np.median(oracle)
+
+
+def test_half_resolution_keypoints_map_back_to_original_pixels(split):
+    image = split[0][0].image
+    full = baselines.extract_features(image, max_keypoints=1024).keypoints_N2.numpy()
+    half = baselines.extract_features(image, max_keypoints=256, image_scale=0.5)
+    assert half.size_wh == (image.shape[1], image.shape[0])
+    kp = half.keypoints_N2.numpy()
+    d = kp[:, None, :] - full[None, :, :]
+    nearest = np.argmin(np.linalg.norm(d, axis=2), axis=1)
+    offsets = d[np.arange(len(kp)), nearest]
+    close = np.linalg.norm(offsets, axis=1) < 2.0
+    assert close.mean() > 0.5
+    # A centre-convention slip (x/s instead of (x+0.5)/s-0.5) would shift every point 0.5 px.
+    assert np.all(np.abs(np.median(offsets[close], axis=0)) < 0.25)
 
 
 def test_query_without_matches_gets_no_pose(hloc, split):
@@ -181,5 +196,6 @@ def test_bad_inputs_raise_one_line_input_errors(split):
 def test_num_threads_is_restored(split):
     mapping, queries = split
     before = torch.get_num_threads()
-    baselines.nearest_frame_baseline(mapping[:1], queries[:1], num_threads=1)
+    tiny = Frame(mapping[0].image[:64, :64].copy(), None, mapping[0].K, np.eye(4), "tiny")
+    baselines.nearest_frame_baseline([tiny], [tiny], num_threads=1)
     assert torch.get_num_threads() == before

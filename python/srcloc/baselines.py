@@ -293,51 +293,61 @@ class HlocBaseline:
         out = self._matcher({"image0": side(q), "image1": side(m)})
         return out["matches"][0].numpy()
 
-    def localize(self, image: np.ndarray, K: np.ndarray, name: str = "") -> BaselineResult:
-        """Pose of one query image with intrinsics ``K`` (3, 3)."""
+    def retrieve(self, q: ImageFeatures) -> list[int]:
+        """Indices of the top-k mapping frames by global-descriptor similarity, best first."""
+        return _retrieve(q.global_D, self._global_FD, min(self.config.top_k, len(self._feats)))
+
+    def correspondences(
+        self, q: ImageFeatures, retrieved: Sequence[int]
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """The 2D–3D matches to the ``retrieved`` frames, pooled: (pixels_N2, points_N3)."""
+        pix, pts = [np.zeros((0, 2))], [np.zeros((0, 3))]
+        for i in retrieved:
+            pairs = self._match(q, self._feats[i])
+            xyz = self._points[i][pairs[:, 1]]
+            ok = np.isfinite(xyz[:, 0])
+            pix.append(q.keypoints_N2.numpy()[pairs[ok, 0]].astype(np.float64))
+            pts.append(xyz[ok])
+        return np.concatenate(pix), np.concatenate(pts)
+
+    def solve(
+        self, pixels_N2: np.ndarray, points_N3: np.ndarray, K: np.ndarray, size_wh: tuple[int, int]
+    ) -> tuple[np.ndarray | None, int]:
+        """PoseLib LO-RANSAC PnP: (cam_to_world or None, inlier count)."""
         import poselib
 
+        c = self.config
+        if len(pixels_N2) < max(4, c.min_inliers):
+            return None, 0
+        camera = {
+            "model": "PINHOLE",
+            "width": int(size_wh[0]),
+            "height": int(size_wh[1]),
+            "params": [K[0, 0], K[1, 1], K[0, 2], K[1, 2]],
+        }
+        ransac = {"max_reproj_error": float(c.threshold_px), "seed": int(c.ransac_seed)}
+        pose, info = poselib.estimate_absolute_pose(pixels_N2, points_N3, camera, ransac, {})
+        n_inliers = int(info.get("num_inliers", 0))
+        if n_inliers < c.min_inliers:
+            return None, n_inliers
+        cam_from_world = np.eye(4)
+        cam_from_world[:3, :4] = pose.Rt
+        return np.linalg.inv(cam_from_world), n_inliers
+
+    def localize(self, image: np.ndarray, K: np.ndarray, name: str = "") -> BaselineResult:
+        """Pose of one query image with intrinsics ``K`` (3, 3)."""
         K = np.asarray(K, dtype=np.float64)
         if K.shape != (3, 3) or not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
             raise InputError(f"K: must be a finite 3x3 pinhole matrix, got shape {K.shape}")
-        c = self.config
-        times: dict[str, float] = {}
         with _torch_threads(self.num_threads):
             t0 = time.perf_counter()
             q = self._extract(image, f"query {name!r}")
             t1 = time.perf_counter()
-            top = _retrieve(q.global_D, self._global_FD, min(c.top_k, len(self._feats)))
+            top = self.retrieve(q)
             t2 = time.perf_counter()
-            pix, pts = [], []
-            for i in top:
-                pairs = self._match(q, self._feats[i])
-                xyz = self._points[i][pairs[:, 1]]
-                ok = np.isfinite(xyz[:, 0])
-                pix.append(q.keypoints_N2.numpy()[pairs[ok, 0]].astype(np.float64))
-                pts.append(xyz[ok])
+            pixels_N2, points_N3 = self.correspondences(q, top)
             t3 = time.perf_counter()
-        pixels_N2, points_N3 = np.concatenate(pix), np.concatenate(pts)
-        cam_to_world, n_inliers = None, 0
-        if len(pixels_N2) >= max(4, c.min_inliers):
-            w, h = q.size_wh
-            camera = {
-                "model": "PINHOLE",
-                "width": w,
-                "height": h,
-                "params": [K[0, 0], K[1, 1], K[0, 2], K[1, 2]],
-            }
-            pose, info = poselib.estimate_absolute_pose(
-                pixels_N2,
-                points_N3,
-                camera,
-                {"max_reproj_error": float(c.threshold_px), "seed": int(c.ransac_seed)},
-                {},
-            )
-            n_inliers = int(info.get("num_inliers", 0))
-            if n_inliers >= c.min_inliers:
-                cam_from_world = np.eye(4)
-                cam_from_world[:3, :4] = pose.Rt
-                cam_to_world = np.linalg.inv(cam_from_world)
+        cam_to_world, n_inliers = self.solve(pixels_N2, points_N3, K, q.size_wh)
         t4 = time.perf_counter()
         times = {
             "extract": 1e3 * (t1 - t0),
