@@ -64,6 +64,8 @@ pub fn p3p(bearings: &[Vector3<f64>; 3], points: &[Vector3<f64>; 3]) -> P3pSolut
 
 /// [`p3p`] with the Gauss–Newton polish of the depths optional: RANSAC hypotheses only
 /// need pixel accuracy, which the closed form already has, and are refined later anyway.
+/// Always inlined so that callers compiled for AVX2 get it compiled for AVX2 too.
+#[inline(always)]
 pub fn p3p_with(
     bearings: &[Vector3<f64>; 3],
     points: &[Vector3<f64>; 3],
@@ -209,6 +211,22 @@ fn cofactors(m: &Matrix3<f64>) -> Matrix3<f64> {
     Matrix3::from_columns(&[c1.cross(&c2), c2.cross(&c0), c0.cross(&c1)])
 }
 
+/// Cube root from an exponent-bit guess and Newton steps (std's is a slow soft-float
+/// routine here); ~1e-13 relative, and the cubic root it seeds is Newton-polished anyway.
+#[inline(always)]
+fn fast_cbrt(x: f64) -> f64 {
+    if x == 0.0 || !x.is_finite() {
+        return x;
+    }
+    let a = x.abs();
+    // Dividing the biased exponent by three: within ~6 % of the root.
+    let mut y = f64::from_bits(a.to_bits() / 3 + 0x2A9F_7893_782D_A1CE);
+    for _ in 0..4 {
+        y -= (y - a / (y * y)) / 3.0;
+    }
+    y.copysign(x)
+}
+
 /// One real root of γ³ + b γ² + c γ + d, polished by Newton steps.
 fn cubic_real_root(b: f64, c: f64, d: f64) -> Option<f64> {
     let p = c - b * b / 3.0;
@@ -216,7 +234,7 @@ fn cubic_real_root(b: f64, c: f64, d: f64) -> Option<f64> {
     let disc = q * q / 4.0 + p * p * p / 27.0;
     let mut x = if disc > 0.0 {
         let sq = disc.sqrt();
-        (-0.5 * q + sq).cbrt() + (-0.5 * q - sq).cbrt() - b / 3.0
+        fast_cbrt(-0.5 * q + sq) + fast_cbrt(-0.5 * q - sq) - b / 3.0
     } else {
         // Three real roots (p < 0): the trigonometric form; any root will do.
         let arg = (1.5 * q / p * (-3.0 / p).sqrt()).clamp(-1.0, 1.0);
@@ -414,6 +432,17 @@ mod tests {
             worst[1000],
             worst[1980]
         );
+    }
+
+    #[test]
+    fn fast_cbrt_matches_std() {
+        for x in [1e-300, 1e-9, 0.3, 1.0, 2.0, 27.0, 1e12, 1e300] {
+            for v in [x, -x] {
+                let rel = (fast_cbrt(v) / v.cbrt() - 1.0).abs();
+                assert!(rel < 1e-12, "cbrt({v}) off by {rel:e}");
+            }
+        }
+        assert_eq!(fast_cbrt(0.0), 0.0);
     }
 
     #[test]

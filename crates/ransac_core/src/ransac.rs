@@ -217,7 +217,7 @@ fn run(corr: &Correspondences, k: &Intrinsics, options: &RansacOptions) -> Estim
         .collect();
     let samples: Vec<(Option<Hypothesis>, usize)> = (0..options.hypotheses)
         .into_par_iter()
-        .map(|i| sample_hypothesis(corr, k, &bearings, options, i as u64))
+        .map(|i| sample_dispatch(corr, k, &bearings, options, i as u64))
         .collect();
     let mut stats = Stats::default();
     for (h, tries) in &samples {
@@ -300,8 +300,39 @@ fn orthonormalized(pose: &Isometry3<f64>) -> Isometry3<f64> {
     pose
 }
 
+/// [`sample_hypothesis`] compiled for AVX2 where the CPU has it. Rust never contracts to
+/// FMA by itself and the math functions are the same, so both paths give identical bits.
+fn sample_dispatch(
+    corr: &Correspondences,
+    k: &Intrinsics,
+    bearings: &[Vector3<f64>],
+    options: &RansacOptions,
+    index: u64,
+) -> (Option<Hypothesis>, usize) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        #[target_feature(enable = "avx2,fma")]
+        fn avx2(
+            corr: &Correspondences,
+            k: &Intrinsics,
+            bearings: &[Vector3<f64>],
+            options: &RansacOptions,
+            index: u64,
+        ) -> (Option<Hypothesis>, usize) {
+            sample_hypothesis(corr, k, bearings, options, index)
+        }
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+        {
+            // SAFETY: the CPU supports AVX2 and FMA, checked just above.
+            return unsafe { avx2(corr, k, bearings, options, index) };
+        }
+    }
+    sample_hypothesis(corr, k, bearings, options, index)
+}
+
 /// Draws minimal sets for hypothesis `index` until one passes the 4-point check.
 /// Returns the pose (if any) and the number of sets drawn.
+#[inline(always)]
 fn sample_hypothesis(
     corr: &Correspondences,
     k: &Intrinsics,

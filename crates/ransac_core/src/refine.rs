@@ -8,7 +8,7 @@ use crate::{Correspondences, Intrinsics, MAX_CANDIDATES, RansacError};
 
 /// Refinement stops once a round moves the pose by less than this (rad and scene units).
 pub const POSE_CHANGE_TOLERANCE: f64 = 1e-4;
-const LM_ITERATIONS: usize = 2;
+const LM_ITERATIONS: usize = 4;
 
 /// Options of [`refine_pose`].
 #[derive(Debug, Clone, Copy, PartialEq)]
