@@ -77,7 +77,12 @@ def test_error_hierarchy():
     assert not issubclass(srcloc.ModelFileError, ValueError)
 
 
-CORE_ERROR_VARIANTS = {("ransac_core", "InvalidInput"): srcloc.InputError}
+CORE_ERROR_VARIANTS = {
+    ("ransac_core", "InvalidInput"): srcloc.InputError,
+    ("kmeans_tree", "InvalidInput"): srcloc.InputError,
+    ("kmeans_tree", "BadFile"): srcloc.ModelFileError,
+    ("kmeans_tree", "Io"): OSError,
+}
 
 
 @pytest.mark.parametrize(("core", "variant"), sorted(CORE_ERROR_VARIANTS))
