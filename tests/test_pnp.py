@@ -95,6 +95,8 @@ def test_deterministic_for_a_seed_whatever_the_thread_count(problem):
         np.testing.assert_array_equal(a.cam_from_world, other.cam_from_world)
         np.testing.assert_array_equal(a.inliers, other.inliers)
         assert a.score == other.score and a.stats["samples_drawn"] == other.stats["samples_drawn"]
+    big = pnp.ransac(*args, seed=2**64 - 1, num_threads=np.int64(2))
+    assert big.cam_from_world is not None
     d = pnp.ransac(*args, seed=4)
     assert d.stats["samples_drawn"] != a.stats["samples_drawn"]
 
@@ -203,6 +205,14 @@ def test_every_bad_input_names_its_argument(problem):
     _bad(pnp.ransac, "num_threads", x, c, k, num_threads=0)
     _bad(pnp.ransac, "soft_px", x, c, k, soft_px=-1.0)
     _bad(pnp.ransac, "max_sample_tries", x, c, k, max_sample_tries=0)
+    # Wrong types and absurd sizes are input errors too, not OverflowError/TypeError/OOM.
+    _bad(pnp.ransac, "hypotheses", x, c, k, hypotheses=2**21)
+    _bad(pnp.ransac, "hypotheses", x, c, k, hypotheses=2**70)
+    _bad(pnp.ransac, "hypotheses", x, c, k, hypotheses=2.5)
+    _bad(pnp.ransac, "num_threads", x, c, k, num_threads=10**6)
+    _bad(pnp.ransac, "refine_iters", x, c, k, refine_iters=10**9)
+    _bad(pnp.ransac, "threshold_px", x, c, k, threshold_px="10")
+    _bad(pnp.ransac, "seed", x, c, k, seed=2**64)
     not_rigid = np.eye(4)
     not_rigid[0, 0] = 2.0
     _bad(pnp.refine, "cam_from_world", x, c, k, not_rigid)

@@ -35,6 +35,26 @@ pub struct RansacOptions {
     pub num_threads: Option<usize>,
 }
 
+/// Bounds of [`RansacOptions`].
+pub const MAX_HYPOTHESES: usize = 1 << 20;
+pub const MAX_SAMPLE_TRIES: usize = 1 << 20;
+pub const MAX_THREADS: usize = 1024;
+
+pub(crate) fn in_range(
+    arg: &'static str,
+    value: usize,
+    min: usize,
+    max: usize,
+) -> Result<(), RansacError> {
+    if value < min || value > max {
+        return Err(RansacError::invalid(
+            arg,
+            format!("must be in {min}..={max}, got {value}"),
+        ));
+    }
+    Ok(())
+}
+
 impl Default for RansacOptions {
     fn default() -> Self {
         Self {
@@ -52,20 +72,16 @@ impl Default for RansacOptions {
 
 impl RansacOptions {
     pub fn validate(&self) -> Result<(), RansacError> {
-        if self.hypotheses == 0 {
-            return Err(RansacError::invalid("hypotheses", "must be at least 1"));
-        }
-        if self.max_sample_tries == 0 {
-            return Err(RansacError::invalid(
-                "max_sample_tries",
-                "must be at least 1",
-            ));
-        }
-        if self.num_threads == Some(0) {
-            return Err(RansacError::invalid(
-                "num_threads",
-                "must be at least 1 (or None)",
-            ));
+        // Upper bounds keep a typo from allocating or spinning without end.
+        in_range("hypotheses", self.hypotheses, 1, MAX_HYPOTHESES)?;
+        in_range(
+            "max_sample_tries",
+            self.max_sample_tries,
+            1,
+            MAX_SAMPLE_TRIES,
+        )?;
+        if let Some(n) = self.num_threads {
+            in_range("num_threads", n, 1, MAX_THREADS)?;
         }
         self.refine_options().validate()
     }
@@ -184,11 +200,8 @@ pub fn refine(
     num_threads: Option<usize>,
 ) -> Result<Estimate, RansacError> {
     options.validate()?;
-    if num_threads == Some(0) {
-        return Err(RansacError::invalid(
-            "num_threads",
-            "must be at least 1 (or None)",
-        ));
+    if let Some(n) = num_threads {
+        in_range("num_threads", n, 1, MAX_THREADS)?;
     }
     let start = Instant::now();
     let mut estimate = in_pool(num_threads, || {
@@ -547,6 +560,27 @@ mod tests {
                 ..d
             }),
             "max_sample_tries"
+        );
+        assert_eq!(
+            arg(RansacOptions {
+                hypotheses: MAX_HYPOTHESES + 1,
+                ..d
+            }),
+            "hypotheses"
+        );
+        assert_eq!(
+            arg(RansacOptions {
+                num_threads: Some(MAX_THREADS + 1),
+                ..d
+            }),
+            "num_threads"
+        );
+        assert_eq!(
+            arg(RansacOptions {
+                refine_iters: crate::refine::MAX_REFINE_ITERS + 1,
+                ..d
+            }),
+            "refine_iters"
         );
     }
 }

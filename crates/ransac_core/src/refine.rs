@@ -32,8 +32,12 @@ impl Default for RefineOptions {
     }
 }
 
+/// Most refinement rounds accepted.
+pub const MAX_REFINE_ITERS: usize = 10_000;
+
 impl RefineOptions {
     pub fn validate(&self) -> Result<(), RansacError> {
+        crate::ransac::in_range("refine_iters", self.refine_iters, 0, MAX_REFINE_ITERS)?;
         if !(self.threshold_px.is_finite() && self.threshold_px > 0.0) {
             return Err(RansacError::invalid(
                 "threshold_px",

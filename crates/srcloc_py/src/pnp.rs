@@ -67,19 +67,34 @@ fn problem(
     Ok((corr, k))
 }
 
-fn at_least(value: i64, min: i64, arg: &str) -> PyResult<usize> {
-    if value < min {
+/// An integer argument ≥ `min`; wrong types and out-of-range values are `InputError`s.
+fn int_arg(obj: &Bound<'_, PyAny>, min: u64, arg: &str) -> PyResult<u64> {
+    let value: i128 = obj
+        .extract()
+        .map_err(|_| input_error(arg, format!("must be an integer, got {obj}")))?;
+    if value < min as i128 || value > u64::MAX as i128 {
         return Err(input_error(
             arg,
-            format!("must be at least {min}, got {value}"),
+            format!("must be an integer in {min}..={}, got {value}", u64::MAX),
         ));
     }
-    Ok(value as usize)
+    Ok(value as u64)
 }
 
-fn threads(num_threads: Option<i64>) -> PyResult<Option<usize>> {
+fn count_arg(obj: &Bound<'_, PyAny>, min: u64, arg: &str) -> PyResult<usize> {
+    // The cores bound counts far below usize::MAX; saturate and let them say so.
+    Ok(usize::try_from(int_arg(obj, min, arg)?).unwrap_or(usize::MAX))
+}
+
+fn float_arg(obj: &Bound<'_, PyAny>, arg: &str) -> PyResult<f64> {
+    obj.extract()
+        .map_err(|_| input_error(arg, format!("must be a number, got {obj}")))
+}
+
+fn threads(num_threads: Option<&Bound<'_, PyAny>>) -> PyResult<Option<usize>> {
     num_threads
-        .map(|n| at_least(n, 1, "num_threads"))
+        .filter(|n| !n.is_none())
+        .map(|n| count_arg(n, 1, "num_threads"))
         .transpose()
 }
 
@@ -124,23 +139,23 @@ fn pnp_ransac<'py>(
     pixels_N2: &Bound<'py, PyAny>,
     candidates: &Bound<'py, PyAny>,
     K_33: &Bound<'py, PyAny>,
-    hypotheses: i64,
-    threshold_px: f64,
-    refine_iters: i64,
-    seed: i64,
-    num_threads: Option<i64>,
-    soft_px: f64,
-    max_sample_tries: i64,
-    local_optimization: i64,
+    hypotheses: &Bound<'py, PyAny>,
+    threshold_px: &Bound<'py, PyAny>,
+    refine_iters: &Bound<'py, PyAny>,
+    seed: &Bound<'py, PyAny>,
+    num_threads: Option<&Bound<'py, PyAny>>,
+    soft_px: &Bound<'py, PyAny>,
+    max_sample_tries: &Bound<'py, PyAny>,
+    local_optimization: &Bound<'py, PyAny>,
 ) -> PyResult<Bound<'py, PyDict>> {
     let options = RansacOptions {
-        hypotheses: at_least(hypotheses, 1, "hypotheses")?,
-        threshold_px,
-        refine_iters: at_least(refine_iters, 0, "refine_iters")?,
-        soft_px,
-        seed: at_least(seed, 0, "seed")? as u64,
-        max_sample_tries: at_least(max_sample_tries, 1, "max_sample_tries")?,
-        local_optimization: at_least(local_optimization, 0, "local_optimization")?,
+        hypotheses: count_arg(hypotheses, 1, "hypotheses")?,
+        threshold_px: float_arg(threshold_px, "threshold_px")?,
+        refine_iters: count_arg(refine_iters, 0, "refine_iters")?,
+        soft_px: float_arg(soft_px, "soft_px")?,
+        seed: int_arg(seed, 0, "seed")?,
+        max_sample_tries: count_arg(max_sample_tries, 1, "max_sample_tries")?,
+        local_optimization: count_arg(local_optimization, 0, "local_optimization")?,
         num_threads: threads(num_threads)?,
     };
     options.validate().map_err(from_ransac)?;
@@ -162,15 +177,15 @@ fn pnp_refine<'py>(
     candidates: &Bound<'py, PyAny>,
     K_33: &Bound<'py, PyAny>,
     cam_from_world: &Bound<'py, PyAny>,
-    threshold_px: f64,
-    refine_iters: i64,
-    soft_px: f64,
-    num_threads: Option<i64>,
+    threshold_px: &Bound<'py, PyAny>,
+    refine_iters: &Bound<'py, PyAny>,
+    soft_px: &Bound<'py, PyAny>,
+    num_threads: Option<&Bound<'py, PyAny>>,
 ) -> PyResult<Bound<'py, PyDict>> {
     let options = RefineOptions {
-        threshold_px,
-        refine_iters: at_least(refine_iters, 0, "refine_iters")?,
-        soft_px,
+        threshold_px: float_arg(threshold_px, "threshold_px")?,
+        refine_iters: count_arg(refine_iters, 0, "refine_iters")?,
+        soft_px: float_arg(soft_px, "soft_px")?,
     };
     options.validate().map_err(from_ransac)?;
     let num_threads = threads(num_threads)?;
@@ -187,18 +202,18 @@ fn pnp_refine<'py>(
 #[pyo3(signature = (seed, inlier_ratio, q, scene_seed, noise_px))]
 fn pnp_synthetic_problem<'py>(
     py: Python<'py>,
-    seed: i64,
-    inlier_ratio: f64,
-    q: i64,
-    scene_seed: i64,
-    noise_px: f64,
+    seed: &Bound<'py, PyAny>,
+    inlier_ratio: &Bound<'py, PyAny>,
+    q: &Bound<'py, PyAny>,
+    scene_seed: &Bound<'py, PyAny>,
+    noise_px: &Bound<'py, PyAny>,
 ) -> PyResult<Bound<'py, PyDict>> {
     let options = SyntheticOptions {
-        seed: at_least(seed, 0, "seed")? as u64,
-        inlier_ratio,
-        q: at_least(q, 1, "q")?,
-        scene_seed: at_least(scene_seed, 0, "scene_seed")? as u64,
-        noise_px,
+        seed: int_arg(seed, 0, "seed")?,
+        inlier_ratio: float_arg(inlier_ratio, "inlier_ratio")?,
+        q: count_arg(q, 1, "q")?,
+        scene_seed: int_arg(scene_seed, 0, "scene_seed")?,
+        noise_px: float_arg(noise_px, "noise_px")?,
     };
     let p = py
         .detach(|| synthetic_problem(&options))
