@@ -206,6 +206,7 @@ pub fn p3p_with(
 }
 
 /// Column i is column (i+1) × column (i+2): the cofactor matrix of a 3×3 matrix.
+#[inline(always)]
 fn cofactors(m: &Matrix3<f64>) -> Matrix3<f64> {
     let (c0, c1, c2) = (m.column(0), m.column(1), m.column(2));
     Matrix3::from_columns(&[c1.cross(&c2), c2.cross(&c0), c0.cross(&c1)])
@@ -228,6 +229,7 @@ fn fast_cbrt(x: f64) -> f64 {
 }
 
 /// One real root of γ³ + b γ² + c γ + d, polished by Newton steps.
+#[inline(always)]
 fn cubic_real_root(b: f64, c: f64, d: f64) -> Option<f64> {
     let p = c - b * b / 3.0;
     let q = (2.0 * b * b * b - 9.0 * b * c) / 27.0 + d;
@@ -253,6 +255,7 @@ fn cubic_real_root(b: f64, c: f64, d: f64) -> Option<f64> {
 
 /// The two eigenvectors of a symmetric 3×3 matrix of rank ≤ 2 for its non-zero
 /// eigenvalues σ1, σ2 (|σ1| ≥ |σ2|).
+#[inline(always)]
 fn eigen_known_zero(m: &Matrix3<f64>) -> Option<(Vector3<f64>, Vector3<f64>, f64, f64)> {
     // Characteristic polynomial σ (σ² + p1 σ + p0) since one eigenvalue is zero.
     let p1 = -m.trace();
@@ -278,6 +281,7 @@ fn eigen_known_zero(m: &Matrix3<f64>) -> Option<(Vector3<f64>, Vector3<f64>, f64
 }
 
 /// Roots of a τ² + b τ + c = 0 in the cancellation-free form; a double root once.
+#[inline(always)]
 fn quadratic_roots(a: f64, b: f64, c: f64) -> [Option<f64>; 2] {
     // Slightly negative discriminants are a double root blurred by rounding.
     const TOLERANCE: f64 = 1e-12;
