@@ -1,9 +1,8 @@
 //! Inlier re-selection + Levenberg–Marquardt on the reprojection error over SE(3).
 
 use nalgebra::{Isometry3, Matrix2x6, Matrix3, Matrix6, Vector2, Vector3, Vector6};
-use rayon::prelude::*;
 
-use crate::score::{CHUNK, PackedScene, Projector};
+use crate::score::{PackedScene, Projector};
 use crate::{Correspondences, Intrinsics, MAX_CANDIDATES, RansacError};
 
 /// Refinement stops once a round moves the pose by less than this (rad and scene units).
@@ -326,59 +325,48 @@ fn select_targets(
     let tau2 = threshold_px * threshold_px;
     // The f32 screen keeps every pixel that can be an inlier in exact f64 arithmetic.
     let screen = (tau2 * (1.0 + 1e-3) + 1e-2) as f32;
-    let candidates: Vec<usize> = packed
-        .min_errors2(k, pose)
-        .iter()
-        .enumerate()
-        .filter_map(|(i, &e2)| (e2 < screen).then_some(i))
-        .collect();
-    // Fixed chunks concatenated in order: the same targets whatever the thread count.
-    let chunks: Vec<Vec<([f64; 3], [f64; 2])>> = candidates
-        .par_chunks(CHUNK)
-        .map(|chunk| {
-            let mut out = Vec::new();
-            let mut e2s = [0.0; MAX_CANDIDATES];
-            for &i in chunk {
-                let pixel = corr.pixel(i);
-                let cands = corr.candidates(i);
-                let (mut e2_min, mut slot) = (f64::INFINITY, 0);
-                for (s, x) in cands.iter().enumerate() {
-                    e2s[s] = projector.error2(x, &pixel);
-                    if e2s[s] < e2_min {
-                        (e2_min, slot) = (e2s[s], s);
-                    }
-                }
-                if e2_min >= tau2 {
-                    continue;
-                }
-                let point = match target {
-                    Target::Best => cands[slot],
-                    Target::Centroid => {
-                        let sum: Vector3<f64> = cands.iter().map(|c| Vector3::from(*c)).sum();
-                        (sum / cands.len() as f64).into()
-                    }
-                    Target::Soft(sigma) => {
-                        let (mut sum, mut total) = (Vector3::zeros(), 0.0);
-                        // Weights below e^-30 change nothing; skipping them saves the exp.
-                        let cutoff = e2_min + 60.0 * sigma * sigma;
-                        for (x, e2) in cands.iter().zip(&e2s) {
-                            if *e2 < cutoff {
-                                let w = (-(e2 - e2_min) / (2.0 * sigma * sigma)).exp();
-                                sum += Vector3::from(*x) * w;
-                                total += w;
-                            }
-                        }
-                        (sum / total).into()
-                    }
-                };
-                out.push((point, pixel));
-            }
-            out
-        })
-        .collect();
     points.clear();
     pixels.clear();
-    for (point, pixel) in chunks.into_iter().flatten() {
+    // After the screen this is ~10 µs of work, so it runs on this thread: a parallel join
+    // per round costs more than it saves, and on a shared host it can stall on a
+    // descheduled worker (measured: 2 threads twice as slow as 1).
+    let mut e2s = [0.0; MAX_CANDIDATES];
+    for (i, &screened) in packed.min_errors2(k, pose).iter().enumerate() {
+        if screened >= screen {
+            continue;
+        }
+        let pixel = corr.pixel(i);
+        let cands = corr.candidates(i);
+        let (mut e2_min, mut slot) = (f64::INFINITY, 0);
+        for (s, x) in cands.iter().enumerate() {
+            e2s[s] = projector.error2(x, &pixel);
+            if e2s[s] < e2_min {
+                (e2_min, slot) = (e2s[s], s);
+            }
+        }
+        if e2_min >= tau2 {
+            continue;
+        }
+        let point = match target {
+            Target::Best => cands[slot],
+            Target::Centroid => {
+                let sum: Vector3<f64> = cands.iter().map(|c| Vector3::from(*c)).sum();
+                (sum / cands.len() as f64).into()
+            }
+            Target::Soft(sigma) => {
+                let (mut sum, mut total) = (Vector3::zeros(), 0.0);
+                // Weights below e^-30 change nothing; skipping them saves the exp.
+                let cutoff = e2_min + 60.0 * sigma * sigma;
+                for (x, e2) in cands.iter().zip(&e2s) {
+                    if *e2 < cutoff {
+                        let w = (-(e2 - e2_min) / (2.0 * sigma * sigma)).exp();
+                        sum += Vector3::from(*x) * w;
+                        total += w;
+                    }
+                }
+                (sum / total).into()
+            }
+        };
         points.push(point);
         pixels.push(pixel);
     }
