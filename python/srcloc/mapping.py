@@ -63,6 +63,7 @@ class MapConfig:
     crop: tuple[int, int] = (40, 56)
     lr: float = 1e-3
     label_smoothing: float = 0.1
+    ema_decay: float = 0.98
     bf16: bool = True
     aug_views: int = 6
     scale_range: tuple[float, float] = (0.7, 1.5)
@@ -91,6 +92,7 @@ class MapConfig:
         need(len(self.crop) == 2 and min(self.crop) >= 4, "crop", "(rows, cols) >= 4 cells")
         need(self.lr > 0, "lr", "must be > 0")
         need(0 <= self.label_smoothing < 1, "label_smoothing", "must be in [0, 1)")
+        need(0 <= self.ema_decay < 1, "ema_decay", "must be in [0, 1)")
         need(self.aug_views >= 0, "aug_views", "must be >= 0")
         need(0 < self.scale_range[0] <= self.scale_range[1], "scale_range", "0 < low <= high")
         need(self.rotation_deg >= 0 and self.brightness >= 0, "rotation_deg", "must be >= 0")
@@ -363,6 +365,10 @@ def train_classifier(
             ) from exc
     net.train()
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
+    # Few steps at a high learning rate make the weights swing from batch to batch (measured:
+    # held-out accuracy 0.31 → 0.004 → 0.22 within 100 steps); an exponential moving average
+    # of the weights is what gets evaluated and returned.
+    ema = copy.deepcopy(net) if cfg.ema_decay > 0 else net
     log: dict[str, list] = {
         "step": [],
         "loss": [],
@@ -384,6 +390,11 @@ def train_classifier(
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
+            if ema is not net:
+                decay = min(cfg.ema_decay, (1 + step) / (10 + step))
+                with torch.no_grad():
+                    for p_ema, p in zip(ema.parameters(), net.parameters(), strict=True):
+                        p_ema.lerp_(p.detach(), 1.0 - decay)
             loss_value = float(loss.detach())
             with torch.no_grad():
                 pred = torch.stack([lg.argmax(1) for lg in logits], 1)
@@ -399,14 +410,14 @@ def train_classifier(
             out_of_time = cfg.time_budget_s is not None and elapsed > cfg.time_budget_s
             if has_holdout and (step % cfg.eval_every == 0 or last or out_of_time):
                 eval_acc = evaluate_pool(
-                    net, pool.holdout_feats, pool.holdout_paths, pool.leaf_id_table, cfg.bf16
+                    ema, pool.holdout_feats, pool.holdout_paths, pool.leaf_id_table, cfg.bf16
                 )
                 log["eval_step"].append(step)
                 log["eval_acc"].append(eval_acc)
                 bar.set_postfix(loss=f"{loss_value:.3f}", acc=f"{acc:.2f}", held=f"{eval_acc:.2f}")
                 if eval_acc > best_acc:
                     best_acc, bad_evals = eval_acc, 0
-                    best_state = copy.deepcopy(net.state_dict())
+                    best_state = copy.deepcopy(ema.state_dict())
                 else:
                     bad_evals += 1
                 if bad_evals >= cfg.patience:
@@ -418,10 +429,10 @@ def train_classifier(
     finally:
         bar.close()
     if best_state is not None:
-        net.load_state_dict(best_state)
-    net.eval()
+        ema.load_state_dict(best_state)
+    ema.eval()
     log["best_eval_acc"] = [best_acc] if best_state is not None else []
-    return net, log
+    return ema, log
 
 
 def _load_init(path: str | os.PathLike) -> dict[str, torch.Tensor]:
