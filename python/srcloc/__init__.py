@@ -6,7 +6,7 @@ import os
 # torch/sklearn 3-25x slower than 1 thread (measured); this must be set before torch loads.
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
-from srcloc import _core  # noqa: E402
+from srcloc import _core, partition, pnp  # noqa: E402
 from srcloc.errors import (  # noqa: E402
     DataError,
     InputError,
@@ -24,6 +24,8 @@ __all__ = [
     "NotImplementedYetError",
     "SrclocError",
     "__version__",
+    "partition",
+    "pnp",
 ]
 
 # The pipeline entry points load torch; import them on first use so `import srcloc` stays fast.
@@ -31,7 +33,11 @@ _LAZY = {
     "MapConfig": "srcloc.mapping",
     "map_scene": "srcloc.mapping",
     "SceneModel": "srcloc.scene_model",
+    "evaluate": "srcloc.evaluation",
+    "Localization": "srcloc.localize",
+    "LocalizeConfig": "srcloc.localize",
 }
+_LAZY_MODULES = {"data", "localize", "mapping", "models", "evaluation", "baselines"}
 
 
 def __getattr__(name: str):
@@ -39,4 +45,8 @@ def __getattr__(name: str):
         import importlib
 
         return getattr(importlib.import_module(_LAZY[name]), name)
+    if name in _LAZY_MODULES:
+        import importlib
+
+        return importlib.import_module(f"srcloc.{name}")
     raise AttributeError(f"module 'srcloc' has no attribute {name!r}")

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from srcloc.errors import InputError
-from srcloc.evaluate import Report, camera_centres_plot, pose_errors, rows_from_estimates
+from srcloc.evaluation import Report, camera_centres_plot, pose_errors, rows_from_estimates
 from srcloc.fileio import atomic_write
 
 
