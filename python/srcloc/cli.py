@@ -3,11 +3,15 @@
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from collections.abc import Callable, Sequence
+from pathlib import Path
+
+import numpy as np
 
 import srcloc
-from srcloc.errors import NotImplementedYetError, SrclocError
+from srcloc.errors import DataError, InputError, NotImplementedYetError, SrclocError
 
 EXIT_ERROR = 1
 EXIT_USAGE = 2
@@ -21,26 +25,46 @@ def _map_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("dataset", help="dataset spec: frames:DIR, 7scenes:ROOT/SCENE, ace:DIR, ...")
     p.add_argument("--shots", type=int, default=20, help="number of mapping frames (default 20)")
     p.add_argument("-o", "--output", required=True, help="scene model file to write")
+    p.add_argument("--steps", type=int, help="classifier training steps (default: MapConfig)")
+    p.add_argument("--init", help="classifier initialisation file from `srcloc pretrain`")
+    _common_args(p)
+
+
+def _common_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument("--threads", type=int, help="CPU threads (default: all)")
 
 
 def _localize_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("model", help="scene model file (.srcloc)")
     p.add_argument("images", nargs="+", help="query images")
-    p.add_argument("--intrinsics", help="camera-intrinsics.txt (3x3) of the query camera")
+    p.add_argument(
+        "--intrinsics",
+        required=True,
+        help="the query camera's intrinsics file: a 3x3 K or one focal length",
+    )
+    _common_args(p)
 
 
 def _eval_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("model", help="scene model file (.srcloc)")
-    p.add_argument("dataset", help="dataset spec of the query frames")
+    p.add_argument("dataset", help="dataset spec of the query frames (its test split)")
+    p.add_argument("-o", "--output", help="folder for report.json, report.csv and cameras.png")
+    _common_args(p)
 
 
 def _pretrain_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("datasets", nargs="+", help="dataset specs of the pre-training scenes")
     p.add_argument("-o", "--output", required=True, help="initialisation file to write")
+    p.add_argument("--shots", type=int, default=20, help="frames per scene (default 20)")
+    p.add_argument("--outer-steps", type=int, default=300, help="Reptile outer steps")
+    _common_args(p)
 
 
 def _demo_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--data", help='a real "frames" folder instead of the synthetic scene')
+    p.add_argument("-o", "--output", default="srcloc-demo", help="output folder (srcloc-demo)")
+    _common_args(p)
 
 
 def _bench_args(p: argparse.ArgumentParser) -> None:
@@ -64,9 +88,174 @@ def _not_implemented(name: str) -> Callable[[argparse.Namespace], int]:
     return run
 
 
+def _threads(args: argparse.Namespace) -> None:
+    if args.threads is not None:
+        if args.threads < 1:
+            raise InputError(f"--threads: must be >= 1, got {args.threads}")
+        import torch
+
+        torch.set_num_threads(args.threads)
+
+
+def _emit(args: argparse.Namespace, payload: dict, text: str) -> None:
+    print(json.dumps(payload, indent=2) if args.json else text)
+
+
+def _cmd_map(args: argparse.Namespace) -> int:
+    from srcloc.data import few_shot
+    from srcloc.mapping import MapConfig, map_scene
+    from srcloc.specs import open_dataset
+
+    _threads(args)
+    dataset = open_dataset(args.dataset)
+    shots = few_shot(dataset.train, args.shots)
+    overrides = {"steps": args.steps} if args.steps is not None else {}
+    config = MapConfig(
+        seed=args.seed,
+        num_threads=args.threads,
+        init_path=args.init,
+        progress=not args.json,
+        **overrides,
+    )
+    model = map_scene(shots, config)
+    model.save(args.output)
+    info = {
+        "model": args.output,
+        "frames": len(shots),
+        "bytes": Path(args.output).stat().st_size,
+        "holdout_leaf_accuracy": model.info.get("holdout_leaf_accuracy"),
+        "seconds": model.info.get("timings", {}).get("total_s"),
+    }
+    _emit(args, info, "\n".join(f"{k:24}{v}" for k, v in info.items()))
+    return 0
+
+
+def _read_image(path: str) -> np.ndarray:
+    from PIL import Image, UnidentifiedImageError
+
+    try:
+        with Image.open(path) as image:
+            return np.asarray(image.convert("RGB"))
+    except (OSError, UnidentifiedImageError) as exc:
+        raise DataError(f"{path}: missing or not an image ({type(exc).__name__})") from None
+
+
+def _cmd_localize(args: argparse.Namespace) -> int:
+    from srcloc.data.readers import load_intrinsics_file
+    from srcloc.localize import LocalizeConfig
+    from srcloc.scene_model import SceneModel
+
+    _threads(args)
+    images = [_read_image(p) for p in args.images]  # all checked before any work
+    model = SceneModel.load(args.model)
+    config = LocalizeConfig(seed=args.seed, num_threads=args.threads)
+    results = []
+    for path, image in zip(args.images, images, strict=True):
+        K = load_intrinsics_file(args.intrinsics, size=image.shape[:2])
+        loc = model.localize(image, K, config)
+        results.append(
+            {
+                "image": path,
+                "cam_to_world": None if loc.cam_to_world is None else loc.cam_to_world.tolist(),
+                "n_inliers": loc.n_inliers,
+                "timings_ms": loc.timings_ms,
+            }
+        )
+    text = "\n".join(
+        f"{r['image']}: "
+        + (
+            "no pose"
+            if r["cam_to_world"] is None
+            else f"{r['n_inliers']} inliers, camera at "
+            + " ".join(f"{row[3]:.3f}" for row in r["cam_to_world"][:3])
+            + " m"
+        )
+        for r in results
+    )
+    _emit(args, {"results": results}, text)
+    return 0
+
+
+def _cmd_eval(args: argparse.Namespace) -> int:
+    from srcloc.evaluation import camera_centres_plot, evaluate
+    from srcloc.localize import LocalizeConfig
+    from srcloc.scene_model import SceneModel
+    from srcloc.specs import open_dataset
+
+    _threads(args)
+    model = SceneModel.load(args.model)
+    dataset = open_dataset(args.dataset)
+    report = evaluate(
+        model,
+        dataset.test,
+        LocalizeConfig(seed=args.seed, num_threads=args.threads),
+        progress=not args.json,
+    )
+    if args.output:
+        out = Path(args.output)
+        out.mkdir(parents=True, exist_ok=True)
+        report.to_json(out / "report.json")
+        report.to_csv(out / "report.csv")
+        by_name = {f.name: f for f in dataset.test}
+        camera_centres_plot(
+            out / "cameras.png",
+            [by_name[r.name].cam_to_world for r in report.rows],
+            [None if r.cam_to_world is None else np.asarray(r.cam_to_world) for r in report.rows],
+            title=args.dataset,
+        )
+    _emit(args, report.summary(), report.table())
+    return 0
+
+
+def _cmd_pretrain(args: argparse.Namespace) -> int:
+    from srcloc.data import few_shot
+    from srcloc.mapping import MapConfig, reptile
+    from srcloc.specs import open_dataset
+
+    _threads(args)
+    scenes = [few_shot(open_dataset(spec).train, args.shots) for spec in args.datasets]
+    config = MapConfig(seed=args.seed, num_threads=args.threads, progress=not args.json)
+    reptile(scenes, config, outer_steps=args.outer_steps, out_path=args.output, seed=args.seed)
+    _emit(args, {"init": args.output, "scenes": len(scenes)}, f"wrote {args.output}")
+    return 0
+
+
+def _cmd_demo(args: argparse.Namespace) -> int:
+    from srcloc.demo import run_demo
+    from srcloc.localize import LocalizeConfig
+    from srcloc.mapping import MapConfig
+
+    _threads(args)
+    result = run_demo(
+        args.data,
+        args.output,
+        map_config=MapConfig(seed=args.seed, num_threads=args.threads, progress=not args.json),
+        localize_config=LocalizeConfig(seed=args.seed, num_threads=args.threads),
+        seed=args.seed,
+        progress=not args.json,
+    )
+    summary = {
+        **result.report.summary(),
+        "mapping_s": result.mapping_s,
+        "model_bytes": result.model_bytes,
+        "output": str(result.out_dir),
+    }
+    text = (
+        f"{result.report.table()}\nmapping           {result.mapping_s:.1f} s"
+        f"\nmodel file        {result.model_bytes / 1e6:.1f} MB"
+        f"\nwrote             {result.out_dir}/report.json, report.csv, cameras.png"
+    )
+    _emit(args, summary, text)
+    return 0
+
+
 def _commands() -> dict[str, Callable[[argparse.Namespace], int]]:
     """The implemented subcommands; the rest say so instead of pretending."""
-    return {name: _not_implemented(name) for name in SUBCOMMANDS}
+    commands = {name: _not_implemented(name) for name in SUBCOMMANDS}
+    commands.update(
+        map=_cmd_map, localize=_cmd_localize, eval=_cmd_eval, pretrain=_cmd_pretrain, demo=_cmd_demo
+    )
+    return commands
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -40,6 +40,7 @@ class FrameResult:
     r_err_deg: float
     n_inliers: int
     timings_ms: dict[str, float] = field(default_factory=dict)
+    cam_to_world: list[list[float]] | None = None  # the estimate, None when no pose
 
     @property
     def found(self) -> bool:
@@ -208,5 +209,33 @@ def rows_from_estimates(
         names, cam_to_world_est, cam_to_world_gt, n_inliers, timings_ms, strict=True
     ):
         t_cm, r_deg = (math.inf, math.inf) if est is None else pose_errors(est, gt)
-        rows.append(FrameResult(name, t_cm, r_deg, int(n), dict(times)))
+        estimate = None if est is None else np.asarray(est, dtype=np.float64).tolist()
+        rows.append(FrameResult(name, t_cm, r_deg, int(n), dict(times), estimate))
     return rows
+
+
+def evaluate(
+    model, frames: Sequence, config=None, *, progress: bool = True, skip_mapping_frames: bool = True
+) -> Report:
+    """Localize every query frame with `model` and compare with its ground-truth pose.
+
+    Frames the model was mapped from are left out (by name) unless `skip_mapping_frames`
+    is False, so a sequence can be both the mapping source and the query set.
+    """
+    from tqdm.auto import tqdm
+
+    mapped = set(model.info.get("frame_names", ())) if skip_mapping_frames else set()
+    queries = [f for f in frames if f.name not in mapped]
+    if not queries:
+        raise InputError("frames: no query frames left after leaving out the mapping frames")
+    rows = []
+    for frame in tqdm(queries, desc="localize", unit="query", disable=not progress):
+        loc = model.localize(frame.image, frame.K, config)
+        t_cm, r_deg = (
+            pose_errors(loc.cam_to_world, frame.cam_to_world) if loc.found else (math.inf, math.inf)
+        )
+        estimate = None if loc.cam_to_world is None else np.asarray(loc.cam_to_world).tolist()
+        rows.append(
+            FrameResult(frame.name, t_cm, r_deg, loc.n_inliers, dict(loc.timings_ms), estimate)
+        )
+    return Report(rows)

@@ -206,5 +206,23 @@ class SceneModel:
     def n_leaves(self) -> int:
         return int(self.leaf_candidates.shape[0])
 
+    # -- localization --------------------------------------------------------------------------
+
+    def localize(self, image_HW3: np.ndarray, K_33: np.ndarray, config=None):
+        """Pose of one query image: a :class:`srcloc.localize.Localization`.
+
+        The extractor and classifier are built on the first call and kept for the next ones.
+        """
+        from srcloc.localize import Localizer
+
+        localizer = self.__dict__.get("_localizer")
+        if localizer is None:
+            localizer = self.__dict__["_localizer"] = Localizer(self)
+        return localizer.localize(image_HW3, K_33, config)
+
+    def localize_many(self, images, K_33: np.ndarray, config=None) -> list:
+        """:meth:`localize` for each image of a sequence (one K for all)."""
+        return [self.localize(image, K_33, config) for image in images]
+
 
 __all__ = ["FORMAT_VERSION", "SceneModel"]

@@ -1,0 +1,84 @@
+"""`srcloc demo`: map a scene from a few frames, localize the others, show the errors.
+
+Without data it renders the built-in synthetic room (no files, no network); with a real
+"frames" folder it maps from every 5th frame and queries the rest.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from srcloc.errors import InputError
+
+SYNTHETIC_MAPPING_FRAMES = 20
+SYNTHETIC_QUERY_FRAMES = 60
+# Query phases sit between mapping phases without coinciding with any of them.
+SYNTHETIC_QUERY_OFFSET = 0.37
+REAL_MAPPING_STRIDE = 5
+
+
+@dataclass
+class DemoResult:
+    report: object  # srcloc.evaluation.Report
+    mapping_s: float
+    model_bytes: int
+    out_dir: Path
+
+
+def demo_frames(data: str | None, seed: int = 0) -> tuple[list, list]:
+    """(mapping frames, query frames) of the synthetic room or of a real frames folder."""
+    if data is None:
+        from srcloc.data import synthetic
+
+        mapping = synthetic.make_frames(SYNTHETIC_MAPPING_FRAMES, seed=seed)
+        queries = synthetic.make_frames(
+            SYNTHETIC_QUERY_FRAMES, seed=seed, offset=SYNTHETIC_QUERY_OFFSET
+        )
+        for q in queries:
+            q.name = f"query-{q.name}"
+        return mapping, queries
+    from srcloc.data import read_frames
+
+    frames = read_frames(data)
+    if len(frames) < 2 * REAL_MAPPING_STRIDE:
+        raise InputError(f"--data {data}: needs at least {2 * REAL_MAPPING_STRIDE} frames")
+    mapping = frames[::REAL_MAPPING_STRIDE]
+    names = {f.name for f in mapping}
+    return mapping, [f for f in frames if f.name not in names]
+
+
+def run_demo(
+    data: str | None = None,
+    out_dir: str | Path = "srcloc-demo",
+    map_config=None,
+    localize_config=None,
+    seed: int = 0,
+    progress: bool = True,
+) -> DemoResult:
+    from srcloc.evaluation import camera_centres_plot, evaluate
+    from srcloc.mapping import MapConfig, map_scene
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    mapping, queries = demo_frames(data, seed)
+    t0 = time.perf_counter()
+    model = map_scene(mapping, map_config or MapConfig(seed=seed, progress=progress))
+    mapping_s = time.perf_counter() - t0
+    model_path = out / "scene.srcloc"
+    model.save(model_path)
+    report = evaluate(model, queries, localize_config, progress=progress)
+    report.to_json(out / "report.json")
+    report.to_csv(out / "report.csv")
+    estimates = {r.name: r.cam_to_world for r in report.rows}
+    camera_centres_plot(
+        out / "cameras.png",
+        [q.cam_to_world for q in queries],
+        [None if estimates[q.name] is None else np.asarray(estimates[q.name]) for q in queries],
+        [m.cam_to_world for m in mapping],
+        title=f"srcloc demo: {'synthetic room' if data is None else data}",
+    )
+    return DemoResult(report, mapping_s, model_path.stat().st_size, out)

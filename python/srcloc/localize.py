@@ -1,0 +1,139 @@
+"""Localization: query image → dense features → leaf per grid pixel → one-to-many RANSAC pose."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from srcloc.errors import InputError
+
+GRID_STRIDE = 8
+
+
+@dataclass
+class LocalizeConfig:
+    """Options of one query. `max_pixels` keeps only the most confident grid pixels."""
+
+    hypotheses: int = 256
+    threshold_px: float = 10.0
+    refine_iters: int = 20
+    max_pixels: int | None = None
+    seed: int = 0
+    num_threads: int | None = None
+
+    def validate(self) -> LocalizeConfig:
+        if self.max_pixels is not None and self.max_pixels < 4:
+            raise InputError(f"max_pixels: must be >= 4 or None, got {self.max_pixels}")
+        return self
+
+
+@dataclass
+class Localization:
+    """The pose of one query, or `cam_to_world is None` when none was found."""
+
+    cam_to_world: np.ndarray | None
+    inliers: np.ndarray  # (N,) bool over the grid pixels used
+    n_inliers: int
+    score: float
+    timings_ms: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def found(self) -> bool:
+        return self.cam_to_world is not None
+
+
+def grid_pixels(height: int, width: int) -> np.ndarray:
+    """(H/8 · W/8, 2) pixel centres of the 1/8 grid, x = 4 + 8j, y = 4 + 8i, row-major."""
+    ys, xs = np.meshgrid(
+        np.arange(height // GRID_STRIDE) * GRID_STRIDE + GRID_STRIDE / 2,
+        np.arange(width // GRID_STRIDE) * GRID_STRIDE + GRID_STRIDE / 2,
+        indexing="ij",
+    )
+    return np.stack([xs.ravel(), ys.ravel()], axis=1)
+
+
+def to_working_size(
+    image_HW3: np.ndarray, K_33: np.ndarray, size_hw: tuple[int, int]
+) -> tuple[np.ndarray, np.ndarray]:
+    """Resize the query to the model's working size; K is scaled with the image."""
+    image = np.asarray(image_HW3)
+    if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
+        raise InputError(f"image: expected (H, W, 3) uint8, got {image.dtype} {image.shape}")
+    K = np.asarray(K_33, dtype=np.float64)
+    if K.shape != (3, 3):
+        raise InputError(f"K: must have shape (3, 3), got {K.shape}")
+    h, w = image.shape[:2]
+    if (h, w) == tuple(size_hw):
+        return image, K
+    import cv2
+
+    sx, sy = size_hw[1] / w, size_hw[0] / h
+    interpolation = cv2.INTER_AREA if sx < 1 else cv2.INTER_LINEAR
+    resized = cv2.resize(image, (size_hw[1], size_hw[0]), interpolation=interpolation)
+    # Pixel centres scale about the image corner: x' + 0.5 = s (x + 0.5).
+    scale = np.array([[sx, 0.0, 0.5 * sx - 0.5], [0.0, sy, 0.5 * sy - 0.5], [0.0, 0.0, 1.0]])
+    return resized, scale @ K
+
+
+class Localizer:
+    """The networks of one SceneModel, built once and reused for every query."""
+
+    def __init__(self, model) -> None:
+        self.extractor = model.extractor()
+        self.classifier = model.classifier()
+        self.leaf_id_table = model.leaf_id_table
+        self.leaf_candidates = model.leaf_candidates
+        self.image_size = tuple(int(v) for v in model.info["image_size"])
+
+    def localize(
+        self, image_HW3: np.ndarray, K_33: np.ndarray, config: LocalizeConfig | None = None
+    ) -> Localization:
+        """Pose of one query image (see DESIGN.md §1 "Localization")."""
+        import torch
+
+        from srcloc import pnp
+
+        cfg = (config or LocalizeConfig()).validate()
+        t0 = time.perf_counter()
+        image, K = to_working_size(image_HW3, K_33, self.image_size)
+        if cfg.num_threads:
+            torch.set_num_threads(cfg.num_threads)
+        features = self.extractor.extract(image)
+        t1 = time.perf_counter()
+        leaf_BHW, prob_BHW, _ = self.classifier.predict(features[None], self.leaf_id_table)
+        leaf = leaf_BHW[0].numpy().ravel()
+        prob = prob_BHW[0].numpy().ravel()
+        t2 = time.perf_counter()
+        pixels = grid_pixels(*image.shape[:2])
+        keep = np.flatnonzero(leaf >= 0)
+        if cfg.max_pixels is not None and keep.size > cfg.max_pixels:
+            keep = np.sort(keep[np.argsort(-prob[keep], kind="stable")[: cfg.max_pixels]])
+        estimate = pnp.ransac(
+            pixels[keep],
+            self.leaf_candidates[leaf[keep]],
+            K,
+            hypotheses=cfg.hypotheses,
+            threshold_px=cfg.threshold_px,
+            refine_iters=cfg.refine_iters,
+            seed=cfg.seed,
+            num_threads=cfg.num_threads,
+        )
+        t3 = time.perf_counter()
+        cam_to_world = (
+            None if estimate.cam_from_world is None else np.linalg.inv(estimate.cam_from_world)
+        )
+        timings = {
+            "extractor": 1e3 * (t1 - t0),
+            "classifier": 1e3 * (t2 - t1),
+            "ransac": 1e3 * (t3 - t2),
+            "total": 1e3 * (time.perf_counter() - t0),
+        }
+        return Localization(
+            cam_to_world,
+            np.asarray(estimate.inliers),
+            int(estimate.n_inliers),
+            float(estimate.score),
+            timings,
+        )

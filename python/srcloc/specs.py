@@ -1,0 +1,76 @@
+"""Dataset specs of the command line: ``KIND:PATH`` → the frames to map from and to query."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+from srcloc.errors import InputError
+
+KINDS = {
+    "frames": 'a "frames" folder (7-Scenes sequence, SUN3D/3DMatch sample): frames:DIR',
+    "7scenes": "original 7-Scenes layout: 7scenes:ROOT/SCENE",
+    "12scenes": "12-Scenes layout: 12scenes:ROOT/SCENE",
+    "cambridge": "Cambridge Landmarks with DSAC++ rendered depth: cambridge:ROOT/SCENE",
+    "ace": "ACE/DSAC* layout (rgb/ poses/ calibration/ depth/): ace:DIR",
+    "synthetic": "the built-in synthetic room: synthetic or synthetic:SEED",
+}
+
+
+@dataclass
+class Dataset:
+    """`train` is what mapping may draw its few shots from; `test` the query frames.
+
+    A single sequence (frames:, synthetic) has no split: both are the whole sequence and
+    evaluation leaves out the frames the model was mapped from.
+    """
+
+    spec: str
+    train: list
+    test: list
+    few_shot_count: int | None = None
+
+
+def parse_spec(spec: str) -> tuple[str, str]:
+    kind, sep, path = spec.partition(":")
+    if kind not in KINDS or (not sep and kind != "synthetic"):
+        known = "; ".join(KINDS.values())
+        raise InputError(f"dataset spec {spec!r}: expected KIND:PATH with KIND one of: {known}")
+    return kind, path
+
+
+def _root_and_scene(kind: str, path: str) -> tuple[Path, str]:
+    p = Path(path)
+    if not p.name or str(p.parent) in ("", "."):
+        raise InputError(f"dataset spec {kind}:{path}: expected {kind}:ROOT/SCENE")
+    return p.parent, p.name
+
+
+def open_dataset(spec: str) -> Dataset:
+    from srcloc import data
+
+    kind, path = parse_spec(spec)
+    if kind == "frames":
+        frames = data.read_frames(path)
+        return Dataset(spec, frames, frames)
+    if kind == "synthetic":
+        from srcloc.data import synthetic
+
+        try:
+            seed = int(path or 0)
+        except ValueError:
+            raise InputError(f"dataset spec {spec!r}: SEED must be an integer") from None
+        frames = synthetic.make_frames(synthetic.DEMO_FRAMES, seed=seed)
+        return Dataset(spec, frames, frames)
+    if kind == "ace":
+        ace = data.AceLayout(path)
+        return Dataset(spec, ace.split("train"), ace.split("test"))
+    root, scene = _root_and_scene(kind, path)
+    reader = {
+        "7scenes": data.SevenScenes,
+        "12scenes": data.TwelveScenes,
+        "cambridge": data.Cambridge,
+    }[kind](root, scene)
+    return Dataset(
+        spec, reader.split("train"), reader.split("test"), getattr(reader, "few_shot_count", None)
+    )

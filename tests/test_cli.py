@@ -1,0 +1,77 @@
+"""CLI smoke tests through subprocess: bad arguments and corrupt inputs give one-line errors."""
+
+import subprocess
+import sys
+
+import pytest
+
+SUN3D = "../shared/data/sun3d-office/fragment-1-rgbd-frames"
+
+
+def _cli(*args: str, cwd=None) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "srcloc.cli", *args],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=cwd,
+    )
+
+
+def _one_line_error(result: subprocess.CompletedProcess, code: int, *fragments: str) -> None:
+    assert result.returncode == code, result.stderr
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1, result.stderr  # no traceback
+    for fragment in fragments:
+        assert fragment in lines[0]
+
+
+def test_unknown_dataset_kind(tmp_path):
+    result = _cli("map", "nonsense:foo", "-o", str(tmp_path / "m.srcloc"))
+    _one_line_error(result, 1, "dataset spec 'nonsense:foo'", "frames:DIR")
+    assert not (tmp_path / "m.srcloc").exists()
+
+
+def test_missing_frames_folder(tmp_path):
+    result = _cli("map", f"frames:{tmp_path / 'nowhere'}", "-o", str(tmp_path / "m.srcloc"))
+    _one_line_error(result, 1, "nowhere", "not a folder")
+
+
+def test_missing_and_corrupt_model_files(tmp_path):
+    _one_line_error(
+        _cli("eval", str(tmp_path / "none.srcloc"), "synthetic"), 1, "no such model file"
+    )
+    corrupt = tmp_path / "corrupt.srcloc"
+    corrupt.write_bytes(b"PK\x03\x04 this is not a model")
+    _one_line_error(_cli("eval", str(corrupt), "synthetic"), 1, str(corrupt))
+
+
+def test_localize_checks_images_before_loading_the_model(tmp_path):
+    k_file = tmp_path / "K.txt"
+    k_file.write_text("525 0 320\n0 525 240\n0 0 1\n")
+    result = _cli(
+        "localize",
+        str(tmp_path / "none.srcloc"),
+        str(tmp_path / "missing.png"),
+        "--intrinsics",
+        str(k_file),
+    )
+    _one_line_error(result, 1, "missing.png", "not an image")
+
+
+def test_bad_thread_count(tmp_path):
+    result = _cli("map", f"frames:{SUN3D}", "--threads", "0", "-o", str(tmp_path / "m.srcloc"))
+    _one_line_error(result, 1, "--threads")
+
+
+@pytest.mark.parametrize("args", [["map"], ["localize", "m.srcloc"], ["eval"]])
+def test_missing_arguments_are_usage_errors(args):
+    result = _cli(*args)
+    assert result.returncode == 2
+    assert "usage: srcloc" in result.stderr
+
+
+def test_localize_requires_intrinsics(tmp_path):
+    result = _cli("localize", "m.srcloc", "q.png")
+    assert result.returncode == 2
+    assert "--intrinsics" in result.stderr
