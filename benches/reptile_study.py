@@ -25,9 +25,10 @@ def _first_step(log: dict, threshold: float) -> int | None:
 
 
 def main() -> None:
+    import numpy as np
     import torch
 
-    from srcloc.data.synthetic import make_frames
+    from srcloc.data.synthetic import DEFAULT_K, make_frames
     from srcloc.mapping import MapConfig, prepare_scene, reptile, train_classifier
     from srcloc.models.extractors import get_extractor
 
@@ -54,20 +55,23 @@ def main() -> None:
         steps=a.steps,
         eval_every=a.eval_every,
         patience=10**6,
-        aug_views=2,
+        aug_views=0,
+        batch_size=8,
+        crop=(20, 20),
         holdout_frames=2,
         progress=False,
         num_threads=a.threads,
     )
     torch.set_num_threads(a.threads)
     extractor = get_extractor(cfg.extractor)
+    K = np.diag([a.size[0] / 480, a.size[0] / 480, 1.0]) @ DEFAULT_K
     t0 = time.perf_counter()
     pools = [
-        prepare_scene(make_frames(a.frames, seed=s, size=tuple(a.size)), cfg, extractor)
+        prepare_scene(make_frames(a.frames, seed=s, size=tuple(a.size), K=K), cfg, extractor)
         for s in a.pretrain_seeds
     ]
     test_pool = prepare_scene(
-        make_frames(a.frames, seed=a.test_seed, size=tuple(a.size)), cfg, extractor
+        make_frames(a.frames, seed=a.test_seed, size=tuple(a.size), K=K), cfg, extractor
     )
     t_prep = time.perf_counter() - t0
     t0 = time.perf_counter()
