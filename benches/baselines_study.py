@@ -24,8 +24,8 @@ import torch  # noqa: E402
 import torch.nn.functional as F  # noqa: E402
 
 from srcloc import baselines  # noqa: E402
-from srcloc.data.readers import read_frames  # noqa: E402
-from srcloc.evaluate import pose_errors  # noqa: E402
+from srcloc.data import read_frames  # noqa: E402
+from srcloc.evaluation import pose_errors  # noqa: E402
 
 DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "sun3d-office"
 FRAGMENTS = ("fragment-1-rgbd-frames", "fragment-2-rgbd-frames")

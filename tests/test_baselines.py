@@ -11,15 +11,15 @@ from pathlib import Path
 
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
+import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 import torch  # noqa: E402
 
 from srcloc import baselines  # noqa: E402
-from srcloc.data.frame import Frame  # noqa: E402
-from srcloc.data.readers import read_frames  # noqa: E402
+from srcloc.data import Frame, read_frames  # noqa: E402
 from srcloc.errors import InputError, ModelFileError  # noqa: E402
-from srcloc.evaluate import pose_errors  # noqa: E402
+from srcloc.evaluation import pose_errors  # noqa: E402
 
 FRAGMENT = (
     Path(__file__).resolve().parents[1]
@@ -85,11 +85,13 @@ def test_corrupt_lightglue_weights_raise_model_file_error(tmp_path, monkeypatch)
 def test_hloc_localizes_sun3d_queries(hloc_results, split):
     _, queries = split
     err = _errors(hloc_results, queries)
-    # Measured on this split (512 keypoints, 2 threads): median 1.2 cm / 0.29 deg, worst
-    # 1.6 cm / 0.55 deg; the full 40-query split of both fragments is in the study's report.
-    assert np.median(err[:, 0]) < 2.5
-    assert np.median(err[:, 1]) < 1.0
-    assert np.all(err[:, 0] < 5.0) and np.all(err[:, 1] < 5.0)
+    # Measured on this split (512 keypoints, 2 threads): median 1.21 cm / 0.24 deg, worst
+    # 2.43 cm / 0.64 deg (the nearest-frame baseline: median 1.23 cm / 0.59 deg, so the
+    # rotation bound is one only real localization meets; the full 40-query split of both
+    # fragments is in benches/baselines_study.py's report).
+    assert np.median(err[:, 0]) < 2.0
+    assert np.median(err[:, 1]) < 0.5
+    assert np.all(err[:, 0] < 5.0) and np.all(err[:, 1] < 2.0)
     for r in hloc_results:
         assert r.n_inliers >= TEST_CONFIG.min_inliers
         assert len(r.retrieved) == TEST_CONFIG.top_k
@@ -135,26 +137,32 @@ def test_nearest_frame_returns_a_mapping_pose(split):
         gap = mapping[best].cam_to_world[:3, 3] - q.cam_to_world[:3, 3]
         assert t_cm == pytest.approx(100 * np.linalg.norm(gap))
     # The retrieval is nearly the oracle: the median camera gap is within 1.25x of the gap to
-    # the truly nearest mapping camera (measured here: equal, 0.89 cm; mean-pooling instead of
-    # the 4x4 grid picks a farther frame for some queries on this split's 40 queries).
+    # the truly nearest mapping camera (measured here: equal, 1.23 cm; on all 40 queries of
+    # fragment 2 plain mean-pooling is 2.1x the oracle, the 4x4 grid 1.3x).
     err = _errors(results, queries)
     oracle = [min(pose_errors(m.cam_to_world, q.cam_to_world)[0] for m in mapping) for q in queries]
     assert np.median(err[:, 0]) <= 1.25 * np.median(oracle)
 
 
-def test_half_resolution_keypoints_map_back_to_original_pixels(split):
+def test_downscaled_keypoints_map_back_to_original_pixels(split):
+    """A 2x-upsampled image seen at image_scale=0.5 gives the network (nearly) the original
+    image, so its keypoints must land at 2 k + 0.5, k being the original image's keypoints
+    (pixel centres at integers; cv2's bilinear resize maps centre k to 2 k + 0.5)."""
     image = split[0][0].image
-    full = baselines.extract_features(image, max_keypoints=1024).keypoints_N2.numpy()
-    half = baselines.extract_features(image, max_keypoints=256, image_scale=0.5)
-    assert half.size_wh == (image.shape[1], image.shape[0])
-    kp = half.keypoints_N2.numpy()
-    d = kp[:, None, :] - full[None, :, :]
-    nearest = np.argmin(np.linalg.norm(d, axis=2), axis=1)
-    offsets = d[np.arange(len(kp)), nearest]
-    close = np.linalg.norm(offsets, axis=1) < 2.0
-    assert close.mean() > 0.5
-    # A centre-convention slip (x/s instead of (x+0.5)/s-0.5) would shift every point 0.5 px.
-    assert np.all(np.abs(np.median(offsets[close], axis=0)) < 0.25)
+    h, w = image.shape[:2]
+    up = cv2.resize(image, (2 * w, 2 * h), interpolation=cv2.INTER_LINEAR)
+    orig = baselines.extract_features(image, max_keypoints=512).keypoints_N2.numpy()
+    seen = baselines.extract_features(up, max_keypoints=512, image_scale=0.5)
+    assert seen.size_wh == (2 * w, 2 * h)
+    kp = seen.keypoints_N2.numpy()
+    d = kp[:, None, :] - (2 * orig + 0.5)[None, :, :]
+    dist = np.linalg.norm(d, axis=2)
+    offsets = d[np.arange(len(kp)), dist.argmin(axis=1)]
+    close = dist.min(axis=1) < 1.0
+    # Measured: 89 % within 1 px, median offset (-0.03, 0.03) px; a centre-convention slip
+    # (x / s instead of (x + 0.5) / s - 0.5) would move every keypoint by 0.5 px.
+    assert close.mean() > 0.75
+    assert np.all(np.abs(np.median(offsets[close], axis=0)) < 0.15)
 
 
 def test_query_without_matches_gets_no_pose(hloc, split):

@@ -15,13 +15,14 @@ keypoints: the dense feature map, mean-pooled over a coarse spatial grid so that
 where in the image things are (measured in ``benches/baselines_study.py``), L2-normalised.
 
 Results are :class:`BaselineResult` objects carrying ``cam_to_world`` (None when no pose was
-found), the inlier count and per-stage times in ms, so ``srcloc.evaluate`` reads them like
+found), the inlier count and per-stage times in ms, so ``srcloc.evaluation`` reads them like
 srcloc's own localizations.
 """
 
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import functools
 import math
 import time
@@ -189,7 +190,7 @@ def _check_frames(frames: Sequence, what: str, *, need_depth: bool = False) -> N
         raise InputError(f"{what}: no frames given")
     if need_depth:
         for i, f in enumerate(frames):
-            if f.depth is None:
+            if not f.has_depth:
                 raise InputError(f"{what}[{i}] ({f.name!r}): the HLoc baseline needs depth")
 
 
@@ -372,7 +373,7 @@ def hloc_baseline(
     ``top_k`` overrides ``config.top_k``. Returns one :class:`BaselineResult` per query, with
     ``cam_to_world`` None where fewer than ``config.min_inliers`` matches agree on a pose.
     """
-    cfg = HlocConfig(**{**(config or HlocConfig()).__dict__, "top_k": top_k})
+    cfg = dataclasses.replace(config or HlocConfig(), top_k=top_k)
     _check_frames(query_frames, "query_frames")
     loc = HlocBaseline(mapping_frames, cfg, num_threads=num_threads)
     return [loc.localize(f.image, f.K, f.name) for f in query_frames]
