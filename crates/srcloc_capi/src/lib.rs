@@ -968,3 +968,20 @@ pub unsafe extern "C" fn srcloc_partition_free(tree: *mut SrclocPartitionTree) {
         drop(unsafe { Box::from_raw(tree) });
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_panic_becomes_a_status_and_a_message() {
+        let status = guard(|| panic!("boom {}", 42));
+        assert_eq!(status, SRCLOC_ERR_PANIC);
+        // SAFETY: never null, NUL-terminated.
+        let message = unsafe { CStr::from_ptr(srcloc_last_error_message()) };
+        assert_eq!(message.to_str().unwrap(), "internal error: boom 42");
+        assert_eq!(guard(|| Ok(())), SRCLOC_OK);
+        // SAFETY: as above.
+        assert!(unsafe { CStr::from_ptr(srcloc_last_error_message()) }.is_empty());
+    }
+}
