@@ -29,5 +29,6 @@ test: install
 	cargo clippy --workspace --all-targets -- -D warnings
 	cargo test --workspace --release
 	cargo bench --workspace --no-run
+	bash examples/c/run.sh
 	ruff check python tests benches
 	pytest
