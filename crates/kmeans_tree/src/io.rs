@@ -185,6 +185,8 @@ impl PartitionTree {
         })
     }
 
+    /// Reads a tree written by [`PartitionTree::save`]: `BadFile` for a corrupt, truncated or
+    /// newer file, `Io` when it cannot be read.
     pub fn load(path: &Path) -> Result<Self, KmeansError> {
         let bytes = std::fs::read(path).map_err(|e| KmeansError::io(path, &e))?;
         Self::from_bytes(&bytes).map_err(|reason| KmeansError::bad_file(path, reason))

@@ -24,6 +24,8 @@ pub struct BuildOptions {
     pub branching: Vec<usize>,
     /// Candidate centres per leaf (`q`, paper: 10).
     pub leaf_centers: usize,
+    /// Seed of the K-Means++ seeding; the tree is identical for a seed whatever the
+    /// thread count.
     pub seed: u64,
     /// Voxel edge in metres for a down-sampling step before clustering (`None`: off).
     pub voxel_m: Option<f64>,
@@ -53,6 +55,7 @@ impl Default for BuildOptions {
 const MAX_SLOTS: usize = 1 << 31;
 
 impl BuildOptions {
+    /// Checks every field; the error names the first bad one.
     pub fn validate(&self) -> Result<(), KmeansError> {
         if self.branching.is_empty() {
             return Err(KmeansError::invalid(
@@ -434,12 +437,15 @@ impl PartitionTree {
         })
     }
 
+    /// Children per node at each level, as built.
     pub fn branching(&self) -> &[usize] {
         &self.branching
     }
+    /// Levels of the tree (the length of [`branching`](Self::branching)).
     pub fn n_levels(&self) -> usize {
         self.branching.len()
     }
+    /// Leaves that exist; leaf ids are dense, `0..n_leaves`.
     pub fn n_leaves(&self) -> usize {
         self.leaf_slots.len()
     }
@@ -447,6 +453,7 @@ impl PartitionTree {
     pub fn leaf_centers_per_leaf(&self) -> usize {
         self.leaf_centers
     }
+    /// The seed the tree was built with.
     pub fn seed(&self) -> u64 {
         self.seed
     }
@@ -454,6 +461,7 @@ impl PartitionTree {
     pub fn level_centres(&self, level: usize) -> Option<&[Point]> {
         self.level_centres.get(level).map(Vec::as_slice)
     }
+    /// Weighted K-Means inertia summed over the nodes of each level.
     pub fn level_inertia(&self) -> &[f64] {
         &self.level_inertia
     }
@@ -470,9 +478,11 @@ impl PartitionTree {
     pub fn candidates(&self) -> &[Point] {
         &self.candidates
     }
+    /// Finite candidates of each leaf (`1..=q`; the rest of its row is NaN).
     pub fn candidate_counts(&self) -> &[u32] {
         &self.candidate_counts
     }
+    /// Points (after voxel down-sampling) assigned to each leaf while building.
     pub fn leaf_point_counts(&self) -> &[u64] {
         &self.leaf_point_counts
     }

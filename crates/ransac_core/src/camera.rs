@@ -1,3 +1,5 @@
+//! Pinhole intrinsics and projection.
+
 use nalgebra::{Isometry3, Matrix3, Point3, Vector2};
 
 use crate::RansacError;
@@ -5,7 +7,9 @@ use crate::RansacError;
 /// Pinhole intrinsics, validated: upper-triangular with positive focal lengths.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Intrinsics {
+    /// The camera matrix `K`.
     pub k: Matrix3<f64>,
+    /// `K⁻¹`, precomputed for bearings.
     pub k_inv: Matrix3<f64>,
 }
 

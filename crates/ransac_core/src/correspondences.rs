@@ -1,3 +1,5 @@
+//! One-to-many 2D–3D correspondences: pixels with NaN-padded candidate world points.
+
 use crate::RansacError;
 
 /// Most candidates one pixel may carry (the paper's q is 10).
@@ -106,6 +108,7 @@ impl Correspondences {
         self.pixels.len()
     }
 
+    /// True when no pixel is usable (never, for a value built by [`Correspondences::new`]).
     pub fn is_empty(&self) -> bool {
         self.pixels.is_empty()
     }
@@ -120,10 +123,12 @@ impl Correspondences {
         self.rows[i]
     }
 
+    /// Observed pixel of usable pixel `i`.
     pub fn pixel(&self, i: usize) -> [f64; 2] {
         self.pixels[i]
     }
 
+    /// Observed pixels of all usable pixels, in usable order.
     pub fn pixels(&self) -> &[[f64; 2]] {
         &self.pixels
     }

@@ -1,3 +1,5 @@
+//! The error type of `ransac_core`.
+
 use thiserror::Error;
 
 /// Everything that can go wrong in `ransac_core`. "No pose found" is not an error.
@@ -5,10 +7,16 @@ use thiserror::Error;
 pub enum RansacError {
     /// An argument is malformed; `arg` names it as the public API spells it.
     #[error("{arg}: {reason}")]
-    InvalidInput { arg: &'static str, reason: String },
+    InvalidInput {
+        /// The argument, as the public API spells it.
+        arg: &'static str,
+        /// What is wrong with it.
+        reason: String,
+    },
 }
 
 impl RansacError {
+    /// An [`RansacError::InvalidInput`] for `arg`.
     pub fn invalid(arg: &'static str, reason: impl Into<String>) -> Self {
         RansacError::InvalidInput {
             arg,

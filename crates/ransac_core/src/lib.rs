@@ -7,8 +7,46 @@
 //!
 //! - [`p3p`]: Lambda Twist P3P.
 //! - [`Correspondences`]: pixels with 1..=64 candidate world points each (NaN padding).
-//! - [`ransac()`]: hypotheses, soft inlier scoring ([`score`]), refinement ([`refine`]).
+//! - [`ransac()`]: hypotheses, soft inlier scoring ([`score`]), refinement ([`mod@refine`]).
 //! - [`synthetic`]: a realistic problem generator for tests, benchmarks and examples.
+//!
+//! # Example
+//!
+//! Sixty pixels with two candidates each, 2 cm apart as in a compact leaf; every third
+//! pixel is misclassified (both candidates elsewhere in the scene):
+//!
+//! ```
+//! use nalgebra::{Isometry3, Matrix3, Point3, Translation3, UnitQuaternion, Vector3};
+//! use ransac_core::{Correspondences, Intrinsics, RansacOptions, ransac};
+//!
+//! let k = Intrinsics::new(Matrix3::new(525.0, 0.0, 320.0, 0.0, 525.0, 240.0, 0.0, 0.0, 1.0))?;
+//! let truth = Isometry3::from_parts(
+//!     Translation3::new(0.1, -0.05, 0.2),
+//!     UnitQuaternion::from_scaled_axis(Vector3::new(0.05, -0.1, 0.02)),
+//! );
+//! let (mut pixels_n2, mut candidates) = (Vec::new(), Vec::new());
+//! for i in 0..60 {
+//!     let f = i as f64;
+//!     let x = [(f * 0.37).sin(), 0.7 * (f * 0.91).cos(), 3.0 + (f * 0.13).sin()];
+//!     let uv = k.project(&(truth * Point3::from(x))).expect("in front of the camera");
+//!     pixels_n2.push([uv.x, uv.y]);
+//!     let c = if i % 3 == 0 { [-x[0], x[1] + 0.8, 5.0 - x[2]] } else { x };
+//!     candidates.extend([c, [c[0] + 0.02, c[1] - 0.01, c[2]]]); // row i: q = 2 candidates
+//! }
+//! let corr = Correspondences::new(&pixels_n2, &candidates, 2)?;
+//! let estimate = ransac(&corr, &k, &RansacOptions::default())?;
+//! let cam_from_world = estimate.cam_from_world.expect("a pose");
+//! // Refinement matches each inlier to a soft average of its candidates: ~1 cm here.
+//! assert!((cam_from_world.translation.vector - truth.translation.vector).norm() < 0.02);
+//! assert!(cam_from_world.rotation.angle_to(&truth.rotation).to_degrees() < 0.1);
+//! assert_eq!(estimate.n_inliers, 40);
+//! assert!((0..60).all(|i| estimate.inliers[i] == (i % 3 != 0)));
+//! # Ok::<(), ransac_core::RansacError>(())
+//! ```
+//!
+//! `cargo run --release -p ransac_core --example localize_synthetic` runs it on a
+//! [`synthetic`] room with 70 % wrong classifications.
+#![warn(missing_docs)]
 
 pub mod camera;
 pub mod correspondences;

@@ -11,7 +11,9 @@ use nalgebra::{Matrix3, Vector3};
 /// One camera pose `x_cam = rotation · x_world + translation`.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct P3pPose {
+    /// World → camera rotation.
     pub rotation: Matrix3<f64>,
+    /// World → camera translation.
     pub translation: Vector3<f64>,
 }
 
@@ -41,14 +43,17 @@ impl P3pSolutions {
         }
     }
 
+    /// The solutions found.
     pub fn as_slice(&self) -> &[P3pPose] {
         &self.poses[..self.len]
     }
 
+    /// Number of solutions (0..=4).
     pub fn len(&self) -> usize {
         self.len
     }
 
+    /// True when there is no solution.
     pub fn is_empty(&self) -> bool {
         self.len == 0
     }

@@ -25,6 +25,8 @@ pub struct RansacOptions {
     pub refine_iters: usize,
     /// See [`RefineOptions::soft_px`].
     pub soft_px: f64,
+    /// Seed of the hypothesis streams; the result is identical for a seed whatever the
+    /// thread count.
     pub seed: u64,
     /// Minimal sets drawn per hypothesis before it is given up.
     pub max_sample_tries: usize,
@@ -37,7 +39,9 @@ pub struct RansacOptions {
 
 /// Bounds of [`RansacOptions`].
 pub const MAX_HYPOTHESES: usize = 1 << 20;
+/// Most minimal sets per hypothesis accepted.
 pub const MAX_SAMPLE_TRIES: usize = 1 << 20;
+/// Most worker threads accepted.
 pub const MAX_THREADS: usize = 1024;
 
 pub(crate) fn in_range(
@@ -71,6 +75,7 @@ impl Default for RansacOptions {
 }
 
 impl RansacOptions {
+    /// Checks every option; the error names the first bad one.
     pub fn validate(&self) -> Result<(), RansacError> {
         // Upper bounds keep a typo from allocating or spinning without end.
         in_range("hypotheses", self.hypotheses, 1, MAX_HYPOTHESES)?;
@@ -108,20 +113,24 @@ pub struct Stats {
     pub samples_rejected: usize,
     /// Refinement rounds run.
     pub refine_iterations: usize,
+    /// Wall time of the call in milliseconds.
     pub time_ms: f64,
 }
 
 /// A pose estimate. `cam_from_world` is `None` when no pose has four inliers.
 #[derive(Debug, Clone)]
 pub struct Estimate {
+    /// world → camera, or `None` when no pose has four inliers.
     pub cam_from_world: Option<Isometry3<f64>>,
     /// Per input row: the best candidate reprojects within τ (all false without a pose).
     pub inliers: Vec<bool>,
+    /// True entries of `inliers`.
     pub n_inliers: usize,
     /// Σ sigmoid(0.5 (e_j − τ)) at the returned pose (f64); NaN without a pose.
     pub score: f64,
     /// Per input row: the slot of the best candidate at the returned pose, or −1.
     pub best_candidate: Vec<i64>,
+    /// Counters of the run.
     pub stats: Stats,
 }
 

@@ -35,6 +35,7 @@ impl Default for RefineOptions {
 pub const MAX_REFINE_ITERS: usize = 10_000;
 
 impl RefineOptions {
+    /// Checks every option; the error names the first bad one.
     pub fn validate(&self) -> Result<(), RansacError> {
         crate::ransac::in_range("refine_iters", self.refine_iters, 0, MAX_REFINE_ITERS)?;
         if !(self.threshold_px.is_finite() && self.threshold_px > 0.0) {
@@ -199,6 +200,7 @@ pub fn pose_change(a: &Isometry3<f64>, b: &Isometry3<f64>) -> f64 {
 /// The outcome of [`refine_pose`].
 #[derive(Debug, Clone)]
 pub struct Refined {
+    /// The refined world → camera pose.
     pub cam_from_world: Isometry3<f64>,
     /// Rounds of {select inliers, LM} run.
     pub rounds: usize,

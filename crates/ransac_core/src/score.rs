@@ -48,6 +48,7 @@ pub struct PackedScene {
 }
 
 impl PackedScene {
+    /// Packs `corr` (centred f32 structure-of-arrays blocks).
     pub fn new(corr: &Correspondences) -> Self {
         let n = corr.len();
         let q = corr.q();
@@ -314,6 +315,7 @@ pub struct Projector {
 }
 
 impl Projector {
+    /// `K [R | t]` of `cam_from_world`.
     pub fn new(k: &Intrinsics, cam_from_world: &Isometry3<f64>) -> Self {
         let r = cam_from_world.rotation.to_rotation_matrix();
         let kr = k.k * r.matrix();

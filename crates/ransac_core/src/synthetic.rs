@@ -62,6 +62,7 @@ impl Default for SyntheticOptions {
 }
 
 impl SyntheticOptions {
+    /// Checks every option; the error names the first bad one.
     pub fn validate(&self) -> Result<(), RansacError> {
         if !(0.0..=1.0).contains(&self.inlier_ratio) {
             return Err(RansacError::invalid(
@@ -89,21 +90,29 @@ impl SyntheticOptions {
 /// surface points have fewer centres).
 #[derive(Debug, Clone)]
 pub struct SyntheticProblem {
+    /// Observed pixels (grid centres plus noise), `N = 4800` rows of the 60 × 80 grid.
     pub pixels: Vec<[f64; 2]>,
+    /// Candidate world points, `N × q` row-major, NaN-padded.
     pub candidates: Vec<[f64; 3]>,
+    /// Candidates per pixel (the width of `candidates`).
     pub q: usize,
+    /// Intrinsics: f = 525, principal point (320, 240).
     pub k: Matrix3<f64>,
+    /// The true world → camera pose.
     pub cam_from_world: Isometry3<f64>,
+    /// Whether each pixel got its true leaf's candidates.
     pub is_inlier: Vec<bool>,
     /// Where each pixel's grid ray hits the room.
     pub points_world: Vec<[f64; 3]>,
 }
 
 impl SyntheticProblem {
+    /// The problem as validated [`Correspondences`].
     pub fn correspondences(&self) -> Result<Correspondences, RansacError> {
         Correspondences::new(&self.pixels, &self.candidates, self.q)
     }
 
+    /// The problem's intrinsics, validated.
     pub fn intrinsics(&self) -> Intrinsics {
         Intrinsics::new(self.k).expect("the generator's K is valid")
     }

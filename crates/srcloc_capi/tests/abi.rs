@@ -272,14 +272,13 @@ fn ransac_with(edit: impl FnOnce(&mut Flat, &mut SrclocRansacOptions)) -> (Srclo
     (status, last_error())
 }
 
+/// A change to a valid problem that makes it invalid.
+type Edit = Box<dyn FnOnce(&mut Flat, &mut SrclocRansacOptions)>;
+
 #[test]
 fn ransac_refuses_bad_input_with_codes_not_crashes() {
     assert_eq!(ransac_with(|_, _| {}).0, SRCLOC_OK);
-    let cases: Vec<(
-        Box<dyn FnOnce(&mut Flat, &mut SrclocRansacOptions)>,
-        i32,
-        &str,
-    )> = vec![
+    let cases: Vec<(Edit, i32, &str)> = vec![
         (
             Box::new(|f, _| f.pixels.pop().map(drop).unwrap()),
             SRCLOC_ERR_INVALID_INPUT,
@@ -735,7 +734,7 @@ fn partition_build_refuses_bad_options_and_points() {
         build(&points[..10], &ok).1.split(':').next(),
         Some("points_len")
     );
-    let w = vec![1.0; 5];
+    let w = [1.0; 5];
     let mut tree = ptr::null_mut();
     // SAFETY: buffers of the lengths passed.
     let status = unsafe {
