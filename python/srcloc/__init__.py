@@ -11,7 +11,6 @@ from srcloc.errors import (  # noqa: E402
     DataError,
     InputError,
     ModelFileError,
-    NotImplementedYetError,
     SrclocError,
 )
 
@@ -21,7 +20,6 @@ __all__ = [
     "DataError",
     "InputError",
     "ModelFileError",
-    "NotImplementedYetError",
     "SrclocError",
     "__version__",
     "partition",

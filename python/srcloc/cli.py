@@ -11,10 +11,9 @@ from pathlib import Path
 import numpy as np
 
 import srcloc
-from srcloc.errors import DataError, InputError, NotImplementedYetError, SrclocError
+from srcloc.errors import DataError, InputError, SrclocError
 
 EXIT_ERROR = 1
-EXIT_USAGE = 2
 EXIT_INTERRUPTED = 130
 
 # Subcommand name -> (one-line help, function adding its arguments).
@@ -68,7 +67,11 @@ def _demo_args(p: argparse.ArgumentParser) -> None:
 
 
 def _bench_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("what", nargs="?", default="all", help="ransac | partition | mapping | all")
+    p.add_argument("--data", help='a real "frames" folder instead of the synthetic scene')
+    p.add_argument("--queries", type=int, default=20, help="query frames to time (default 20)")
+    p.add_argument(
+        "--threads", type=int, nargs="+", default=[1, 2], help="thread counts to time (default 1 2)"
+    )
 
 
 SUBCOMMANDS: dict[str, tuple[str, Builder]] = {
@@ -79,13 +82,6 @@ SUBCOMMANDS: dict[str, tuple[str, Builder]] = {
     "demo": ("map and localize a synthetic scene (no arguments, no network)", _demo_args),
     "bench": ("time each stage against its peers, as a table", _bench_args),
 }
-
-
-def _not_implemented(name: str) -> Callable[[argparse.Namespace], int]:
-    def run(_args: argparse.Namespace) -> int:
-        raise NotImplementedYetError(f"srcloc {name}: not implemented yet")
-
-    return run
 
 
 def _threads(args: argparse.Namespace) -> None:
@@ -249,13 +245,32 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
-def _commands() -> dict[str, Callable[[argparse.Namespace], int]]:
-    """The implemented subcommands; the rest say so instead of pretending."""
-    commands = {name: _not_implemented(name) for name in SUBCOMMANDS}
-    commands.update(
-        map=_cmd_map, localize=_cmd_localize, eval=_cmd_eval, pretrain=_cmd_pretrain, demo=_cmd_demo
+def _cmd_bench(args: argparse.Namespace) -> int:
+    from srcloc.bench import run_bench
+    from srcloc.mapping import MapConfig
+
+    if min(args.threads) < 1:
+        raise InputError(f"--threads: must be >= 1, got {min(args.threads)}")
+    lines = run_bench(
+        args.data,
+        args.threads,
+        args.queries,
+        MapConfig(progress=not args.json),
+        progress=not args.json,
     )
-    return commands
+    _emit(args, {"table": lines}, "\n".join(lines))
+    return 0
+
+
+def _commands() -> dict[str, Callable[[argparse.Namespace], int]]:
+    return {
+        "map": _cmd_map,
+        "localize": _cmd_localize,
+        "eval": _cmd_eval,
+        "pretrain": _cmd_pretrain,
+        "demo": _cmd_demo,
+        "bench": _cmd_bench,
+    }
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -275,9 +290,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return _commands()[args.command](args)
-    except NotImplementedYetError as e:
-        print(f"srcloc: {e}", file=sys.stderr)
-        return EXIT_USAGE
     except SrclocError as e:
         print(f"srcloc {args.command}: error: {e}", file=sys.stderr)
         return EXIT_ERROR

@@ -23,8 +23,4 @@ class ModelFileError(SrclocError):
     """A model or tree file is corrupt, truncated, of another format or of a newer version."""
 
 
-class NotImplementedYetError(SrclocError):
-    """A documented feature that this version does not provide yet."""
-
-
-__all__ = ["SrclocError", "InputError", "DataError", "ModelFileError", "NotImplementedYetError"]
+__all__ = ["SrclocError", "InputError", "DataError", "ModelFileError"]

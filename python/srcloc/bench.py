@@ -1,0 +1,139 @@
+"""`srcloc bench`: time every stage beside the baselines a user would pick instead.
+
+One run, one table: mapping time and model size; per-stage localization time at each thread
+count (extractor, classifier, RANSAC, end to end); the RANSAC alone against PoseLib on the
+same correspondences; and the HLoc-style and nearest-frame baselines on the same split.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from collections.abc import Sequence
+
+import numpy as np
+
+from srcloc.evaluation import RECALL_THRESHOLDS, Report, rows_from_estimates
+
+
+def _accuracy(report: Report) -> str:
+    t, r = RECALL_THRESHOLDS[1]
+    return (
+        f"{report.median_t_cm:.2f} cm / {report.median_r_deg:.2f} deg, "
+        f"recall {t:g}cm{r:g}deg {100 * report.recall(t, r):.0f} %, "
+        f"no pose {report.failures}"
+    )
+
+
+def _ransac_vs_poselib(trials: int, threads: int) -> tuple[float, float]:
+    """Median ms of srcloc.pnp.ransac and of PoseLib on the same one-to-one problems."""
+    import poselib
+
+    from srcloc import pnp
+
+    ours, theirs = [], []
+    for seed in range(trials):
+        p = pnp.synthetic_problem(seed=seed, q=1)
+        pixels, points, K = p["pixels_N2"], p["candidates_NQ3"][:, 0], p["K_33"]
+        t0 = time.perf_counter()
+        pnp.ransac(pixels, points, K, seed=seed, num_threads=threads)
+        t1 = time.perf_counter()
+        camera = {
+            "model": "PINHOLE",
+            "width": 640,
+            "height": 480,
+            "params": [K[0, 0], K[1, 1], K[0, 2], K[1, 2]],
+        }
+        poselib.estimate_absolute_pose(
+            pixels,
+            points,
+            camera,
+            {"max_reproj_error": 10.0, "min_iterations": 256, "max_iterations": 256},
+            {},
+        )
+        t2 = time.perf_counter()
+        ours.append(t1 - t0)
+        theirs.append(t2 - t1)
+    return 1e3 * float(np.median(ours)), 1e3 * float(np.median(theirs))
+
+
+def run_bench(
+    data: str | None = None,
+    threads: Sequence[int] = (1, 2),
+    queries: int = 20,
+    map_config=None,
+    ransac_trials: int = 20,
+    progress: bool = True,
+) -> list[str]:
+    """Run every measurement and return the table's lines."""
+    import torch
+
+    from srcloc.baselines import hloc_baseline, nearest_frame_baseline
+    from srcloc.demo import demo_frames
+    from srcloc.localize import LocalizeConfig
+    from srcloc.mapping import MapConfig, map_scene
+
+    mapping, query_frames = demo_frames(data)
+    step = max(1, len(query_frames) // queries)
+    query_frames = query_frames[::step][:queries]
+    lines = [
+        f"srcloc bench on {data or 'the synthetic room'}: {len(mapping)} mapping frames, "
+        f"{len(query_frames)} queries, {os.cpu_count()} CPUs, "
+        f"load {os.getloadavg()[0]:.1f}",
+        "| what | threads | result |",
+        "|---|---|---|",
+    ]
+    t0 = time.perf_counter()
+    model = map_scene(mapping, map_config or MapConfig(progress=progress))
+    lines.append(
+        f"| mapping | {torch.get_num_threads()} | {time.perf_counter() - t0:.1f} s, "
+        f"held-out leaf accuracy {model.info['holdout_leaf_accuracy']:.2f} |"
+    )
+    state_bytes = sum(v.numel() * v.element_size() for v in model.classifier_state.values())
+    lines.append(
+        f"| model | - | classifier {state_bytes / 1e6:.1f} MB, "
+        f"tree {len(model.tree_bytes) / 1e6:.1f} MB, {model.n_leaves} leaves |"
+    )
+    truths = [q.cam_to_world for q in query_frames]
+    names = [q.name for q in query_frames]
+    for n in threads:
+        torch.set_num_threads(n)
+        cfg = LocalizeConfig(num_threads=n)
+        locs = [model.localize(q.image, q.K, cfg) for q in query_frames]
+        report = Report(
+            rows_from_estimates(
+                names,
+                [loc.cam_to_world for loc in locs],
+                truths,
+                [loc.n_inliers for loc in locs],
+                [loc.timings_ms for loc in locs],
+            )
+        )
+        stages = report.median_timings_ms()
+        lines.append(
+            f"| srcloc localize | {n} | "
+            + ", ".join(f"{s} {ms:.0f} ms" for s, ms in stages.items())
+            + f"; {_accuracy(report)} |"
+        )
+        ours, theirs = _ransac_vs_poselib(ransac_trials, n)
+        lines.append(
+            f"| RANSAC q=1, N=4800 | {n} | srcloc {ours:.1f} ms, PoseLib "
+            f"{theirs:.1f} ms ({theirs / ours:.2f}x) |"
+        )
+        for name, run in (
+            ("HLoc-style baseline", hloc_baseline),
+            ("nearest-frame baseline", nearest_frame_baseline),
+        ):
+            results = run(mapping, query_frames, num_threads=n)
+            base = Report(
+                rows_from_estimates(
+                    names,
+                    [r.cam_to_world for r in results],
+                    truths,
+                    [r.n_inliers for r in results],
+                    [r.timings_ms for r in results],
+                )
+            )
+            total = base.median_timings_ms().get("total", float("nan"))
+            lines.append(f"| {name} | {n} | {total:.0f} ms/query; {_accuracy(base)} |")
+    return lines
