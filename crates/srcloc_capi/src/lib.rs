@@ -194,7 +194,8 @@ pub extern "C" fn srcloc_capi_version() -> u32 {
 /// pointer stays valid until the next srcloc call on this thread; never null.
 #[unsafe(no_mangle)]
 pub extern "C" fn srcloc_last_error_message() -> *const c_char {
-    LAST_ERROR.with(|cell| cell.borrow().as_ptr())
+    // `with` panics once the thread's locals are torn down (a call from a TLS destructor).
+    catch_unwind(|| LAST_ERROR.with(|cell| cell.borrow().as_ptr())).unwrap_or(c"".as_ptr())
 }
 
 /// The name of a status code as a static string (`"SRCLOC_ERR_NULL_POINTER"`, ...).
@@ -616,7 +617,9 @@ pub unsafe extern "C" fn srcloc_estimate_best_candidates(
 pub unsafe extern "C" fn srcloc_estimate_free(estimate: *mut SrclocEstimate) {
     if !estimate.is_null() {
         // SAFETY: a handle from `hand_out`, freed once by the caller's contract.
-        drop(unsafe { Box::from_raw(estimate) });
+        let owned = unsafe { Box::from_raw(estimate) };
+        // Dropping plain vectors does not panic; the guard keeps the promise regardless.
+        let _ = catch_unwind(AssertUnwindSafe(|| drop(owned)));
     }
 }
 
@@ -965,7 +968,9 @@ pub unsafe extern "C" fn srcloc_partition_candidates(
 pub unsafe extern "C" fn srcloc_partition_free(tree: *mut SrclocPartitionTree) {
     if !tree.is_null() {
         // SAFETY: a handle from `hand_out_tree`, freed once by the caller's contract.
-        drop(unsafe { Box::from_raw(tree) });
+        let owned = unsafe { Box::from_raw(tree) };
+        // Dropping plain vectors does not panic; the guard keeps the promise regardless.
+        let _ = catch_unwind(AssertUnwindSafe(|| drop(owned)));
     }
 }
 
