@@ -217,7 +217,7 @@ def _cmd_pretrain(args: argparse.Namespace) -> int:
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
-    from srcloc.demo import run_demo
+    from srcloc.demo import DEMO_TIME_BUDGET_S, run_demo
     from srcloc.localize import LocalizeConfig
     from srcloc.mapping import MapConfig
 
@@ -225,7 +225,12 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     result = run_demo(
         args.data,
         args.output,
-        map_config=MapConfig(seed=args.seed, num_threads=args.threads, progress=not args.json),
+        map_config=MapConfig(
+            seed=args.seed,
+            num_threads=args.threads,
+            progress=not args.json,
+            time_budget_s=DEMO_TIME_BUDGET_S,
+        ),
         localize_config=LocalizeConfig(seed=args.seed, num_threads=args.threads),
         seed=args.seed,
         progress=not args.json,
@@ -247,6 +252,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 
 def _cmd_bench(args: argparse.Namespace) -> int:
     from srcloc.bench import run_bench
+    from srcloc.demo import DEMO_TIME_BUDGET_S
     from srcloc.mapping import MapConfig
 
     if min(args.threads) < 1:
@@ -255,7 +261,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         args.data,
         args.threads,
         args.queries,
-        MapConfig(progress=not args.json),
+        MapConfig(progress=not args.json, time_budget_s=DEMO_TIME_BUDGET_S),
         progress=not args.json,
     )
     _emit(args, {"table": lines}, "\n".join(lines))

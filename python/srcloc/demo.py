@@ -19,6 +19,8 @@ SYNTHETIC_QUERY_FRAMES = 60
 # Query phases sit between mapping phases without coinciding with any of them.
 SYNTHETIC_QUERY_OFFSET = 0.37
 REAL_MAPPING_STRIDE = 5
+# Training stops after this many seconds even on a slow host (results then depend on speed).
+DEMO_TIME_BUDGET_S = 240.0
 
 
 @dataclass
@@ -66,7 +68,8 @@ def run_demo(
     out.mkdir(parents=True, exist_ok=True)
     mapping, queries = demo_frames(data, seed)
     t0 = time.perf_counter()
-    model = map_scene(mapping, map_config or MapConfig(seed=seed, progress=progress))
+    config = map_config or MapConfig(seed=seed, progress=progress)
+    model = map_scene(mapping, config)
     mapping_s = time.perf_counter() - t0
     model_path = out / "scene.srcloc"
     model.save(model_path)

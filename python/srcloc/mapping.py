@@ -58,14 +58,14 @@ class MapConfig:
     kernel_size: int = 3
     dilations: tuple[int, ...] = (4, 2)
     # training
-    steps: int = 1200
+    steps: int = 600
     batch_size: int = 4
     crop: tuple[int, int] = (40, 56)
     lr: float = 1e-3
     label_smoothing: float = 0.1
     ema_decay: float = 0.98
     bf16: bool = True
-    aug_views: int = 6
+    aug_views: int = 2
     scale_range: tuple[float, float] = (0.7, 1.5)
     rotation_deg: float = 30.0
     brightness: float = 20.0
@@ -73,6 +73,8 @@ class MapConfig:
     eval_every: int = 100
     patience: int = 4
     target_accuracy: float | None = None
+    # None keeps results bit-exact for a seed; the demo sets a budget so a slow host still
+    # finishes in minutes.
     time_budget_s: float | None = None
     init_path: str | None = None
     seed: int = 0

@@ -1,0 +1,100 @@
+"""Map the real SUN3D sample from every 5th frame and localize the other 40 (DESIGN.md §4).
+
+The bounds are what this configuration measured (median 1.85 cm / 0.50°, recall@5cm5° 90 %,
+no misses on fragment 1) with a margin; they fail for a classifier that has not learned the
+scene, since the queries sit 1.6–2.4 cm from the nearest mapping camera only at the median
+and a wrong leaf per pixel gives no consistent pose at all.
+"""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+import srcloc  # noqa: F401  (sets OMP_WAIT_POLICY before torch loads)
+from srcloc.data import read_frames
+from srcloc.evaluation import evaluate, pose_errors
+from srcloc.localize import LocalizeConfig
+from srcloc.mapping import MapConfig, map_scene
+from srcloc.scene_model import SceneModel
+
+FRAGMENT = "../shared/data/sun3d-office/fragment-1-rgbd-frames"
+CONFIG = MapConfig(steps=600, aug_views=2, num_threads=2, progress=False)
+
+
+@pytest.fixture(scope="module")
+def mapped(tmp_path_factory):
+    frames = read_frames(FRAGMENT)
+    model = map_scene(frames[::5], CONFIG)
+    path = tmp_path_factory.mktemp("e2e") / "fragment-1.srcloc"
+    model.save(path)
+    return frames, SceneModel.load(path), path
+
+
+def test_localizes_the_other_forty_frames(mapped):
+    frames, model, _ = mapped
+    report = evaluate(model, frames, LocalizeConfig(num_threads=2), progress=False)
+    assert len(report.rows) == 40
+    assert report.failures == 0
+    assert report.median_t_cm < 2.5
+    assert report.median_r_deg < 1.0
+    assert report.recall(5, 5) >= 0.8
+
+
+def test_cli_eval_matches_the_library(mapped, tmp_path):
+    frames, model, path = mapped
+    result = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "srcloc.cli",
+            "--json",
+            "eval",
+            str(path),
+            f"frames:{FRAGMENT}",
+            "--threads",
+            "2",
+            "-o",
+            str(tmp_path / "out"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert result.returncode == 0, result.stderr
+    summary = json.loads(result.stdout)
+    library = evaluate(model, frames, LocalizeConfig(num_threads=2), progress=False)
+    assert summary["queries"] == 40
+    assert summary["median_t_cm"] == pytest.approx(library.median_t_cm, abs=1e-9)
+    assert {p.name for p in (tmp_path / "out").iterdir()} == {
+        "report.json",
+        "report.csv",
+        "cameras.png",
+    }
+
+
+def test_cli_localize_one_image(mapped, tmp_path):
+    frames, _, path = mapped
+    query = frames[12]  # not a mapping frame (every 5th)
+    result = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "srcloc.cli",
+            "--json",
+            "localize",
+            str(path),
+            f"{FRAGMENT}/{query.name}.color.png",
+            "--intrinsics",
+            "../shared/data/sun3d-office/camera-intrinsics.txt",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert result.returncode == 0, result.stderr
+    (only,) = json.loads(result.stdout)["results"]
+    t_cm, r_deg = pose_errors(np.array(only["cam_to_world"]), query.cam_to_world)
+    assert t_cm < 5.0 and r_deg < 2.0
