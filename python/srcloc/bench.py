@@ -25,6 +25,19 @@ def _accuracy(report: Report) -> str:
     )
 
 
+def _report(names: Sequence[str], truths: Sequence[np.ndarray], results: Sequence) -> Report:
+    """Report of srcloc Localizations or baseline results (both carry these fields)."""
+    return Report(
+        rows_from_estimates(
+            names,
+            [r.cam_to_world for r in results],
+            truths,
+            [r.n_inliers for r in results],
+            [r.timings_ms for r in results],
+        )
+    )
+
+
 def _ransac_vs_poselib(trials: int, threads: int) -> tuple[float, float]:
     """Median ms of srcloc.pnp.ransac and of PoseLib on the same one-to-one problems."""
     import poselib
@@ -99,16 +112,7 @@ def run_bench(
     for n in threads:
         torch.set_num_threads(n)
         cfg = LocalizeConfig(num_threads=n)
-        locs = [model.localize(q.image, q.K, cfg) for q in query_frames]
-        report = Report(
-            rows_from_estimates(
-                names,
-                [loc.cam_to_world for loc in locs],
-                truths,
-                [loc.n_inliers for loc in locs],
-                [loc.timings_ms for loc in locs],
-            )
-        )
+        report = _report(names, truths, [model.localize(q.image, q.K, cfg) for q in query_frames])
         stages = report.median_timings_ms()
         lines.append(
             f"| srcloc localize | {n} | "
@@ -124,16 +128,7 @@ def run_bench(
             ("HLoc-style baseline", hloc_baseline),
             ("nearest-frame baseline", nearest_frame_baseline),
         ):
-            results = run(mapping, query_frames, num_threads=n)
-            base = Report(
-                rows_from_estimates(
-                    names,
-                    [r.cam_to_world for r in results],
-                    truths,
-                    [r.n_inliers for r in results],
-                    [r.timings_ms for r in results],
-                )
-            )
+            base = _report(names, truths, run(mapping, query_frames, num_threads=n))
             total = base.median_timings_ms().get("total", float("nan"))
             lines.append(f"| {name} | {n} | {total:.0f} ms/query; {_accuracy(base)} |")
     return lines
