@@ -75,3 +75,12 @@ def test_localize_requires_intrinsics(tmp_path):
     result = _cli("localize", "m.srcloc", "q.png")
     assert result.returncode == 2
     assert "--intrinsics" in result.stderr
+
+
+def test_bench_rejects_a_bad_thread_count():
+    _one_line_error(_cli("bench", "--threads", "0"), 1, "--threads")
+
+
+def test_demo_with_a_missing_folder(tmp_path):
+    result = _cli("demo", "--data", str(tmp_path / "nowhere"), "-o", str(tmp_path / "out"))
+    _one_line_error(result, 1, "nowhere", "not a folder")
