@@ -142,6 +142,38 @@ def test_no_consistent_minimal_set_is_no_pose_not_an_error():
     assert not est.inliers.any() and est.stats["samples_rejected"] == 80
 
 
+def test_far_apart_candidates_keep_an_exact_pose():
+    """Found by review: with local optimisation on, polishing matched each pixel to the
+    centroid of its candidates, 0.56 m from both, and lost an exact pose ("no pose")."""
+    rng = np.random.default_rng(0)
+    points_N3 = np.column_stack(
+        [rng.uniform(-1, 1, 50), rng.uniform(-0.8, 0.8, 50), rng.uniform(2, 4, 50)]
+    )
+    pixels_N2 = project(points_N3, np.eye(4))
+    offset = np.array([1.0, -0.5, 0.0])
+    # The reported case: the decoys are the points moved rigidly, so the camera moved by
+    # the offset explains every pixel exactly too.
+    shifted = np.eye(4)
+    shifted[:3, 3] = -offset
+    # Alternating decoys: only the true pose explains every pixel.
+    signs_N1 = np.where(np.arange(50) % 2 == 0, 1.0, -1.0)[:, None]
+    for decoys_N3, exact in [
+        (points_N3 + offset, [np.eye(4), shifted]),
+        (points_N3 + signs_N1 * offset, [np.eye(4)]),
+    ]:
+        candidates_NQ3 = np.stack([points_N3, decoys_N3], axis=1)
+        for kwargs in [{}, {"num_threads": 2}, {"local_optimization": 0}, {"refine_iters": 0}]:
+            est = pnp.ransac(pixels_N2, candidates_NQ3, K_33, **kwargs)
+            assert est.cam_from_world is not None, kwargs
+            err = min(np.abs(est.cam_from_world - pose).max() for pose in exact)
+            assert err < 1e-9, (kwargs, err)
+            assert est.n_inliers == 50 and est.inliers.all()
+            assert len(set(est.best_candidate.tolist())) == 1
+        est = pnp.refine(pixels_N2, candidates_NQ3, K_33, np.eye(4))
+        np.testing.assert_allclose(est.cam_from_world, np.eye(4), atol=1e-9)
+        assert est.n_inliers == 50
+
+
 def test_refine_from_a_perturbed_pose_returns_to_the_truth(problem):
     p = problem
     truth = p["cam_from_world"]

@@ -285,18 +285,7 @@ fn run(corr: &Correspondences, k: &Intrinsics, options: &RansacOptions) -> Estim
         let polished: Vec<(f64, Isometry3<f64>)> = ranked
             .iter()
             .take(options.local_optimization)
-            .map(|&(i, _)| {
-                let p = coarse_refine(corr, &packed, k, &to_pose(i), options.threshold_px, 2);
-                let r = *p.rotation.to_rotation_matrix().matrix();
-                let score = packed.score(
-                    k,
-                    &r,
-                    &p.translation.vector,
-                    options.threshold_px,
-                    f64::INFINITY,
-                );
-                (score.unwrap_or(f64::INFINITY), p)
-            })
+            .map(|&(i, _)| coarse_refine(corr, &packed, k, &to_pose(i), options.threshold_px, 2))
             .collect();
         pose = polished
             .iter()
@@ -306,7 +295,8 @@ fn run(corr: &Correspondences, k: &Intrinsics, options: &RansacOptions) -> Estim
     if let Some(p) = pose.filter(|_| options.refine_iters > 0) {
         let refined = refine_pose(corr, &packed, k, &p, &options.refine_options());
         stats.refine_iterations = refined.as_ref().map_or(0, |r| r.rounds);
-        // Refinement only loses the pose if its inliers vanish; keep the hypothesis then.
+        // Refinement never returns a pose scoring worse than its start; it returns none
+        // only when the start has fewer than four inliers, and the start is kept then.
         if let Some(r) = refined {
             pose = Some(orthonormalized(&r.cam_from_world));
         }
@@ -529,6 +519,88 @@ mod tests {
         let est = ransac(&corr, &k, &options).unwrap();
         assert!(pose_error(&est.cam_from_world.unwrap(), &Isometry3::identity()) < 1e-6);
         assert_eq!(est.n_inliers, 4);
+    }
+
+    /// 50 pixels seeing their points exactly, each with a decoy 1.1 m away, `x + sign_i ·
+    /// (1, −0.5, 0)`: the centroid the polishing rounds match to is 0.56 m from both.
+    fn exact_pixels_with_decoys(
+        sign: impl Fn(usize) -> f64,
+    ) -> (Correspondences, Intrinsics, Isometry3<f64>) {
+        let k = Intrinsics::new(Matrix3::new(
+            525.0, 0.0, 320.0, 0.0, 525.0, 240.0, 0.0, 0.0, 1.0,
+        ))
+        .unwrap();
+        let truth = Isometry3::new(Vector3::new(0.1, -0.2, 0.3), Vector3::new(0.05, -0.1, 0.02));
+        let world_from_cam = truth.inverse();
+        let (mut pixels, mut candidates) = (Vec::new(), Vec::new());
+        for i in 0..50 {
+            let a = i as f64;
+            let x_cam = Point3::new(
+                (a * 0.37).sin(),
+                0.7 * (a * 0.91).cos(),
+                3.0 + (a * 0.13).sin(),
+            );
+            let uv = k.project(&x_cam).unwrap();
+            pixels.push([uv.x, uv.y]);
+            let x = world_from_cam * x_cam;
+            let s = sign(i);
+            candidates.push([x.x, x.y, x.z]);
+            candidates.push([x.x + s, x.y - 0.5 * s, x.z]);
+        }
+        (
+            Correspondences::new(&pixels, &candidates, 2).unwrap(),
+            k,
+            truth,
+        )
+    }
+
+    #[test]
+    fn polishing_never_loses_an_exact_pose_to_far_apart_candidates() {
+        // Found by review: fitting candidate centroids moved an exact hypothesis off all
+        // its inliers, and the default options returned no pose.
+        let d = RansacOptions::default();
+        let variants = [
+            d,
+            RansacOptions {
+                num_threads: Some(3),
+                ..d
+            },
+            RansacOptions {
+                local_optimization: 0,
+                ..d
+            },
+            RansacOptions {
+                refine_iters: 0,
+                ..d
+            },
+        ];
+        // Alternating decoys: only the true pose explains every pixel.
+        let (corr, k, truth) = exact_pixels_with_decoys(|i| if i % 2 == 0 { 1.0 } else { -1.0 });
+        for options in variants {
+            let est = ransac(&corr, &k, &options).unwrap();
+            let pose = est.cam_from_world.expect("the exact pose");
+            let err = pose_error(&pose, &truth);
+            assert!(err < 1e-9, "{options:?}: {err:e}");
+            assert_eq!(est.n_inliers, 50);
+            assert!(est.best_candidate.iter().all(|&s| s == 0));
+        }
+        let refined = refine(&corr, &k, &truth, &RefineOptions::default(), None).unwrap();
+        assert!(pose_error(&refined.cam_from_world.unwrap(), &truth) < 1e-9);
+        assert_eq!(refined.n_inliers, 50);
+        // The reported case, one shared offset: the decoys are the true points moved
+        // rigidly, so the camera moved by the offset explains every pixel exactly too.
+        let (corr, k, truth) = exact_pixels_with_decoys(|_| 1.0);
+        let shift = Vector3::new(1.0, -0.5, 0.0);
+        let decoy_pose = truth * Translation3::from(-shift);
+        for options in variants {
+            let est = ransac(&corr, &k, &options).unwrap();
+            let pose = est.cam_from_world.expect("an exact pose");
+            let err = pose_error(&pose, &truth).min(pose_error(&pose, &decoy_pose));
+            assert!(err < 1e-9, "{options:?}: {err:e}");
+            assert_eq!(est.n_inliers, 50);
+            let slot = est.best_candidate[0];
+            assert!(est.best_candidate.iter().all(|&s| s == slot));
+        }
     }
 
     fn pose_error(a: &Isometry3<f64>, b: &Isometry3<f64>) -> f64 {

@@ -220,8 +220,14 @@ enum Target {
 
 /// Rounds of {inliers = pixels whose best candidate reprojects within τ; LM from the
 /// current pose on one 3D target per inlier} until a round moves the pose by less than
-/// [`POSE_CHANGE_TOLERANCE`] or `refine_iters` rounds have run. `None` when fewer than
-/// four inliers remain.
+/// [`POSE_CHANGE_TOLERANCE`] or `refine_iters` rounds have run. `None` when `init` has
+/// fewer than four inliers.
+///
+/// The targets are averages, not the candidates the score takes the minimum over, so a
+/// round can leave the pose worse than it found it: candidates far apart put the centroid
+/// far from every candidate, and an exact pose is fitted away from its inliers. The
+/// refined pose is therefore kept only when its soft score (that of the hypotheses) is no
+/// worse than that of `init`, and `init` is returned when a round loses the inliers.
 ///
 /// With `soft_px = 0` the target is the best candidate, as in the paper. Measured on
 /// [`crate::synthetic`] problems that rule drifts: from the true pose, re-selecting the
@@ -249,7 +255,7 @@ pub fn refine_pose(
     }
     let mut points = Vec::with_capacity(corr.len());
     let mut pixels = Vec::with_capacity(corr.len());
-    for (target, max_rounds) in stages {
+    'stages: for (target, max_rounds) in stages {
         let mut stage_rounds = 0;
         while stage_rounds < max_rounds && rounds < options.refine_iters {
             select_targets(
@@ -263,7 +269,11 @@ pub fn refine_pose(
                 &mut pixels,
             );
             if points.len() < 4 {
-                return None;
+                if rounds == 0 {
+                    return None;
+                }
+                pose = *init;
+                break 'stages;
             }
             let next = levenberg_marquardt(k, &pose, &points, &pixels);
             let change = pose_change(&pose, &next);
@@ -275,6 +285,10 @@ pub fn refine_pose(
             }
         }
     }
+    let tau = options.threshold_px;
+    if packed.pose_score(k, &pose, tau) > packed.pose_score(k, init, tau) {
+        pose = *init;
+    }
     Some(Refined {
         cam_from_world: pose,
         rounds,
@@ -282,7 +296,9 @@ pub fn refine_pose(
 }
 
 /// A few rounds matched to candidate centroids: cheap, and it pulls a rough hypothesis
-/// into its basin, so that competing hypotheses can be compared after it.
+/// into its basin, so that competing hypotheses can be compared after it. Returns the
+/// polished pose and its soft score, or `init` and its score when polishing made the
+/// score worse (see [`refine_pose`]).
 pub(crate) fn coarse_refine(
     corr: &Correspondences,
     packed: &PackedScene,
@@ -290,7 +306,7 @@ pub(crate) fn coarse_refine(
     init: &Isometry3<f64>,
     threshold_px: f64,
     rounds: usize,
-) -> Isometry3<f64> {
+) -> (f64, Isometry3<f64>) {
     let (mut points, mut pixels) = (Vec::new(), Vec::new());
     let mut pose = *init;
     for _ in 0..rounds {
@@ -309,7 +325,13 @@ pub(crate) fn coarse_refine(
         }
         pose = levenberg_marquardt(k, &pose, &points, &pixels);
     }
-    pose
+    let polished = packed.pose_score(k, &pose, threshold_px);
+    let start = packed.pose_score(k, init, threshold_px);
+    if polished <= start {
+        (polished, pose)
+    } else {
+        (start, *init)
+    }
 }
 
 #[allow(clippy::too_many_arguments)] // internal; the buffers are reused across rounds

@@ -155,6 +155,24 @@ impl PackedScene {
         score_kernel(&args)
     }
 
+    /// [`Self::score`] of `cam_from_world`, complete; infinite when it is not finite.
+    pub(crate) fn pose_score(
+        &self,
+        k: &Intrinsics,
+        cam_from_world: &Isometry3<f64>,
+        threshold_px: f64,
+    ) -> f64 {
+        let rotation = *cam_from_world.rotation.to_rotation_matrix().matrix();
+        self.score(
+            k,
+            &rotation,
+            &cam_from_world.translation.vector,
+            threshold_px,
+            f64::INFINITY,
+        )
+        .unwrap_or(f64::INFINITY)
+    }
+
     /// Per usable pixel, the f32 squared reprojection error of its best candidate: a fast
     /// screen before exact f64 work (about 1e-4 px off for image-sized errors).
     pub fn min_errors2(&self, k: &Intrinsics, cam_from_world: &Isometry3<f64>) -> Vec<f32> {
