@@ -242,9 +242,9 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         "output": str(result.out_dir),
     }
     text = (
-        f"{result.report.table()}\nmapping           {result.mapping_s:.1f} s"
-        f"\nmodel file        {result.model_bytes / 1e6:.1f} MB"
-        f"\nwrote             {result.out_dir}/report.json, report.csv, cameras.png"
+        f"{result.report.table()}\nmapping             {result.mapping_s:.1f} s"
+        f"\nmodel file          {result.model_bytes / 1e6:.1f} MB"
+        f"\nwrote               {result.out_dir}/report.json, report.csv, cameras.png"
     )
     _emit(args, summary, text)
     return 0

@@ -120,16 +120,16 @@ class Report:
         """The summary as a fixed-width text table for terminals."""
         s = self.summary()
         lines = [
-            f"queries           {s['queries']}",
-            f"median error      {s['median_t_cm']:.2f} cm / {s['median_r_deg']:.2f} deg",
+            f"queries             {s['queries']}",
+            f"median error        {s['median_t_cm']:.2f} cm / {s['median_r_deg']:.2f} deg",
         ]
         lines += [
-            f"recall {t:g} cm/{r:g} deg".ljust(18) + f"{100 * self.recall(t, r):.1f} %"
+            f"recall {t:g} cm/{r:g} deg".ljust(20) + f"{100 * self.recall(t, r):.1f} %"
             for t, r in RECALL_THRESHOLDS
         ]
-        lines.append(f"no pose           {s['failures']}")
+        lines.append(f"no pose             {s['failures']}")
         lines += [
-            f"{stage} ms".ljust(18) + f"{ms:.1f} (median)"
+            f"{stage} ms".ljust(20) + f"{ms:.1f} (median)"
             for stage, ms in s["median_timings_ms"].items()
         ]
         return "\n".join(lines)

@@ -1,0 +1,27 @@
+"""The demo's pipeline on the synthetic room: map 20 rendered views, localize 20 views
+between them (never seen in training) — DESIGN.md's synthetic targets with a margin.
+
+`srcloc demo` measured on this scene: median 1.90 cm / 0.38°, recall@5cm5° 100 % of 60
+queries (mapping capped at 240 s on a loaded host; this test trains its full 600 steps).
+"""
+
+import srcloc  # noqa: F401  (sets OMP_WAIT_POLICY before torch loads)
+from srcloc.data import synthetic
+from srcloc.demo import SYNTHETIC_MAPPING_FRAMES, SYNTHETIC_QUERY_OFFSET
+from srcloc.evaluation import evaluate
+from srcloc.localize import LocalizeConfig
+from srcloc.mapping import MapConfig, map_scene
+
+
+def test_synthetic_room_meets_the_demo_targets():
+    mapping = synthetic.make_frames(SYNTHETIC_MAPPING_FRAMES, seed=0)
+    queries = synthetic.make_frames(20, seed=0, offset=SYNTHETIC_QUERY_OFFSET)
+    for q in queries:
+        q.name = f"query-{q.name}"
+    model = map_scene(mapping, MapConfig(num_threads=2, progress=False))
+    report = evaluate(model, queries, LocalizeConfig(num_threads=2), progress=False)
+    assert len(report.rows) == 20
+    assert report.failures == 0
+    assert report.median_t_cm < 2.5
+    assert report.median_r_deg < 1.0
+    assert report.recall(5, 5) >= 0.9
