@@ -42,11 +42,13 @@ def test_synthetic_problem_is_consistent(problem):
 
 def test_accuracy_over_200_seeded_trials():
     """The issue's criterion is t < 2 cm and R < 0.5° on >= 99 % of 200 trials at 30 %
-    inliers. Measured here: ~62 % meet it (median 1.5 cm / 0.4°) and ~90 % are within
-    5 cm / 1.5°; with the paper's best-candidate refinement (soft_px=0) only ~25 % meet it.
-    The limit is the one-to-many ambiguity itself (a leaf is ~13 cm across): with the one
-    true-best candidate per pixel, the same RANSAC meets it on ~95 % (test_pnp_peers.py).
-    These bounds pin what is reached, so a regression fails."""
+    inliers. Measured here: 74.5 % meet it (median 1.21 cm / 0.32°) and 96.5 % are within
+    5 cm / 1.5° (61.5 %, 1.44 cm / 0.38° and 95 % before refinement gated at 2 τ); with the
+    paper's best-candidate refinement (soft_px=0) only ~25 % meet it. The limit is the
+    one-to-many ambiguity itself (a leaf is ~13 cm across): re-choosing candidates at the
+    current pose makes the refinement's fixed point drift ~1 cm even from the true pose,
+    while with the one true-best candidate per pixel the same RANSAC meets it on ~95 %
+    (test_pnp_peers.py). These bounds pin what is reached, so a regression fails."""
     errors = []
     for seed in range(200):
         p = pnp.synthetic_problem(seed=seed)
@@ -55,9 +57,9 @@ def test_accuracy_over_200_seeded_trials():
     t, r = np.array(errors).T
     strict = np.mean((t < 0.02) & (r < 0.5))
     loose = np.mean((t < 0.05) & (r < 1.5))
-    assert strict >= 0.55, f"{strict:.1%} within 2 cm / 0.5°"
-    assert loose >= 0.85, f"{loose:.1%} within 5 cm / 1.5°"
-    assert np.median(t) < 0.02 and np.median(r) < 0.5
+    assert strict >= 0.68, f"{strict:.1%} within 2 cm / 0.5°"
+    assert loose >= 0.93, f"{loose:.1%} within 5 cm / 1.5°"
+    assert np.median(t) < 0.015 and np.median(r) < 0.4
 
 
 def test_result_fields_and_inliers_match_the_truth(problem):

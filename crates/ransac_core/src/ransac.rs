@@ -424,7 +424,8 @@ mod tests {
 
     #[test]
     fn finds_the_pose_at_30_percent_inliers() {
-        // Measured over 50 seeds: median 1.5 cm / 0.4°, 90th percentile 3.7 cm / 1.2°.
+        // Measured over 200 seeds (tests/test_pnp.py): median 1.2 cm / 0.32°, 90th
+        // percentile 2.2 cm; 96.5 % within 5 cm / 1.5°.
         let mut close = 0;
         for seed in 0..10 {
             let problem = synthetic_problem(&SyntheticOptions {

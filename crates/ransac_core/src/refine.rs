@@ -8,6 +8,13 @@ use crate::{Correspondences, Intrinsics, MAX_CANDIDATES, RansacError};
 /// Refinement stops once a round moves the pose by less than this (rad and scene units).
 pub const POSE_CHANGE_TOLERANCE: f64 = 1e-4;
 const LM_ITERATIONS: usize = 4;
+/// Refinement fits the pixels whose best candidate reprojects within this many τ.
+///
+/// The best candidate is chosen at the current pose, so a pose that is off selects the
+/// pixels that agree with it, and those just beyond τ are the ones that would pull it
+/// back. Measured on 200 [`crate::synthetic`] problems (30 % inliers, q = 10): a gate of
+/// 1 τ puts 61 % within 2 cm / 0.5°, 1.5 τ 70 %, 2 τ 74 %, 3 τ 72 % (more outliers).
+const REFINE_GATE: f64 = 2.0;
 
 /// Options of [`refine_pose`].
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -263,7 +270,7 @@ pub fn refine_pose(
                 packed,
                 k,
                 &pose,
-                options.threshold_px,
+                options.threshold_px * REFINE_GATE,
                 target,
                 &mut points,
                 &mut pixels,
