@@ -94,15 +94,15 @@ def success(e, t_m, r_deg):
 
 @pytest.mark.parametrize("peer", ["poselib", "cv2_ap3p", "cv2_usac"])
 def test_srcloc_is_at_least_as_accurate_on_the_same_one_to_one_input(results, peer):
-    """On the noisy ``mean`` reduction (no pixel is within τ of its point for most
-    pixels) PoseLib was measured slightly ahead (33 % vs 27 % within 10 cm / 2°): srcloc's
-    strict 4-point check is built for one-to-many input, so that case is reported, not
-    asserted."""
-    how, t_m, r_deg = "oracle", 0.02, 0.5
-    ours, theirs = results[how]["srcloc"], results[how][peer]
+    """On the noisy ``mean`` reduction (most pixels' point is not within τ) nobody meets
+    2 cm / 0.5°, so it is compared at 10 cm / 2°: measured srcloc 83 %, PoseLib 23 %,
+    cv2 USAC 13 %, AP3P 0 % (PoseLib led, 33 % vs 27 %, before refinement gated at 2 τ)."""
+    ours, theirs = results["oracle"]["srcloc"], results["oracle"][peer]
     # One trial of slack: 1/TRIALS is the resolution of a success rate.
-    assert success(ours, t_m, r_deg) >= success(theirs, t_m, r_deg) - 1.0 / TRIALS
+    assert success(ours, 0.02, 0.5) >= success(theirs, 0.02, 0.5) - 1.0 / TRIALS
     assert np.median(ours[:, 0]) <= 1.1 * np.median(theirs[:, 0]) + 1e-3
+    ours, theirs = results["mean"]["srcloc"], results["mean"][peer]
+    assert success(ours, 0.10, 2.0) >= success(theirs, 0.10, 2.0) - 1.0 / TRIALS
 
 
 @pytest.mark.parametrize("peer", ["poselib", "cv2_ap3p", "cv2_usac"])
