@@ -3,6 +3,7 @@
 import csv
 import json
 import math
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -78,6 +79,9 @@ def test_json_csv_and_plot_are_written(tmp_path):
     camera_centres_plot(tmp_path / "p.png", [np.eye(4)] * 2, [np.eye(4), None], [np.eye(4)])
     assert (tmp_path / "p.png").read_bytes()[:4] == b"\x89PNG"
     assert "recall 5 cm/5 deg" in report.table()
+    frames = [SimpleNamespace(name=f"q{i}", cam_to_world=np.eye(4)) for i in range(5)]
+    report.plot_cameras(tmp_path / "rows.png", frames, frames[:1])
+    assert (tmp_path / "rows.png").read_bytes()[:4] == b"\x89PNG"
 
 
 def test_atomic_write_leaves_nothing_on_failure(tmp_path):

@@ -173,7 +173,7 @@ def _cmd_localize(args: argparse.Namespace) -> int:
 
 
 def _cmd_eval(args: argparse.Namespace) -> int:
-    from srcloc.evaluation import camera_centres_plot, evaluate
+    from srcloc.evaluation import evaluate
     from srcloc.localize import LocalizeConfig
     from srcloc.scene_model import SceneModel
     from srcloc.specs import open_dataset
@@ -192,13 +192,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         out.mkdir(parents=True, exist_ok=True)
         report.to_json(out / "report.json")
         report.to_csv(out / "report.csv")
-        by_name = {f.name: f for f in dataset.test}
-        camera_centres_plot(
-            out / "cameras.png",
-            [by_name[r.name].cam_to_world for r in report.rows],
-            [None if r.cam_to_world is None else np.asarray(r.cam_to_world) for r in report.rows],
-            title=args.dataset,
-        )
+        report.plot_cameras(out / "cameras.png", dataset.test, title=args.dataset)
     _emit(args, report.summary(), report.table())
     return 0
 

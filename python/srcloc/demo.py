@@ -10,8 +10,6 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
-
 from srcloc.errors import InputError
 
 SYNTHETIC_MAPPING_FRAMES = 20
@@ -61,7 +59,7 @@ def run_demo(
     seed: int = 0,
     progress: bool = True,
 ) -> DemoResult:
-    from srcloc.evaluation import camera_centres_plot, evaluate
+    from srcloc.evaluation import evaluate
     from srcloc.mapping import MapConfig, map_scene
 
     out = Path(out_dir)
@@ -76,12 +74,10 @@ def run_demo(
     report = evaluate(model, queries, localize_config, progress=progress)
     report.to_json(out / "report.json")
     report.to_csv(out / "report.csv")
-    estimates = {r.name: r.cam_to_world for r in report.rows}
-    camera_centres_plot(
+    report.plot_cameras(
         out / "cameras.png",
-        [q.cam_to_world for q in queries],
-        [None if estimates[q.name] is None else np.asarray(estimates[q.name]) for q in queries],
-        [m.cam_to_world for m in mapping],
+        queries,
+        mapping,
         title=f"srcloc demo: {'synthetic room' if data is None else data}",
     )
     return DemoResult(report, mapping_s, model_path.stat().st_size, out)

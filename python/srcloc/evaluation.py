@@ -116,6 +116,23 @@ class Report:
                     ]
                 )
 
+    def plot_cameras(
+        self,
+        path: str | os.PathLike,
+        frames: Sequence,
+        mapping_frames: Sequence = (),
+        title: str = "",
+    ) -> None:
+        """:func:`camera_centres_plot` of these rows; `frames` gives their true poses."""
+        truth = {f.name: f.cam_to_world for f in frames}
+        camera_centres_plot(
+            path,
+            [truth[r.name] for r in self.rows],
+            [None if r.cam_to_world is None else np.asarray(r.cam_to_world) for r in self.rows],
+            [m.cam_to_world for m in mapping_frames],
+            title=title,
+        )
+
     def table(self) -> str:
         """The summary as a fixed-width text table for terminals."""
         s = self.summary()
