@@ -6,7 +6,7 @@ import torch
 
 import srcloc  # noqa: F401  (sets OMP_WAIT_POLICY before torch work)
 from srcloc.errors import InputError, SrclocError
-from srcloc.mapping import MapConfig, ScenePool, train_classifier
+from srcloc.mapping import MapConfig, ScenePool, evaluate_pool, train_classifier
 from srcloc.models.classifier import (
     ClassifierConfig,
     HierarchicalClassifier,
@@ -168,10 +168,14 @@ def test_training_learns_held_out_cells_and_logs_every_step():
     assert len(log["step"]) == len(log["loss"]) == len(log["acc"]) == 150
     assert log["eval_step"] == [50, 100, 150]
     assert log["loss"][-1] < log["loss"][0]
-    _, _, pred = net.predict(pool.holdout_feats, pool.leaf_id_table)
-    acc = leaf_accuracy(pred, pool.holdout_paths)
-    assert acc >= 0.9
-    assert acc == pytest.approx(log["best_eval_acc"][0], abs=1e-6)
+    # The returned net is the one whose held-out accuracy was logged (measured the same
+    # way, under the training precision); fp32 inference must have learned the cells too.
+    held_out = evaluate_pool(
+        net, pool.holdout_feats, pool.holdout_paths, pool.leaf_id_table, _small_cfg().bf16
+    )
+    assert held_out == pytest.approx(log["best_eval_acc"][0], abs=1e-6)
+    _, _, pred_fp32 = net.predict(pool.holdout_feats, pool.leaf_id_table)
+    assert leaf_accuracy(pred_fp32, pool.holdout_paths) >= 0.9
 
 
 def test_training_is_deterministic_for_a_seed():
