@@ -18,7 +18,7 @@ def sun3d_fragment1() -> Path:
     """The real SUN3D sample, fragment 1 (50 registered RGB-D frames, "frames" layout)."""
     folder = SUN3D / "fragment-1-rgbd-frames"
     if not folder.is_dir():
-        pytest.skip(f"real SUN3D sample not present at {folder}")
+        raise FileNotFoundError(f"the real SUN3D sample is missing: {folder}")
     return folder
 
 

@@ -10,14 +10,7 @@ from srcloc.data import Frame
 from srcloc.data.fusion import fuse
 from srcloc.data.labels import label_cache, label_frames, leaf_labels
 from srcloc.errors import InputError
-
-
-def _real_tree_or_none():
-    try:
-        from srcloc.partition import PartitionTree
-    except ImportError:
-        return None
-    return PartitionTree
+from srcloc.partition import PartitionTree
 
 
 @pytest.fixture(scope="module")
@@ -38,9 +31,6 @@ def tree(request, synthetic_frames):
     points, _ = fuse(synthetic_frames[:4], voxel_m=0.05)
     if request.param == "standin":
         return StandinTree.build(points, branching=(8, 8), seed=0)
-    PartitionTree = _real_tree_or_none()
-    if PartitionTree is None:
-        pytest.skip("srcloc.partition.PartitionTree not built yet; the stand-in covers labels")
     return PartitionTree.build(points, branching=(8, 8), leaf_centers=4, seed=0)
 
 

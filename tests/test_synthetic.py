@@ -110,15 +110,10 @@ def test_aliked_describes_the_room_as_well_as_real_imagery(synthetic_scene, sun3
 
     from srcloc.data import read_frames
     from srcloc.data.labels import grid_world_points
-    from srcloc.errors import SrclocError
+    from srcloc.models.extractor_study import nn_precision
+    from srcloc.models.extractors import get_extractor
 
-    try:
-        from srcloc.models.extractor_study import nn_precision
-        from srcloc.models.extractors import get_extractor
-
-        ex = get_extractor("aliked-n16")
-    except (ImportError, SrclocError) as exc:
-        pytest.skip(f"ALIKED extractor unavailable: {exc}")
+    ex = get_extractor("aliked-n16")
     torch.set_num_threads(1)
 
     def precision(pairs):

@@ -16,6 +16,8 @@ Registry: :func:`get_extractor` builds one by name; :func:`available_extractors`
 
 from __future__ import annotations
 
+import abc
+
 import hashlib
 import importlib.util
 from collections.abc import Callable, Sequence
@@ -46,7 +48,7 @@ def file_digest(path: str | Path) -> str:
     return h.hexdigest()
 
 
-class Extractor(nn.Module):
+class Extractor(nn.Module, abc.ABC):
     """Base class: a frozen network from images to 1/8-grid descriptor maps."""
 
     name: str = ""
@@ -57,9 +59,9 @@ class Extractor(nn.Module):
         self.weights_path = Path(weights_path)
         self.weights_digest = file_digest(self.weights_path)
 
+    @abc.abstractmethod
     def forward_batch(self, images_B3HW: torch.Tensor) -> torch.Tensor:
         """``(B, 3, H, W)`` float RGB in [0, 1] → ``(B, C, H/8, W/8)`` float32, L2-normalised."""
-        raise NotImplementedError
 
     @torch.inference_mode()
     def extract(self, images: np.ndarray | Sequence[np.ndarray]) -> torch.Tensor:
