@@ -17,7 +17,6 @@ Registry: :func:`get_extractor` builds one by name; :func:`available_extractors`
 from __future__ import annotations
 
 import abc
-
 import hashlib
 import importlib.util
 from collections.abc import Callable, Sequence
