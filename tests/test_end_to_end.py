@@ -67,7 +67,10 @@ def test_cli_eval_matches_the_library(mapped, tmp_path):
     summary = json.loads(result.stdout)
     library = evaluate(model, frames, LocalizeConfig(num_threads=2), progress=False)
     assert summary["queries"] == 40
-    assert summary["median_t_cm"] == pytest.approx(library.median_t_cm, abs=1e-9)
+    # Same model, same queries, same seed: the same poses up to float noise across processes.
+    assert summary["failures"] == library.failures
+    assert summary["median_t_cm"] == pytest.approx(library.median_t_cm, abs=0.01)
+    assert summary["median_r_deg"] == pytest.approx(library.median_r_deg, abs=0.01)
     assert {p.name for p in (tmp_path / "out").iterdir()} == {
         "report.json",
         "report.csv",

@@ -1,7 +1,6 @@
 //! One-to-many PnP-RANSAC: P3P hypotheses from random candidates, soft inlier scoring,
 //! refinement of the winner.
 
-use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::Instant;
 
 use nalgebra::{Isometry3, Matrix3, Point3, Rotation3, Translation3, UnitQuaternion, Vector3};
@@ -250,21 +249,7 @@ fn run(corr: &Correspondences, k: &Intrinsics, options: &RansacOptions) -> Estim
     }
 
     let packed = PackedScene::new(corr);
-    // Positive f64s order like their bit patterns, so the best score can be an atomic.
-    let best_bits = AtomicU64::new(f64::INFINITY.to_bits());
-    let scores: Vec<Option<f64>> = samples
-        .par_iter()
-        .map(|(h, _)| {
-            let h = h.as_ref()?;
-            let bound = f64::from_bits(best_bits.load(Ordering::Relaxed));
-            let score =
-                packed.score(k, &h.rotation, &h.translation, options.threshold_px, bound)?;
-            best_bits.fetch_min(score.to_bits(), Ordering::Relaxed);
-            Some(score)
-        })
-        .collect();
-    // A hypothesis is abandoned only once its partial score exceeds a complete one, so
-    // the ranking below is the same whatever the scheduling.
+    let scores = score_hypotheses(&samples, &packed, k, options);
     let mut ranked: Vec<(usize, f64)> = scores
         .iter()
         .enumerate()
@@ -304,6 +289,39 @@ fn run(corr: &Correspondences, k: &Intrinsics, options: &RansacOptions) -> Estim
     let mut estimate = Estimate::at(corr, k, pose, options.threshold_px);
     estimate.stats = stats;
     estimate
+}
+
+/// Hypotheses scored in fixed chunks; a chunk may abandon a hypothesis once its partial
+/// score exceeds the `local_optimization`-th best complete score of the chunks before it.
+/// That bound depends only on the chunk order, never on thread scheduling, and it can only
+/// abandon hypotheses outside the overall top `local_optimization`, so the ranked leaders
+/// that local optimisation polishes are the same at any thread count.
+fn score_hypotheses(
+    samples: &[(Option<Hypothesis>, usize)],
+    packed: &PackedScene,
+    k: &Intrinsics,
+    options: &RansacOptions,
+) -> Vec<Option<f64>> {
+    const CHUNK: usize = 32;
+    let keep = options.local_optimization.max(1);
+    let mut scores: Vec<Option<f64>> = Vec::with_capacity(samples.len());
+    let mut bound = f64::INFINITY;
+    for chunk in samples.chunks(CHUNK) {
+        let chunk_scores: Vec<Option<f64>> = chunk
+            .par_iter()
+            .map(|(h, _)| {
+                let h = h.as_ref()?;
+                packed.score(k, &h.rotation, &h.translation, options.threshold_px, bound)
+            })
+            .collect();
+        scores.extend(chunk_scores);
+        let mut complete: Vec<f64> = scores.iter().flatten().copied().collect();
+        if complete.len() >= keep {
+            let (_, kth, _) = complete.select_nth_unstable_by(keep - 1, f64::total_cmp);
+            bound = *kth;
+        }
+    }
+    scores
 }
 
 fn orthonormalized(pose: &Isometry3<f64>) -> Isometry3<f64> {
@@ -420,6 +438,46 @@ mod tests {
             (centre(found) - centre(truth)).norm(),
             found.rotation.angle_to(&truth.rotation).to_degrees(),
         )
+    }
+
+    #[test]
+    fn early_abandonment_keeps_the_leaders_that_local_optimisation_polishes() {
+        let problem = synthetic_problem(&SyntheticOptions::default()).unwrap();
+        let corr = problem.correspondences().unwrap();
+        let k = problem.intrinsics();
+        let options = RansacOptions::default();
+        let bearings: Vec<Vector3<f64>> = corr
+            .pixels()
+            .iter()
+            .map(|&[u, v]| (k.k_inv * Vector3::new(u, v, 1.0)).normalize())
+            .collect();
+        let samples: Vec<(Option<Hypothesis>, usize)> = (0..options.hypotheses)
+            .map(|i| sample_dispatch(&corr, &k, &bearings, &options, i as u64))
+            .collect();
+        let packed = PackedScene::new(&corr);
+        let leaders = |scores: Vec<Option<f64>>| {
+            let mut ranked: Vec<(usize, f64)> = scores
+                .iter()
+                .enumerate()
+                .filter_map(|(i, s)| s.map(|s| (i, s)))
+                .collect();
+            ranked.sort_by(|a, b| a.1.total_cmp(&b.1).then(a.0.cmp(&b.0)));
+            ranked.truncate(options.local_optimization);
+            ranked
+        };
+        let exhaustive: Vec<Option<f64>> = samples
+            .iter()
+            .map(|(h, _)| {
+                let h = h.as_ref()?;
+                packed.score(&k, &h.rotation, &h.translation, 10.0, f64::INFINITY)
+            })
+            .collect();
+        let chunked = score_hypotheses(&samples, &packed, &k, &options);
+        assert!(
+            chunked.iter().filter(|s| s.is_none()).count()
+                > exhaustive.iter().filter(|s| s.is_none()).count()
+        );
+        assert_eq!(leaders(chunked), leaders(exhaustive));
     }
 
     #[test]
