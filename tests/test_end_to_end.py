@@ -1,9 +1,9 @@
 """Map the real SUN3D sample from every 5th frame and localize the other 40 (DESIGN.md §4).
 
-The bounds are what this configuration measured (median 1.85 cm / 0.50°, recall@5cm5° 90 %,
-no misses on fragment 1) with a margin; they fail for a classifier that has not learned the
-scene, since the queries sit 1.6–2.4 cm from the nearest mapping camera only at the median
-and a wrong leaf per pixel gives no consistent pose at all.
+The bounds are what this configuration measured (median 2.09 cm / 0.51°, recall@5cm5° 90 %,
+no misses on fragment 1, `srcloc demo --data`) with a margin; they fail for a classifier
+that has not learned the scene, since the queries sit 1.6–2.4 cm from the nearest mapping
+camera only at the median and a wrong leaf per pixel gives no consistent pose at all.
 """
 
 import json

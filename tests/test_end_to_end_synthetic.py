@@ -1,8 +1,8 @@
 """The demo's pipeline on the synthetic room: map 20 rendered views, localize 20 views
 between them (never seen in training) — DESIGN.md's synthetic targets with a margin.
 
-`srcloc demo` measured on this scene: median 1.90 cm / 0.38°, recall@5cm5° 100 % of 60
-queries (mapping capped at 240 s on a loaded host; this test trains its full 600 steps).
+`make demo` measured on this scene: median 2.39 cm / 0.51°, recall@5cm5° 96.7 % of 60
+queries, no misses (DESIGN's target median is < 2 cm: not reached yet, see README).
 """
 
 import srcloc  # noqa: F401  (sets OMP_WAIT_POLICY before torch loads)
