@@ -231,11 +231,7 @@ struct Hypothesis {
 }
 
 fn run(corr: &Correspondences, k: &Intrinsics, options: &RansacOptions) -> Estimate {
-    let bearings: Vec<Vector3<f64>> = corr
-        .pixels()
-        .iter()
-        .map(|&[u, v]| (k.k_inv * Vector3::new(u, v, 1.0)).normalize())
-        .collect();
+    let bearings = unit_bearings(corr, k);
     let samples: Vec<(Option<Hypothesis>, usize)> = (0..options.hypotheses)
         .into_par_iter()
         .map(|i| sample_dispatch(corr, k, &bearings, options, i as u64))
@@ -249,13 +245,7 @@ fn run(corr: &Correspondences, k: &Intrinsics, options: &RansacOptions) -> Estim
     }
 
     let packed = PackedScene::new(corr);
-    let scores = score_hypotheses(&samples, &packed, k, options);
-    let mut ranked: Vec<(usize, f64)> = scores
-        .iter()
-        .enumerate()
-        .filter_map(|(i, s)| s.map(|s| (i, s)))
-        .collect();
-    ranked.sort_by(|a, b| a.1.total_cmp(&b.1).then(a.0.cmp(&b.0)));
+    let ranked = ranked_by_score(&score_hypotheses(&samples, &packed, k, options));
     let to_pose = |i: usize| {
         let h = samples[i].0.as_ref().expect("scored hypotheses exist");
         orthonormalized(&Isometry3::from_parts(
@@ -289,6 +279,25 @@ fn run(corr: &Correspondences, k: &Intrinsics, options: &RansacOptions) -> Estim
     let mut estimate = Estimate::at(corr, k, pose, options.threshold_px);
     estimate.stats = stats;
     estimate
+}
+
+/// Each pixel's unit viewing ray in the camera frame.
+fn unit_bearings(corr: &Correspondences, k: &Intrinsics) -> Vec<Vector3<f64>> {
+    corr.pixels()
+        .iter()
+        .map(|&[u, v]| (k.k_inv * Vector3::new(u, v, 1.0)).normalize())
+        .collect()
+}
+
+/// (hypothesis index, score) of the scored hypotheses, best (lowest) first, ties by index.
+fn ranked_by_score(scores: &[Option<f64>]) -> Vec<(usize, f64)> {
+    let mut ranked: Vec<(usize, f64)> = scores
+        .iter()
+        .enumerate()
+        .filter_map(|(i, s)| s.map(|s| (i, s)))
+        .collect();
+    ranked.sort_by(|a, b| a.1.total_cmp(&b.1).then(a.0.cmp(&b.0)));
+    ranked
 }
 
 /// Hypotheses scored in fixed chunks; a chunk may abandon a hypothesis once its partial
@@ -446,22 +455,13 @@ mod tests {
         let corr = problem.correspondences().unwrap();
         let k = problem.intrinsics();
         let options = RansacOptions::default();
-        let bearings: Vec<Vector3<f64>> = corr
-            .pixels()
-            .iter()
-            .map(|&[u, v]| (k.k_inv * Vector3::new(u, v, 1.0)).normalize())
-            .collect();
+        let bearings = unit_bearings(&corr, &k);
         let samples: Vec<(Option<Hypothesis>, usize)> = (0..options.hypotheses)
             .map(|i| sample_dispatch(&corr, &k, &bearings, &options, i as u64))
             .collect();
         let packed = PackedScene::new(&corr);
         let leaders = |scores: Vec<Option<f64>>| {
-            let mut ranked: Vec<(usize, f64)> = scores
-                .iter()
-                .enumerate()
-                .filter_map(|(i, s)| s.map(|s| (i, s)))
-                .collect();
-            ranked.sort_by(|a, b| a.1.total_cmp(&b.1).then(a.0.cmp(&b.0)));
+            let mut ranked = ranked_by_score(&scores);
             ranked.truncate(options.local_optimization);
             ranked
         };
