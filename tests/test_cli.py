@@ -84,3 +84,22 @@ def test_bench_rejects_a_bad_thread_count():
 def test_demo_with_a_missing_folder(tmp_path):
     result = _cli("demo", "--data", str(tmp_path / "nowhere"), "-o", str(tmp_path / "out"))
     _one_line_error(result, 1, "nowhere", "not a folder")
+
+
+def test_extractor_study_ranks_the_shipped_weights_above_random_ones():
+    """DESIGN.md §5's measurement on the SUN3D sample: with the pretrained ALIKED weights a
+    grid descriptor's nearest neighbour 10 frames later is the same 3D spot far more often
+    than with random weights (measured: 0.80 vs 0.54 over 4 pairs, 0.64 vs 0.23 at gap 25)."""
+    import json
+
+    result = _cli("--json", "extractor-study", SUN3D, "--gaps", "10", "--pairs", "2")
+    assert result.returncode == 0, result.stderr
+    rows = {r["extractor"]: r for r in json.loads(result.stdout)["rows"]}
+    trained, random = rows["aliked-n16"], rows["aliked-n16-random"]
+    assert trained["cells"] == random["cells"] > 1000
+    assert trained["precision"] > 0.7
+    assert trained["precision"] > random["precision"] + 0.15
+
+
+def test_extractor_study_with_too_large_a_gap():
+    _one_line_error(_cli("extractor-study", SUN3D, "--gaps", "99"), 1, "gaps", "99 apart")

@@ -74,6 +74,20 @@ def _bench_args(p: argparse.ArgumentParser) -> None:
     )
 
 
+def _extractor_study_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("folders", nargs="+", help='"frames" folders with posed RGB-D sequences')
+    p.add_argument(
+        "--extractors",
+        nargs="+",
+        default=["aliked-n16", "aliked-n16-random"],
+        help="registry names, aliked-n16-random (the floor), aliked-n16-fullres (slow peer)",
+    )
+    p.add_argument("--gaps", nargs="+", type=int, default=[10, 25], help="frame gaps (10 25)")
+    p.add_argument("--pairs", type=int, default=8, help="frame pairs per gap (default 8)")
+    p.add_argument("--radius-m", type=float, default=0.1, help="match radius (default 0.1 m)")
+    p.add_argument("--threads", type=int, help="CPU threads (default: all)")
+
+
 SUBCOMMANDS: dict[str, tuple[str, Builder]] = {
     "map": ("build a scene model from a few posed RGB-D frames", _map_args),
     "localize": ("estimate the pose of query images in a mapped scene", _localize_args),
@@ -81,6 +95,10 @@ SUBCOMMANDS: dict[str, tuple[str, Builder]] = {
     "pretrain": ("meta-learn a classifier initialisation over several scenes", _pretrain_args),
     "demo": ("map and localize a synthetic scene (no arguments, no network)", _demo_args),
     "bench": ("time each stage against its peers, as a table", _bench_args),
+    "extractor-study": (
+        "nearest-neighbour precision of grid descriptors between frames (DESIGN.md 5)",
+        _extractor_study_args,
+    ),
 }
 
 
@@ -262,6 +280,28 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_extractor_study(args: argparse.Namespace) -> int:
+    from srcloc.models.extractor_study import extractor_study
+
+    _threads(args)
+    for name, values in (("--gaps", args.gaps), ("--pairs", [args.pairs])):
+        if min(values) < 1:
+            raise InputError(f"{name}: must be >= 1, got {min(values)}")
+    if not args.radius_m > 0:
+        raise InputError(f"--radius-m: must be > 0, got {args.radius_m}")
+    rows = extractor_study(
+        args.folders, args.extractors, args.gaps, args.pairs, args.radius_m, args.threads
+    )
+    lines = [f"{'extractor':22} {'gap':>4} {'pairs':>5} {'precision':>9} {'cells':>6} {'ms':>6}"]
+    lines += [
+        f"{r['extractor']:22} {r['gap']:4d} {r['pairs']:5d} {r['precision']:9.3f}"
+        f" {r['cells']:6d} {r['ms_per_image']:6.0f}"
+        for r in rows
+    ]
+    _emit(args, {"rows": rows}, "\n".join(lines))
+    return 0
+
+
 def _commands() -> dict[str, Callable[[argparse.Namespace], int]]:
     return {
         "map": _cmd_map,
@@ -270,6 +310,7 @@ def _commands() -> dict[str, Callable[[argparse.Namespace], int]]:
         "pretrain": _cmd_pretrain,
         "demo": _cmd_demo,
         "bench": _cmd_bench,
+        "extractor-study": _cmd_extractor_study,
     }
 
 

@@ -18,6 +18,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from srcloc.errors import InputError
 from srcloc.models.extractors import AlikedExtractor, Extractor, aliked_weights_path, get_extractor
 
 
@@ -97,6 +98,9 @@ def extractor_study(
         pick = np.linspace(0, len(cand) - 1, min(pairs_per_gap, len(cand))).round().astype(int)
         pairs[gap] = [cand[k] for k in sorted(set(pick.tolist()))] if cand else []
     needed = sorted({(s, i) for ps in pairs.values() for s, a, b in ps for i in (a, b)})
+    if not needed:
+        longest = max(len(seq) for seq in sequences)
+        raise InputError(f"gaps: no two frames are {min(gaps)} apart (longest folder: {longest})")
     frames = {key: sequences[key[0]][key[1]].loaded() for key in needed}
     points = {key: grid_world_points(f) for key, f in frames.items()}
     rows = []
@@ -131,23 +135,3 @@ def extractor_study(
                 }
             )
     return rows
-
-
-def main(argv: Sequence[str] | None = None) -> None:
-    import argparse
-    import json
-
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("folders", nargs="+")
-    p.add_argument("--extractors", nargs="+", default=["aliked-n16", "aliked-n16-random"])
-    p.add_argument("--gaps", nargs="+", type=int, default=[10, 25])
-    p.add_argument("--pairs", type=int, default=8)
-    p.add_argument("--threads", type=int, default=None)
-    a = p.parse_args(argv)
-    rows = extractor_study(a.folders, a.extractors, a.gaps, a.pairs, num_threads=a.threads)
-    for r in rows:
-        print(json.dumps(r))
-
-
-if __name__ == "__main__":
-    main()
