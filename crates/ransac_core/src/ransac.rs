@@ -258,7 +258,7 @@ fn run(corr: &Correspondences, k: &Intrinsics, options: &RansacOptions) -> Estim
         // Minimal sets from quantised candidates are rough: the best raw score is not
         // always the best basin. Polish the leading few briefly and keep the best.
         let polished: Vec<(f64, Isometry3<f64>)> = ranked
-            .iter()
+            .par_iter()
             .take(options.local_optimization)
             .map(|&(i, _)| coarse_refine(corr, &packed, k, &to_pose(i), options.threshold_px, 2))
             .collect();
