@@ -57,8 +57,14 @@ def cv2_solver(flags):
     def solve(points_N3, pixels_N2, K_33, threads):
         cv2.setNumThreads(threads)
         ok, rvec, tvec, _ = cv2.solvePnPRansac(
-            points_N3, pixels_N2, K_33, None, iterationsCount=ITERATIONS,
-            reprojectionError=THRESHOLD_PX, confidence=0.999, flags=flags,
+            points_N3,
+            pixels_N2,
+            K_33,
+            None,
+            iterationsCount=ITERATIONS,
+            reprojectionError=THRESHOLD_PX,
+            confidence=0.999,
+            flags=flags,
         )
         return pose_44(cv2.Rodrigues(rvec)[0], tvec) if ok else None
 
@@ -67,16 +73,26 @@ def cv2_solver(flags):
 
 def poselib_solve(points_N3, pixels_N2, K_33, threads):
     del threads  # PoseLib's RANSAC is single-threaded
-    camera = {"model": "PINHOLE", "width": 640, "height": 480,
-              "params": [K_33[0, 0], K_33[1, 1], K_33[0, 2], K_33[1, 2]]}
-    options = {"max_reproj_error": THRESHOLD_PX, "min_iterations": ITERATIONS,
-               "max_iterations": ITERATIONS}
+    camera = {
+        "model": "PINHOLE",
+        "width": 640,
+        "height": 480,
+        "params": [K_33[0, 0], K_33[1, 1], K_33[0, 2], K_33[1, 2]],
+    }
+    options = {
+        "max_reproj_error": THRESHOLD_PX,
+        "min_iterations": ITERATIONS,
+        "max_iterations": ITERATIONS,
+    }
     pose, _ = poselib.estimate_absolute_pose(pixels_N2, points_N3, camera, options, {})
     return pose_44(pose.R, pose.t)
 
 
-PEERS = {"cv2 AP3P": cv2_solver(cv2.SOLVEPNP_AP3P), "cv2 USAC": cv2_solver(cv2.USAC_DEFAULT),
-         "poselib": poselib_solve}
+PEERS = {
+    "cv2 AP3P": cv2_solver(cv2.SOLVEPNP_AP3P),
+    "cv2 USAC": cv2_solver(cv2.USAC_DEFAULT),
+    "poselib": poselib_solve,
+}
 
 
 def timed(fn, *args, **kwargs):
@@ -93,8 +109,9 @@ def main() -> None:
     parser.add_argument("--threads", type=int, nargs="+", default=[1, 2])
     args = parser.parse_args()
 
-    problems = {q: [pnp.synthetic_problem(seed=s, q=q) for s in range(args.trials)]
-                for q in (1, 10)}
+    problems = {
+        q: [pnp.synthetic_problem(seed=s, q=q) for s in range(args.trials)] for q in (1, 10)
+    }
     rows = []
     for threads in args.threads:
         for q, batch in problems.items():
@@ -111,18 +128,35 @@ def main() -> None:
             base = np.median([r[0] for r in runs["srcloc"]])
             for name, r in runs.items():
                 ms, cpu, t, deg = np.array(r).T
-                rows.append((threads, q, name, np.median(ms), np.quantile(ms, 0.9),
-                             np.median(cpu), np.mean((t < 0.02) & (deg < 0.5)),
-                             np.median(t) * 100, np.median(deg), np.median(ms) / base))
-    print(f"srcloc.pnp peers: N = 4800, 30 % inliers, {args.trials} trials, "
-          f"{os.cpu_count()} CPUs, load {os.getloadavg()[0]:.1f}")
-    print("| threads | q | solver | median ms | p90 ms | median CPU ms | ok (2 cm, 0.5°) | "
-          "median cm | median ° | time / srcloc |")
+                rows.append(
+                    (
+                        threads,
+                        q,
+                        name,
+                        np.median(ms),
+                        np.quantile(ms, 0.9),
+                        np.median(cpu),
+                        np.mean((t < 0.02) & (deg < 0.5)),
+                        np.median(t) * 100,
+                        np.median(deg),
+                        np.median(ms) / base,
+                    )
+                )
+    print(
+        f"srcloc.pnp peers: N = 4800, 30 % inliers, {args.trials} trials, "
+        f"{os.cpu_count()} CPUs, load {os.getloadavg()[0]:.1f}"
+    )
+    print(
+        "| threads | q | solver | median ms | p90 ms | median CPU ms | ok (2 cm, 0.5°) | "
+        "median cm | median ° | time / srcloc |"
+    )
     print("|---|---|---|---|---|---|---|---|---|---|")
     for threads, q, name, med, p90, cpu, ok, t_cm, deg, ratio in rows:
         input_kind = "" if q == 1 or name == "srcloc" else " (oracle 1:1)"
-        print(f"| {threads} | {q} | {name}{input_kind} | {med:.1f} | {p90:.1f} | {cpu:.1f} | "
-              f"{ok:.0%} | {t_cm:.2f} | {deg:.3f} | {ratio:.2f} |")
+        print(
+            f"| {threads} | {q} | {name}{input_kind} | {med:.1f} | {p90:.1f} | {cpu:.1f} | "
+            f"{ok:.0%} | {t_cm:.2f} | {deg:.3f} | {ratio:.2f} |"
+        )
 
 
 if __name__ == "__main__":

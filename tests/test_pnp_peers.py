@@ -48,18 +48,31 @@ def pose_44(rotation, translation):
 
 def run_cv2(points_N3, pixels_N2, K_33, flags):
     ok, rvec, tvec, _ = cv2.solvePnPRansac(
-        points_N3, pixels_N2, K_33, None, iterationsCount=256,
-        reprojectionError=THRESHOLD_PX, confidence=0.999, flags=flags,
+        points_N3,
+        pixels_N2,
+        K_33,
+        None,
+        iterationsCount=256,
+        reprojectionError=THRESHOLD_PX,
+        confidence=0.999,
+        flags=flags,
     )
     return pose_44(cv2.Rodrigues(rvec)[0], tvec) if ok else None
 
 
 def run_poselib(points_N3, pixels_N2, K_33):
-    camera = {"model": "PINHOLE", "width": 640, "height": 480,
-              "params": [K_33[0, 0], K_33[1, 1], K_33[0, 2], K_33[1, 2]]}
+    camera = {
+        "model": "PINHOLE",
+        "width": 640,
+        "height": 480,
+        "params": [K_33[0, 0], K_33[1, 1], K_33[0, 2], K_33[1, 2]],
+    }
     pose, _ = poselib.estimate_absolute_pose(
-        pixels_N2, points_N3, camera,
-        {"max_reproj_error": THRESHOLD_PX, "max_iterations": 1000}, {},
+        pixels_N2,
+        points_N3,
+        camera,
+        {"max_reproj_error": THRESHOLD_PX, "max_iterations": 1000},
+        {},
     )
     return pose_44(pose.R, pose.t)
 
