@@ -9,6 +9,7 @@ import torch
 
 import srcloc
 from srcloc.errors import ModelFileError
+from srcloc.matching import DescriptorBank
 from srcloc.models.classifier import ClassifierConfig, HierarchicalClassifier
 from srcloc.scene_model import FORMAT_VERSION, SceneModel
 
@@ -37,6 +38,11 @@ def _model(seed: int = 0) -> SceneModel:
         map_config={"steps": 10, "branching": [4, 5]},
         training_log={"step": [1, 2], "loss": [2.0, 1.5], "acc": [0.1, 0.2]},
         info={"n_frames": 3},
+        bank=DescriptorBank(
+            descriptors_MC=torch.nn.functional.normalize(torch.randn(7, 16), dim=1).bfloat16(),
+            points_M3=rng.normal(size=(7, 3)).astype(np.float32),
+            leaf_starts=np.array([0, 2, 2, 5] + [7] * 16),
+        ),
     )
 
 
@@ -59,6 +65,9 @@ def test_round_trip_gives_identical_predictions(tmp_path):
     assert loaded.classifier_config == model.classifier_config
     assert loaded.format_version == FORMAT_VERSION
     assert loaded.srcloc_version == srcloc.__version__
+    assert torch.equal(loaded.bank.descriptors_MC, model.bank.descriptors_MC)
+    np.testing.assert_array_equal(loaded.bank.points_M3, model.bank.points_M3)
+    np.testing.assert_array_equal(loaded.bank.leaf_starts, model.bank.leaf_starts)
     # Only the model file is left: the write went through a temp file that was renamed.
     assert os.listdir(tmp_path) == ["scene.srcloc"]
 
@@ -75,6 +84,22 @@ def test_newer_version_is_refused(tmp_path):
     _write_dict(tmp_path / "new.srcloc", d)
     with pytest.raises(ModelFileError, match="newer"):
         SceneModel.load(tmp_path / "new.srcloc")
+
+
+def test_a_format_1_file_loads_without_a_descriptor_bank(tmp_path):
+    d = _model().to_dict()
+    del d["bank"]
+    d["format_version"] = 1
+    _write_dict(tmp_path / "v1.srcloc", d)
+    assert SceneModel.load(tmp_path / "v1.srcloc").bank is None
+
+
+def test_an_inconsistent_descriptor_bank_is_refused(tmp_path):
+    d = _model().to_dict()
+    d["bank"]["leaf_starts"] = d["bank"]["leaf_starts"][:-1]
+    _write_dict(tmp_path / "bad.srcloc", d)
+    with pytest.raises(ModelFileError, match="bank leaf_starts"):
+        SceneModel.load(tmp_path / "bad.srcloc")
 
 
 def test_truncated_corrupt_and_foreign_files_are_refused(tmp_path):

@@ -88,3 +88,10 @@ def pnp_synthetic_problem(
     seed: int, inlier_ratio: float, q: int, scene_seed: int, noise_px: float
 ) -> dict[str, np.ndarray]:
     """Synthetic room problem; see srcloc.pnp.synthetic_problem."""
+
+def match_in_leaves(
+    query_NC: npt.ArrayLike,
+    leaf_N: npt.ArrayLike,
+    bank_MC: npt.ArrayLike,
+    leaf_starts: npt.ArrayLike,
+) -> npt.NDArray[np.int64]: ...

@@ -14,18 +14,27 @@ GRID_STRIDE = 8
 
 @dataclass
 class LocalizeConfig:
-    """Options of one query. `max_pixels` keeps only the most confident grid pixels."""
+    """Options of one query. `max_pixels` keeps only the most confident grid pixels.
+
+    `match_refine`: refine the RANSAC pose on one-to-one matches of each pixel to the most
+    similar mapping cell of its predicted leaf (:mod:`srcloc.matching`), with inliers within
+    `match_threshold_px`; models without a descriptor bank skip it.
+    """
 
     hypotheses: int = 256
     threshold_px: float = 10.0
     refine_iters: int = 20
     max_pixels: int | None = None
+    match_refine: bool = True
+    match_threshold_px: float = 6.0
     seed: int = 0
     num_threads: int | None = None
 
     def validate(self) -> LocalizeConfig:
         if self.max_pixels is not None and self.max_pixels < 4:
             raise InputError(f"max_pixels: must be >= 4 or None, got {self.max_pixels}")
+        if not self.match_threshold_px > 0:
+            raise InputError(f"match_threshold_px: must be > 0, got {self.match_threshold_px}")
         return self
 
 
@@ -85,6 +94,7 @@ class Localizer:
         self.classifier = model.classifier()
         self.leaf_id_table = model.leaf_id_table
         self.leaf_candidates = model.leaf_candidates
+        self.bank = model.bank
         self.image_size = tuple(int(v) for v in model.info["image_size"])
 
     def localize(
@@ -121,19 +131,36 @@ class Localizer:
             num_threads=cfg.num_threads,
         )
         t3 = time.perf_counter()
-        cam_to_world = (
-            None if estimate.cam_from_world is None else np.linalg.inv(estimate.cam_from_world)
-        )
+        cam_from_world = estimate.cam_from_world
+        inliers, n_inliers = np.asarray(estimate.inliers), int(estimate.n_inliers)
+        if cfg.match_refine and self.bank is not None and cam_from_world is not None:
+            c = features.shape[0]
+            matched = self.bank.match(
+                features.reshape(c, -1)[:, torch.from_numpy(keep)], leaf[keep]
+            )
+            have = np.flatnonzero(np.isfinite(matched[:, 0]))
+            if have.size >= 4:
+                refined = pnp.refine(
+                    pixels[keep[have]],
+                    matched[have, None],
+                    K,
+                    cam_from_world,
+                    threshold_px=cfg.match_threshold_px,
+                    refine_iters=cfg.refine_iters,
+                    num_threads=cfg.num_threads,
+                )
+                if refined.cam_from_world is not None:
+                    cam_from_world = refined.cam_from_world
+                    inliers = np.zeros(keep.size, dtype=bool)
+                    inliers[have] = refined.inliers
+                    n_inliers = int(refined.n_inliers)
+        t4 = time.perf_counter()
+        cam_to_world = None if cam_from_world is None else np.linalg.inv(cam_from_world)
         timings = {
             "extractor": 1e3 * (t1 - t0),
             "classifier": 1e3 * (t2 - t1),
             "ransac": 1e3 * (t3 - t2),
+            "match": 1e3 * (t4 - t3),
             "total": 1e3 * (time.perf_counter() - t0),
         }
-        return Localization(
-            cam_to_world,
-            np.asarray(estimate.inliers),
-            int(estimate.n_inliers),
-            float(estimate.score),
-            timings,
-        )
+        return Localization(cam_to_world, inliers, n_inliers, float(estimate.score), timings)

@@ -29,6 +29,7 @@ import numpy as np
 import torch
 
 from srcloc.errors import InputError, ModelFileError
+from srcloc.matching import DescriptorBank
 from srcloc.models.classifier import (
     ClassifierConfig,
     HierarchicalClassifier,
@@ -201,6 +202,7 @@ class ScenePool:
     in_channels: int
     timings: dict[str, float] = field(default_factory=dict)
     n_points: int = 0
+    bank: DescriptorBank | None = None  # the unaugmented views' cells, for matching
 
 
 def _check_frames(frames: Sequence) -> tuple[int, int]:
@@ -230,7 +232,7 @@ def prepare_scene(
 ) -> ScenePool:
     """Fuse, partition, label and extract features of all (augmented) views of one scene."""
     from srcloc.data.fusion import fuse
-    from srcloc.data.labels import label_frames
+    from srcloc.data.labels import grid_world_points, label_frames
     from srcloc.partition import PartitionTree
 
     cfg.validate(len(frames))
@@ -261,11 +263,12 @@ def prepare_scene(
         extractor = get_extractor(cfg.extractor, cfg.extractor_weights)
     held = set(_holdout_indices(len(frames), cfg.holdout_frames))
     rng = np.random.default_rng(cfg.seed)
-    train_views, held_views = [], []
+    train_views, held_views, originals = [], [], []
     for i, f in enumerate(frames):
         if i in held:
             held_views.append(f)
             continue
+        originals.append(len(train_views))
         train_views.append(f)
         for a in range(cfg.aug_views):
             train_views.append(augment_frame(f, rng, cfg, f"{f.name}#aug{a}"))
@@ -287,6 +290,15 @@ def prepare_scene(
     feats, paths = extract_all(train_views)
     hfeats, hpaths = extract_all(held_views)
     timings["features_s"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    bank = DescriptorBank.build(
+        [feats[i] for i in originals] + list(hfeats),
+        [grid_world_points(train_views[i]) for i in originals]
+        + [grid_world_points(f) for f in held_views],
+        tree,
+        len(tree.leaf_candidates),
+    )
+    timings["bank_s"] = time.perf_counter() - t0
     return ScenePool(
         tree=tree,
         leaf_id_table=np.asarray(tree.leaf_id_table, dtype=np.int64),
@@ -299,6 +311,7 @@ def prepare_scene(
         in_channels=extractor.out_channels,
         timings=timings,
         n_points=len(points_P3),
+        bank=bank,
     )
 
 
@@ -507,6 +520,7 @@ def map_scene(
         leaf_id_table=pool.leaf_id_table,
         leaf_candidates=np.asarray(pool.tree.leaf_candidates, dtype=np.float64),
         leaf_centers=np.asarray(pool.tree.leaf_centers, dtype=np.float64),
+        bank=pool.bank,
         map_config=cfg.to_dict(),
         training_log=log,
         info={

@@ -5,7 +5,9 @@ with ``weights_only=True`` (no code runs on load). It holds the extractor's name
 digest (the classifier is only meaningful on the features it was trained on), the classifier
 config and state dict, the partition tree (its own serialised file, bytes) with the leaf id
 table, leaf candidates and centres as arrays, the mapping config, the per-step training log,
-the format version and the srcloc version that wrote it.
+the format version and the srcloc version that wrote it. Since format 2 it also holds the
+descriptor bank of the mapping frames (:mod:`srcloc.matching`); format-1 files load without
+one and localize without the matching refinement.
 """
 
 from __future__ import annotations
@@ -23,9 +25,10 @@ import torch
 
 from srcloc.errors import InputError, ModelFileError
 from srcloc.fileio import atomic_write
+from srcloc.matching import DescriptorBank
 from srcloc.models.classifier import ClassifierConfig, HierarchicalClassifier
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
 MAGIC = "srcloc-scene-model"
 
 
@@ -54,6 +57,7 @@ class SceneModel:
     map_config: dict[str, Any] = field(default_factory=dict)
     training_log: dict[str, list] = field(default_factory=dict)
     info: dict[str, Any] = field(default_factory=dict)
+    bank: DescriptorBank | None = None
     srcloc_version: str = field(default_factory=_srcloc_version)
     format_version: int = FORMAT_VERSION
 
@@ -110,6 +114,7 @@ class SceneModel:
             "map_config": dict(self.map_config),
             "training_log": {k: list(v) for k, v in self.training_log.items()},
             "info": dict(self.info),
+            "bank": None if self.bank is None else self.bank.to_dict(),
         }
 
     def save(self, path: str | os.PathLike) -> None:
@@ -171,6 +176,7 @@ class SceneModel:
                 map_config=dict(d["map_config"]),
                 training_log=dict(d["training_log"]),
                 info=dict(d.get("info", {})),
+                bank=DescriptorBank.from_dict(d["bank"]) if d.get("bank") is not None else None,
                 srcloc_version=str(d["srcloc_version"]),
                 format_version=version,
             )
@@ -192,6 +198,10 @@ class SceneModel:
                 f"{where}: leaf_candidates shape {self.leaf_candidates.shape} does not match "
                 f"{n_leaves} leaves"
             )
+        if self.bank is not None:
+            problem = self.bank.check(n_leaves, self.classifier_config.in_channels)
+            if problem is not None:
+                raise ModelFileError(f"{where}: {problem}")
         try:
             HierarchicalClassifier(self.classifier_config).load_state_dict(
                 self.classifier_state, strict=True

@@ -8,6 +8,7 @@
 //! - [`p3p`]: Lambda Twist P3P.
 //! - [`Correspondences`]: pixels with 1..=64 candidate world points each (NaN padding).
 //! - [`ransac()`]: hypotheses, soft inlier scoring ([`score`]), refinement ([`mod@refine`]).
+//! - [`matching`]: the most similar mapping cell of a pixel's predicted leaf.
 //! - [`synthetic`]: a realistic problem generator for tests, benchmarks and examples.
 //!
 //! # Example
@@ -51,6 +52,7 @@
 pub mod camera;
 pub mod correspondences;
 pub mod error;
+pub mod matching;
 pub mod p3p;
 pub mod ransac;
 pub mod refine;
@@ -60,5 +62,6 @@ pub mod synthetic;
 pub use camera::{Intrinsics, project_points};
 pub use correspondences::{Correspondences, MAX_CANDIDATES};
 pub use error::RansacError;
+pub use matching::LeafBank;
 pub use ransac::{Estimate, RansacOptions, Stats, ransac, refine};
 pub use refine::RefineOptions;

@@ -10,6 +10,7 @@ use pyo3::prelude::*;
 mod arrays;
 mod camera;
 mod errors;
+mod matching;
 mod partition;
 mod pnp;
 
@@ -20,5 +21,6 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     errors::register(m)?;
     pnp::register(m)?;
     partition::register(m)?;
+    matching::register(m)?;
     Ok(())
 }

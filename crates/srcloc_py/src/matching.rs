@@ -1,0 +1,74 @@
+//! `srcloc.matching` glue: the most similar bank cell of each pixel's leaf.
+
+use numpy::ndarray::Array1;
+use numpy::{IntoPyArray, PyReadonlyArray1, PyReadonlyArray2, PyUntypedArrayMethods};
+use pyo3::prelude::*;
+use ransac_core::LeafBank;
+
+use crate::errors::{from_ransac, input_error};
+
+fn contiguous<'py>(
+    py: Python<'py>,
+    obj: &Bound<'py, PyAny>,
+    dtype: &str,
+) -> PyResult<Bound<'py, PyAny>> {
+    let np = py.import("numpy")?;
+    np.call_method1("ascontiguousarray", (obj, np.getattr(dtype)?))
+}
+
+macro_rules! array {
+    ($py:expr, $obj:expr, $ty:ty, $dtype:literal, $arg:literal) => {
+        contiguous($py, $obj, $dtype)
+            .and_then(|a| a.extract::<$ty>().map_err(PyErr::from))
+            .map_err(|_| input_error($arg, concat!("must be a ", $dtype, " array of its rank")))?
+    };
+}
+
+/// `_core.match_in_leaves(query_NC, leaf_N, bank_MC, leaf_starts) -> (N,) int64`: the bank
+/// row of the largest dot product within each pixel's leaf, −1 for a negative or empty leaf.
+#[pyfunction]
+#[pyo3(signature = (query_NC, leaf_N, bank_MC, leaf_starts))]
+fn match_in_leaves<'py>(
+    py: Python<'py>,
+    query_NC: &Bound<'py, PyAny>,
+    leaf_N: &Bound<'py, PyAny>,
+    bank_MC: &Bound<'py, PyAny>,
+    leaf_starts: &Bound<'py, PyAny>,
+) -> PyResult<Bound<'py, PyAny>> {
+    let query = array!(py, query_NC, PyReadonlyArray2<f32>, "float32", "query_NC");
+    let leaf = array!(py, leaf_N, PyReadonlyArray1<i64>, "int64", "leaf_N");
+    let bank = array!(py, bank_MC, PyReadonlyArray2<f32>, "float32", "bank_MC");
+    let starts = array!(
+        py,
+        leaf_starts,
+        PyReadonlyArray1<i64>,
+        "int64",
+        "leaf_starts"
+    );
+    let (c, m) = (bank.shape()[1], bank.shape()[0]);
+    if query.shape()[1] != c || query.shape()[0] != leaf.shape()[0] {
+        return Err(input_error(
+            "query_NC",
+            format!(
+                "must have shape ({}, {c}) to match leaf_N and bank_MC, got {:?}",
+                leaf.shape()[0],
+                query.shape()
+            ),
+        ));
+    }
+    let starts: Vec<usize> = starts
+        .as_slice()?
+        .iter()
+        .map(|&s| usize::try_from(s).unwrap_or(usize::MAX).min(m + 1))
+        .collect();
+    let (q, l, b) = (query.as_slice()?, leaf.as_slice()?, bank.as_slice()?);
+    let best = py
+        .detach(|| LeafBank::new(b, &starts, c).and_then(|bank| bank.best_cells(q, l)))
+        .map_err(from_ransac)?;
+    let out: Array1<i64> = best.iter().map(|b| b.map_or(-1, |i| i as i64)).collect();
+    Ok(out.into_pyarray(py).into_any())
+}
+
+pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add_function(wrap_pyfunction!(match_in_leaves, m)?)
+}

@@ -1,0 +1,93 @@
+"""srcloc.matching against a brute-force loop and a real leaf partition."""
+
+import numpy as np
+import pytest
+import torch
+
+from srcloc.matching import DescriptorBank
+from srcloc.partition import PartitionTree
+
+
+class _Grid:
+    """A stand-in tree: leaf = which of 4 x-slabs a point lies in."""
+
+    def leaf_of(self, points):
+        return np.clip(np.floor(np.asarray(points)[:, 0]), 0, 3).astype(np.int64)
+
+
+def _views(rng, n_views=3, c=16, h=6, w=8):
+    feats = [
+        torch.randn(c, h, w, generator=torch.Generator().manual_seed(i)) for i in range(n_views)
+    ]
+    points = [rng.uniform(0, 4, size=(h, w, 3)) for _ in range(n_views)]
+    points[0][0, :3] = np.nan  # cells without depth are left out
+    return feats, points
+
+
+def test_bank_groups_cells_by_leaf_and_drops_cells_without_depth():
+    rng = np.random.default_rng(0)
+    feats, points = _views(rng)
+    bank = DescriptorBank.build(feats, points, _Grid(), n_leaves=5)
+    assert len(bank) == 3 * 48 - 3
+    assert bank.leaf_starts.tolist()[0] == 0 and bank.leaf_starts[-1] == len(bank)
+    assert bank.leaf_starts[4] == bank.leaf_starts[5]  # leaf 4 is empty
+    leaves = _Grid().leaf_of(bank.points_M3)
+    for leaf in range(5):
+        a, b = bank.leaf_starts[leaf], bank.leaf_starts[leaf + 1]
+        assert np.all(leaves[a:b] == leaf)
+    norms = bank.descriptors_MC.float().norm(dim=1)
+    torch.testing.assert_close(norms, torch.ones_like(norms), atol=1e-2, rtol=0)
+    assert bank.check(5, 16) is None
+    assert "channels" in bank.check(5, 17)
+
+
+def test_match_equals_a_brute_force_loop():
+    rng = np.random.default_rng(1)
+    feats, points = _views(rng)
+    bank = DescriptorBank.build(feats, points, _Grid(), n_leaves=5)
+    query = torch.randn(16, 200, generator=torch.Generator().manual_seed(9))
+    leaf = rng.integers(0, 5, size=200)
+    got = bank.match(query, leaf)
+    descs = bank.descriptors_MC.float()
+    q = torch.nn.functional.normalize(query.T, dim=1)
+    for j in range(200):
+        a, b = bank.leaf_starts[leaf[j]], bank.leaf_starts[leaf[j] + 1]
+        if a == b:
+            assert np.isnan(got[j]).all()
+            continue
+        best = a + int(torch.argmax(descs[a:b] @ q[j]))
+        np.testing.assert_allclose(got[j], bank.points_M3[best], rtol=0, atol=0)
+
+
+def test_a_query_equal_to_a_bank_cell_finds_that_cell_in_a_real_tree():
+    rng = np.random.default_rng(2)
+    cloud = rng.uniform(0, 1, size=(4000, 3))
+    tree = PartitionTree.build(cloud, branching=(4, 4), leaf_centers=2, seed=0)
+    feats, points = [torch.randn(32, 10, 10)], [rng.uniform(0, 1, size=(10, 10, 3))]
+    bank = DescriptorBank.build(feats, points, tree, len(tree.leaf_candidates))
+    cells = np.arange(0, 100, 7)
+    query = feats[0].reshape(32, -1)[:, cells] * 3.0  # scale does not matter
+    leaf = tree.leaf_of(points[0].reshape(-1, 3)[cells])
+    np.testing.assert_allclose(bank.match(query, leaf), points[0].reshape(-1, 3)[cells], atol=1e-6)
+
+
+def test_mismatched_grids_are_an_input_error():
+    with pytest.raises(ValueError, match="grids differ"):
+        DescriptorBank.build([torch.zeros(4, 3, 3)], [np.zeros((3, 4, 3))], _Grid(), 4)
+
+
+@pytest.mark.parametrize(
+    ("args", "fragment"),
+    [
+        ((np.zeros((3, 5)), [0, 0, 0], np.zeros((4, 4)), [0, 4]), "query_NC"),
+        ((np.zeros((3, 4)), [0, 0, 5], np.zeros((4, 4)), [0, 4]), "leaf: 5"),
+        ((np.zeros((3, 4)), [0, 0, 0], np.zeros((4, 4)), [0, 3]), "leaf_starts"),
+        ((np.zeros((3, 4)), [0, 0, 0], np.zeros((4, 4)), [0, -1, 4]), "leaf_starts"),
+        ((np.zeros((3, 4)), [0, 0, 0], np.zeros(4), [0, 4]), "bank_MC"),
+    ],
+)
+def test_the_core_search_names_a_bad_argument(args, fragment):
+    from srcloc import _core
+
+    with pytest.raises(ValueError, match=fragment):
+        _core.match_in_leaves(*args)
