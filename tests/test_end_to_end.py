@@ -1,9 +1,10 @@
 """Map the real SUN3D sample from every 5th frame and localize the other 40 (DESIGN.md §4).
 
-The bounds are what this configuration measured (median 2.09 cm / 0.51°, recall@5cm5° 90 %,
-no misses on fragment 1, `srcloc demo --data`) with a margin; they fail for a classifier
-that has not learned the scene, since the queries sit 1.6–2.4 cm from the nearest mapping
-camera only at the median and a wrong leaf per pixel gives no consistent pose at all.
+The bounds are what this configuration measured (median 1.45 cm / 0.33°, recall@5cm5° 100 %,
+no misses on fragment 1, `srcloc demo --data`; 2.09 cm / 0.51° and 90 % without the
+descriptor-match refinement) with a margin; they fail for a classifier that has not learned
+the scene, since the queries sit 1.6–2.4 cm from the nearest mapping camera only at the
+median and a wrong leaf per pixel gives no consistent pose at all.
 """
 
 import json
@@ -38,9 +39,14 @@ def test_localizes_the_other_forty_frames(mapped):
     report = evaluate(model, frames, LocalizeConfig(num_threads=2), progress=False)
     assert len(report.rows) == 40
     assert report.failures == 0
-    assert report.median_t_cm < 2.5
-    assert report.median_r_deg < 1.0
-    assert report.recall(5, 5) >= 0.8
+    assert report.median_t_cm < 2.0
+    assert report.median_r_deg < 0.75
+    assert report.recall(5, 5) >= 0.95
+    # The descriptor matches are what brings the median under the leaf-limited RANSAC's.
+    leaf_only = evaluate(
+        model, frames, LocalizeConfig(num_threads=2, match_refine=False), progress=False
+    )
+    assert report.median_t_cm < 0.85 * leaf_only.median_t_cm
 
 
 def test_cli_eval_matches_the_library(mapped, tmp_path):

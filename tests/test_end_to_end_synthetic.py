@@ -1,8 +1,9 @@
 """The demo's pipeline on the synthetic room: map 20 rendered views, localize 20 views
 between them (never seen in training) — DESIGN.md's synthetic targets with a margin.
 
-`make demo` measured on this scene: median 2.39 cm / 0.51°, recall@5cm5° 96.7 % of 60
-queries, no misses (DESIGN's target median is < 2 cm: not reached yet, see README).
+`make demo` measured on this scene: median 0.69 cm / 0.20°, recall@5cm5° 100 % and
+@2cm2° 98.3 % of 60 queries, no misses (2.39 cm / 0.51° without the descriptor-match
+refinement); DESIGN's targets are a median < 2 cm / 1° and recall@5cm5° >= 90 %.
 """
 
 import srcloc  # noqa: F401  (sets OMP_WAIT_POLICY before torch loads)
@@ -22,6 +23,7 @@ def test_synthetic_room_meets_the_demo_targets():
     report = evaluate(model, queries, LocalizeConfig(num_threads=2), progress=False)
     assert len(report.rows) == 20
     assert report.failures == 0
-    assert report.median_t_cm < 2.5
-    assert report.median_r_deg < 1.0
-    assert report.recall(5, 5) >= 0.9
+    assert report.median_t_cm < 1.5
+    assert report.median_r_deg < 0.5
+    assert report.recall(5, 5) >= 0.95
+    assert report.recall(2, 2) >= 0.8
