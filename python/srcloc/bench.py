@@ -7,6 +7,7 @@ same correspondences; and the HLoc-style and nearest-frame baselines on the same
 
 from __future__ import annotations
 
+import io
 import os
 import time
 from collections.abc import Sequence
@@ -103,9 +104,14 @@ def run_bench(
         f"held-out leaf accuracy {model.info['holdout_leaf_accuracy']:.2f} |"
     )
     state_bytes = sum(v.numel() * v.element_size() for v in model.classifier_state.values())
+    bank = model.bank.descriptors_MC if model.bank is not None else torch.zeros(0)
+    file_bytes = io.BytesIO()
+    torch.save(model.to_dict(), file_bytes)
     lines.append(
-        f"| model | - | classifier {state_bytes / 1e6:.1f} MB, "
-        f"tree {len(model.tree_bytes) / 1e6:.1f} MB, {model.n_leaves} leaves |"
+        f"| model | - | file {file_bytes.tell() / 1e6:.1f} MB: classifier "
+        f"{state_bytes / 1e6:.1f} MB, tree {len(model.tree_bytes) / 1e6:.1f} MB, "
+        f"descriptor bank {bank.numel() * bank.element_size() / 1e6:.1f} MB "
+        f"({len(bank)} cells); {model.n_leaves} leaves |"
     )
     truths = [q.cam_to_world for q in query_frames]
     names = [q.name for q in query_frames]

@@ -9,7 +9,7 @@ use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 
 use crate::p3p::p3p_with;
-use crate::refine::{RefineOptions, coarse_refine, refine_pose};
+use crate::refine::{RefineOptions, coarse_refine, refine_pose, refine_pose_after};
 use crate::score::{PackedScene, best_candidates, exact_score};
 use crate::{Correspondences, Intrinsics, RansacError};
 
@@ -254,7 +254,8 @@ fn run(corr: &Correspondences, k: &Intrinsics, options: &RansacOptions) -> Estim
         ))
     };
     let mut pose = ranked.first().map(|&(i, _)| to_pose(i));
-    if options.refine_iters > 0 && options.local_optimization > 1 && ranked.len() > 1 {
+    let polished = options.refine_iters > 0 && options.local_optimization > 1 && ranked.len() > 1;
+    if polished {
         // Minimal sets from quantised candidates are rough: the best raw score is not
         // always the best basin. Polish the leading few briefly and keep the best.
         let polished: Vec<(f64, Isometry3<f64>)> = ranked
@@ -268,7 +269,9 @@ fn run(corr: &Correspondences, k: &Intrinsics, options: &RansacOptions) -> Estim
             .map(|&(_, p)| p);
     }
     if let Some(p) = pose.filter(|_| options.refine_iters > 0) {
-        let refined = refine_pose(corr, &packed, k, &p, &options.refine_options());
+        let refine = options.refine_options();
+        let centroid_rounds = if polished { 0 } else { refine.refine_iters / 4 };
+        let refined = refine_pose_after(corr, &packed, k, &p, &refine, centroid_rounds);
         stats.refine_iterations = refined.as_ref().map_or(0, |r| r.rounds);
         // Refinement never returns a pose scoring worse than its start; it returns none
         // only when the start has fewer than four inliers, and the start is kept then.

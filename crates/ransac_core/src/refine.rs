@@ -249,12 +249,26 @@ pub fn refine_pose(
     init: &Isometry3<f64>,
     options: &RefineOptions,
 ) -> Option<Refined> {
+    refine_pose_after(corr, packed, k, init, options, options.refine_iters / 4)
+}
+
+/// [`refine_pose`] with at most `centroid_rounds` centroid rounds: none for a start that
+/// [`coarse_refine`] has already pulled into its basin (measured on 200 synthetic problems:
+/// the same accuracy, 75.5 % against 74.5 % within 2 cm / 0.5°, ~1 ms less).
+pub(crate) fn refine_pose_after(
+    corr: &Correspondences,
+    packed: &PackedScene,
+    k: &Intrinsics,
+    init: &Isometry3<f64>,
+    options: &RefineOptions,
+    centroid_rounds: usize,
+) -> Option<Refined> {
     let mut pose = *init;
     let mut rounds = 0;
     let mut stages = Vec::with_capacity(2);
     if options.soft_px > 0.0 {
-        if corr.q() > 1 {
-            stages.push((Target::Centroid, options.refine_iters / 4));
+        if corr.q() > 1 && centroid_rounds > 0 {
+            stages.push((Target::Centroid, centroid_rounds));
         }
         stages.push((Target::Soft(options.soft_px), options.refine_iters));
     } else {
