@@ -28,24 +28,6 @@ THRESHOLD_PX = 10.0
 ITERATIONS = 256
 
 
-def pose_errors(truth_44, found_44):
-    if found_44 is None:
-        return np.inf, np.inf
-    centre = lambda m: -m[:3, :3].T @ m[:3, 3]  # noqa: E731
-    dt = float(np.linalg.norm(centre(truth_44) - centre(found_44)))
-    cos = (np.trace(found_44[:3, :3] @ truth_44[:3, :3].T) - 1.0) / 2.0
-    return dt, float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
-
-
-def oracle_one_to_one(p):
-    cands, pixels, t = p["candidates_NQ3"], p["pixels_N2"], p["cam_from_world"]
-    cam = cands @ t[:3, :3].T + t[:3, 3]
-    uv = cam @ p["K_33"].T
-    err = np.linalg.norm(uv[..., :2] / uv[..., 2:3] - pixels[:, None], axis=-1)
-    err = np.where(np.isnan(err), np.inf, err)
-    return cands[np.arange(len(pixels)), np.argmin(err, axis=1)]
-
-
 def pose_44(rotation, translation):
     m = np.eye(4)
     m[:3, :3] = rotation
@@ -120,11 +102,13 @@ def main() -> None:
                 x, k, truth = p["pixels_N2"], p["K_33"], p["cam_from_world"]
                 cands = p["candidates_NQ3"][:, 0] if q == 1 else p["candidates_NQ3"]
                 est, ms = timed(pnp.ransac, x, cands, k, seed=seed, num_threads=threads)
-                runs.setdefault("srcloc", []).append((*ms, *pose_errors(truth, est.cam_from_world)))
-                one = cands if q == 1 else oracle_one_to_one(p)
+                runs.setdefault("srcloc", []).append(
+                    (*ms, *pnp.pose_errors(truth, est.cam_from_world))
+                )
+                one = cands if q == 1 else pnp.oracle_candidates(p)
                 for name, solve in PEERS.items():
                     found, ms = timed(solve, one, x, k, threads)
-                    runs.setdefault(name, []).append((*ms, *pose_errors(truth, found)))
+                    runs.setdefault(name, []).append((*ms, *pnp.pose_errors(truth, found)))
             base = np.median([r[0] for r in runs["srcloc"]])
             for name, r in runs.items():
                 ms, cpu, t, deg = np.array(r).T

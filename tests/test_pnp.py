@@ -9,16 +9,6 @@ from srcloc import pnp
 K_33 = np.array([[525.0, 0.0, 320.0], [0.0, 525.0, 240.0], [0.0, 0.0, 1.0]])
 
 
-def pose_errors(truth_44: np.ndarray, found_44: np.ndarray | None) -> tuple[float, float]:
-    """Camera-centre distance (scene units) and rotation angle (degrees)."""
-    if found_44 is None:
-        return np.inf, np.inf
-    centre = lambda m: -m[:3, :3].T @ m[:3, 3]  # noqa: E731
-    dt = float(np.linalg.norm(centre(truth_44) - centre(found_44)))
-    cos = (np.trace(found_44[:3, :3] @ truth_44[:3, :3].T) - 1.0) / 2.0
-    return dt, float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
-
-
 def project(points_N3: np.ndarray, cam_from_world: np.ndarray) -> np.ndarray:
     cam = points_N3 @ cam_from_world[:3, :3].T + cam_from_world[:3, 3]
     uv = cam @ K_33.T
@@ -53,7 +43,7 @@ def test_accuracy_over_200_seeded_trials():
     for seed in range(200):
         p = pnp.synthetic_problem(seed=seed)
         est = pnp.ransac(p["pixels_N2"], p["candidates_NQ3"], p["K_33"], seed=seed)
-        errors.append(pose_errors(p["cam_from_world"], est.cam_from_world))
+        errors.append(pnp.pose_errors(p["cam_from_world"], est.cam_from_world))
     t, r = np.array(errors).T
     strict = np.mean((t < 0.02) & (r < 0.5))
     loose = np.mean((t < 0.05) & (r < 1.5))
@@ -111,13 +101,13 @@ def test_float32_non_contiguous_and_one_to_one_are_accepted(problem):
     strided = wide[..., ::2]
     assert not strided.flags.c_contiguous
     est = pnp.ransac(p["pixels_N2"].astype(np.float32), strided, p["K_33"].astype(np.float32))
-    t, r = pose_errors(ref.cam_from_world, est.cam_from_world)
+    t, r = pnp.pose_errors(ref.cam_from_world, est.cam_from_world)
     assert t < 0.01 and r < 0.2
     # One-to-one: (N, 3) with the candidate nearest each true point.
     d = np.linalg.norm(p["candidates_NQ3"] - p["points_N3"][:, None], axis=-1)
     nearest_N3 = p["candidates_NQ3"][np.arange(4800), np.nanargmin(d, axis=1)]
     est = pnp.ransac(p["pixels_N2"], nearest_N3, p["K_33"])
-    t, r = pose_errors(p["cam_from_world"], est.cam_from_world)
+    t, r = pnp.pose_errors(p["cam_from_world"], est.cam_from_world)
     assert t < 0.03 and r < 1.0
 
 
@@ -127,7 +117,7 @@ def test_nan_padding_and_empty_pixels(problem):
     cands[:100] = np.nan  # pixels without any candidate are ignored
     est = pnp.ransac(p["pixels_N2"], cands, p["K_33"])
     assert not est.inliers[:100].any() and (est.best_candidate[:100] == -1).all()
-    assert pose_errors(p["cam_from_world"], est.cam_from_world)[0] < 0.05
+    assert pnp.pose_errors(p["cam_from_world"], est.cam_from_world)[0] < 0.05
     # Extra all-NaN slots change nothing.
     padded = np.concatenate([p["candidates_NQ3"], np.full((4800, 5, 3), np.nan)], axis=1)
     a = pnp.ransac(p["pixels_N2"], p["candidates_NQ3"], p["K_33"])
@@ -184,15 +174,15 @@ def test_refine_from_a_perturbed_pose_returns_to_the_truth(problem):
     start = truth.copy()
     start[:3, :3] = rz @ truth[:3, :3]
     start[:3, 3] += [0.03, -0.02, 0.02]
-    assert pose_errors(truth, start)[0] > 0.03
+    assert pnp.pose_errors(truth, start)[0] > 0.03
     est = pnp.refine(p["pixels_N2"], p["candidates_NQ3"], p["K_33"], start)
-    t, r = pose_errors(truth, est.cam_from_world)
+    t, r = pnp.pose_errors(truth, est.cam_from_world)
     assert t < 0.02 and r < 0.5
     assert est.stats["refine_iterations"] >= 1
     # Exact one-to-one correspondences: refinement is exact.
     x = project(p["points_N3"], truth)
     est = pnp.refine(x, p["points_N3"], K_33, start, soft_px=0.0)
-    t, r = pose_errors(truth, est.cam_from_world)
+    t, r = pnp.pose_errors(truth, est.cam_from_world)
     assert t < 1e-6 and r < 1e-5
     # A pose that sees none of the points has no inliers: no pose.
     away = np.eye(4)
@@ -283,3 +273,20 @@ def test_the_gil_is_released_while_the_core_runs(problem):
     elapsed = time.perf_counter() - started
     # Holding the GIL would starve this thread for the whole call (ratio near 0).
     assert count / (alone_per_s * elapsed) > 0.1
+
+
+def test_pose_errors_and_oracle_candidates_on_known_cases(problem):
+    truth = problem["cam_from_world"]
+    moved = truth.copy()
+    moved[:3, 3] += truth[:3, :3] @ np.array([0.03, 0.0, -0.04])  # centre moves by 5 cm
+    t, r = pnp.pose_errors(truth, moved)
+    assert t == pytest.approx(0.05) and r == pytest.approx(0.0, abs=1e-6)
+    assert pnp.pose_errors(truth, None) == (np.inf, np.inf)
+    oracle = pnp.oracle_candidates(problem)
+    err = np.linalg.norm(project(oracle, truth) - problem["pixels_N2"], axis=1)
+    every = np.linalg.norm(
+        np.stack([project(c, truth) for c in np.moveaxis(problem["candidates_NQ3"], 1, 0)], 1)
+        - problem["pixels_N2"][:, None],
+        axis=-1,
+    )
+    np.testing.assert_allclose(err, np.nanmin(every, axis=1))

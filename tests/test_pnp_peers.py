@@ -18,25 +18,8 @@ TRIALS = 30
 THRESHOLD_PX = 10.0
 
 
-def pose_errors(truth_44, found_44):
-    if found_44 is None:
-        return np.inf, np.inf
-    centre = lambda m: -m[:3, :3].T @ m[:3, 3]  # noqa: E731
-    dt = float(np.linalg.norm(centre(truth_44) - centre(found_44)))
-    cos = (np.trace(found_44[:3, :3] @ truth_44[:3, :3].T) - 1.0) / 2.0
-    return dt, float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
-
-
 def one_to_one(p, how):
-    cands, pixels = p["candidates_NQ3"], p["pixels_N2"]
-    if how == "mean":
-        return np.nanmean(cands, axis=1)
-    t = p["cam_from_world"]
-    cam = cands @ t[:3, :3].T + t[:3, 3]
-    uv = cam @ p["K_33"].T
-    err = np.linalg.norm(uv[..., :2] / uv[..., 2:3] - pixels[:, None], axis=-1)
-    err = np.where(np.isnan(err), np.inf, err)
-    return cands[np.arange(len(pixels)), np.argmin(err, axis=1)]
+    return np.nanmean(p["candidates_NQ3"], axis=1) if how == "mean" else pnp.oracle_candidates(p)
 
 
 def pose_44(rotation, translation):
@@ -92,12 +75,14 @@ def results():
     for seed in range(TRIALS):
         p = pnp.synthetic_problem(seed=seed)
         est = pnp.ransac(p["pixels_N2"], p["candidates_NQ3"], p["K_33"])
-        errors["one_to_many"]["srcloc"].append(pose_errors(p["cam_from_world"], est.cam_from_world))
+        errors["one_to_many"]["srcloc"].append(
+            pnp.pose_errors(p["cam_from_world"], est.cam_from_world)
+        )
         for how in ("oracle", "mean"):
             x = one_to_one(p, how)
             for name, solve in SOLVERS.items():
                 found = solve(x, p)
-                errors[how].setdefault(name, []).append(pose_errors(p["cam_from_world"], found))
+                errors[how].setdefault(name, []).append(pnp.pose_errors(p["cam_from_world"], found))
     return {k: {s: np.array(v) for s, v in d.items()} for k, d in errors.items()}
 
 

@@ -17,7 +17,7 @@ import numpy.typing as npt
 
 from srcloc import _core
 
-__all__ = ["Estimate", "ransac", "refine", "synthetic_problem"]
+__all__ = ["Estimate", "oracle_candidates", "pose_errors", "ransac", "refine", "synthetic_problem"]
 
 
 @dataclass(frozen=True)
@@ -140,3 +140,31 @@ def synthetic_problem(
     surface point of each pixel).
     """
     return dict(_core.pnp_synthetic_problem(seed, inlier_ratio, q, scene_seed, noise_px))
+
+
+def oracle_candidates(problem: dict[str, np.ndarray]) -> np.ndarray:
+    """(N, 3): each pixel's candidate that reprojects best under the TRUE pose of a
+    :func:`synthetic_problem` — the one-to-one input a perfect candidate choice would give a
+    one-to-one solver (an upper bound for peers such as OpenCV or PoseLib)."""
+    cands, pixels, t = problem["candidates_NQ3"], problem["pixels_N2"], problem["cam_from_world"]
+    cam = cands @ t[:3, :3].T + t[:3, 3]
+    uv = cam @ problem["K_33"].T
+    err = np.linalg.norm(uv[..., :2] / uv[..., 2:3] - pixels[:, None], axis=-1)
+    err = np.where(np.isnan(err), np.inf, err)
+    return cands[np.arange(len(pixels)), np.argmin(err, axis=1)]
+
+
+def pose_errors(
+    truth_cam_from_world: npt.ArrayLike, found_cam_from_world: npt.ArrayLike | None
+) -> tuple[float, float]:
+    """Camera-centre distance (scene units) and rotation angle (degrees) between two
+    ``cam_from_world`` poses; (inf, inf) when ``found`` is None (no pose)."""
+    from srcloc.evaluation import pose_errors as centre_cm_and_deg
+
+    if found_cam_from_world is None:
+        return np.inf, np.inf
+    t_cm, r_deg = centre_cm_and_deg(
+        np.linalg.inv(np.asarray(found_cam_from_world, dtype=np.float64)),
+        np.linalg.inv(np.asarray(truth_cam_from_world, dtype=np.float64)),
+    )
+    return t_cm / 100.0, r_deg
