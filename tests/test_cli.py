@@ -81,6 +81,16 @@ def test_bench_rejects_a_bad_thread_count():
     _one_line_error(_cli("bench", "--threads", "0"), 1, "--threads")
 
 
+def test_bench_mapping_rejects_too_few_frames():
+    _one_line_error(_cli("bench", "mapping", "--frames", "1"), 1, "--frames")
+
+
+def test_bench_mapping_with_a_missing_folder(tmp_path):
+    # The folder is read before any mapping starts, so this fails at once.
+    result = _cli("bench", "mapping", "--data", str(tmp_path / "nowhere"), "--frames", "2")
+    _one_line_error(result, 1, "nowhere", "not a folder")
+
+
 def test_demo_with_a_missing_folder(tmp_path):
     result = _cli("demo", "--data", str(tmp_path / "nowhere"), "-o", str(tmp_path / "out"))
     _one_line_error(result, 1, "nowhere", "not a folder")

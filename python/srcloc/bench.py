@@ -138,3 +138,65 @@ def run_bench(
             total = base.median_timings_ms().get("total", float("nan"))
             lines.append(f"| {name} | {n} | {total:.0f} ms/query; {_accuracy(base)} |")
     return lines
+
+
+def _mapping_split(data: str | None, n_frames: int) -> tuple[list, list]:
+    """``n_frames`` mapping frames spread over the sequence; the queries are the others (the
+    synthetic room's are rendered between its mapping views)."""
+    from srcloc.data import few_shot, read_frames, synthetic
+    from srcloc.demo import SYNTHETIC_QUERY_FRAMES, SYNTHETIC_QUERY_OFFSET
+
+    if data is None:
+        mapping = synthetic.make_frames(n_frames)
+        queries = synthetic.make_frames(SYNTHETIC_QUERY_FRAMES, offset=SYNTHETIC_QUERY_OFFSET)
+        for q in queries:
+            q.name = f"query-{q.name}"
+        return mapping, queries
+    frames = read_frames(data)
+    mapping = few_shot(frames, n_frames)
+    names = {f.name for f in mapping}
+    return mapping, [f for f in frames if f.name not in names]
+
+
+def run_mapping_bench(
+    datas: Sequence[str | None] = (None,),
+    n_frames: int = 20,
+    queries: int = 20,
+    threads: int = 2,
+    map_config=None,
+    progress: bool = True,
+) -> list[str]:
+    """`srcloc bench mapping`: wall time of map_scene on ``n_frames`` frames of each scene
+    (None = the synthetic room) and the accuracy the model then reaches on other frames."""
+    import torch
+
+    from srcloc.evaluation import evaluate
+    from srcloc.localize import LocalizeConfig
+    from srcloc.mapping import MapConfig, map_scene
+
+    torch.set_num_threads(threads)
+    lines = [
+        f"srcloc bench mapping: {n_frames} mapping frames per scene, {threads} threads, "
+        f"{os.cpu_count()} CPUs, load {os.getloadavg()[0]:.1f}",
+        "| scene | mapping frames | wall time | held-out leaf accuracy | localization |",
+        "|---|---|---|---|---|",
+    ]
+    # Real folders are read first, so a bad one fails before any rendering or mapping.
+    splits = {
+        data: _mapping_split(data, n_frames) for data in sorted(datas, key=lambda d: d is None)
+    }
+    for data in datas:
+        mapping, query_frames = splits[data]
+        step = max(1, len(query_frames) // queries)
+        query_frames = query_frames[::step][:queries]
+        config = map_config or MapConfig(num_threads=threads, progress=progress)
+        t0 = time.perf_counter()
+        model = map_scene(mapping, config)
+        wall_s = time.perf_counter() - t0
+        report = evaluate(model, query_frames, LocalizeConfig(num_threads=threads), progress=False)
+        lines.append(
+            f"| {data or 'synthetic room'} | {len(mapping)} | {wall_s:.0f} s | "
+            f"{model.info['holdout_leaf_accuracy']:.2f} | {len(query_frames)} queries: "
+            f"{_accuracy(report)} |"
+        )
+    return lines

@@ -67,7 +67,16 @@ def _demo_args(p: argparse.ArgumentParser) -> None:
 
 
 def _bench_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "what",
+        nargs="?",
+        choices=["all", "mapping"],
+        default="all",
+        help="all: every stage beside the baselines (default); mapping: map_scene wall time "
+        "on --frames frames of the synthetic room and of --data, with the accuracy reached",
+    )
     p.add_argument("--data", help='a real "frames" folder instead of the synthetic scene')
+    p.add_argument("--frames", type=int, default=20, help="mapping frames of `bench mapping`")
     p.add_argument("--queries", type=int, default=20, help="query frames to time (default 20)")
     p.add_argument(
         "--threads", type=int, nargs="+", default=[1, 2], help="thread counts to time (default 1 2)"
@@ -263,12 +272,24 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 
 
 def _cmd_bench(args: argparse.Namespace) -> int:
-    from srcloc.bench import run_bench
+    from srcloc.bench import run_bench, run_mapping_bench
     from srcloc.demo import DEMO_TIME_BUDGET_S
     from srcloc.mapping import MapConfig
 
     if min(args.threads) < 1:
         raise InputError(f"--threads: must be >= 1, got {min(args.threads)}")
+    if args.what == "mapping":
+        if args.frames < 2:
+            raise InputError(f"--frames: must be >= 2, got {args.frames}")
+        lines = run_mapping_bench(
+            [None] + ([args.data] if args.data else []),
+            args.frames,
+            args.queries,
+            max(args.threads),
+            progress=not args.json,
+        )
+        _emit(args, {"table": lines}, "\n".join(lines))
+        return 0
     lines = run_bench(
         args.data,
         args.threads,
