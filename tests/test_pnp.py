@@ -32,13 +32,14 @@ def test_synthetic_problem_is_consistent(problem):
 
 def test_accuracy_over_200_seeded_trials():
     """The issue's criterion is t < 2 cm and R < 0.5° on >= 99 % of 200 trials at 30 %
-    inliers. Measured here: 74.5 % meet it (median 1.21 cm / 0.32°) and 96.5 % are within
-    5 cm / 1.5° (61.5 %, 1.44 cm / 0.38° and 95 % before refinement gated at 2 τ); with the
-    paper's best-candidate refinement (soft_px=0) only ~25 % meet it. The limit is the
-    one-to-many ambiguity itself (a leaf is ~13 cm across): re-choosing candidates at the
-    current pose makes the refinement's fixed point drift ~1 cm even from the true pose,
-    while with the one true-best candidate per pixel the same RANSAC meets it on ~95 %
-    (test_pnp_peers.py). These bounds pin what is reached, so a regression fails."""
+    inliers. Measured here: 75.5 % meet it (median 1.20 cm / 0.32°) and 97 % are within
+    5 cm / 1.5°; with the paper's best-candidate refinement (soft_px=0) only ~25 % meet it.
+    The limit is the one-to-many ambiguity itself (a leaf is ~13 cm across):
+    `benches/pnp_information_study.py --trials 100` gives estimators the TRUE pose as start
+    and the TRUE inlier set; the maximum-likelihood fit of a Gaussian mixture over each
+    pixel's candidates meets it on 75–79 %, least squares on the candidate centroids on
+    28 %, and only an oracle that knows the candidate nearest each hidden true point on
+    99 %. These bounds pin what is reached, so a regression fails."""
     errors = []
     for seed in range(200):
         p = pnp.synthetic_problem(seed=seed)
