@@ -98,17 +98,22 @@ def main() -> None:
     for threads in args.threads:
         for q, batch in problems.items():
             runs: dict[str, list[tuple[float, float, float, float]]] = {}
+            # One solver's trials in a row: interleaved, OpenCV's workers still spinning
+            # after a cv2 call took the second core from the next srcloc call (measured:
+            # srcloc at 2 threads no faster than at 1).
             for seed, p in enumerate(batch):
-                x, k, truth = p["pixels_N2"], p["K_33"], p["cam_from_world"]
                 cands = p["candidates_NQ3"][:, 0] if q == 1 else p["candidates_NQ3"]
-                est, ms = timed(pnp.ransac, x, cands, k, seed=seed, num_threads=threads)
-                runs.setdefault("srcloc", []).append(
-                    (*ms, *pnp.pose_errors(truth, est.cam_from_world))
+                est, ms = timed(
+                    pnp.ransac, p["pixels_N2"], cands, p["K_33"], seed=seed, num_threads=threads
                 )
-                one = cands if q == 1 else pnp.oracle_candidates(p)
-                for name, solve in PEERS.items():
-                    found, ms = timed(solve, one, x, k, threads)
-                    runs.setdefault(name, []).append((*ms, *pnp.pose_errors(truth, found)))
+                errors = pnp.pose_errors(p["cam_from_world"], est.cam_from_world)
+                runs.setdefault("srcloc", []).append((*ms, *errors))
+            for name, solve in PEERS.items():
+                for p in batch:
+                    one = p["candidates_NQ3"][:, 0] if q == 1 else pnp.oracle_candidates(p)
+                    found, ms = timed(solve, one, p["pixels_N2"], p["K_33"], threads)
+                    errors = pnp.pose_errors(p["cam_from_world"], found)
+                    runs.setdefault(name, []).append((*ms, *errors))
             base = np.median([r[0] for r in runs["srcloc"]])
             for name, r in runs.items():
                 ms, cpu, t, deg = np.array(r).T

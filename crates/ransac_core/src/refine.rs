@@ -7,7 +7,11 @@ use crate::{Correspondences, Intrinsics, MAX_CANDIDATES, RansacError};
 
 /// Refinement stops once a round moves the pose by less than this (rad and scene units).
 pub const POSE_CHANGE_TOLERANCE: f64 = 1e-4;
-const LM_ITERATIONS: usize = 4;
+/// LM iterations per round of {select targets, LM}: the targets change every round, so
+/// converging each round's fit wastes work. Measured on 200 synthetic problems (2 threads):
+/// 2 iterations give the accuracy of 4 (75.5 % within 2 cm / 0.5°) ~0.7 ms sooner; 1 needs
+/// more rounds and loses accuracy (75.0 %, 95.5 % within 5 cm / 1.5° against 97 %).
+const ROUND_LM_ITERATIONS: usize = 2;
 /// Refinement fits the pixels whose best candidate reprojects within this many τ.
 ///
 /// The best candidate is chosen at the current pose, so a pose that is off selects the
@@ -141,17 +145,19 @@ fn cost(k: &Intrinsics, pose: &Isometry3<f64>, points: &[[f64; 3]], pixels: &[[f
         .sum()
 }
 
-/// Levenberg–Marquardt on Σ |project(pose · x_i) − pixel_i|² from `init`.
+/// Up to `iterations` of Levenberg–Marquardt on Σ |project(pose · x_i) − pixel_i|² from
+/// `init`.
 pub fn levenberg_marquardt(
     k: &Intrinsics,
     init: &Isometry3<f64>,
     points: &[[f64; 3]],
     pixels: &[[f64; 2]],
+    iterations: usize,
 ) -> Isometry3<f64> {
     let mut pose = *init;
     let mut current = cost(k, &pose, points, pixels);
     let mut lambda = 1e-3;
-    for _ in 0..LM_ITERATIONS {
+    for _ in 0..iterations {
         let rotation = *pose.rotation.to_rotation_matrix().matrix();
         let translation = pose.translation.vector;
         let mut jtj = Matrix6::zeros();
@@ -296,7 +302,7 @@ pub(crate) fn refine_pose_after(
                 pose = *init;
                 break 'stages;
             }
-            let next = levenberg_marquardt(k, &pose, &points, &pixels);
+            let next = levenberg_marquardt(k, &pose, &points, &pixels, ROUND_LM_ITERATIONS);
             let change = pose_change(&pose, &next);
             pose = next;
             rounds += 1;
@@ -344,7 +350,7 @@ pub(crate) fn coarse_refine(
         if points.len() < 4 {
             break;
         }
-        pose = levenberg_marquardt(k, &pose, &points, &pixels);
+        pose = levenberg_marquardt(k, &pose, &points, &pixels, ROUND_LM_ITERATIONS);
     }
     let polished = packed.pose_score(k, &pose, threshold_px);
     let start = packed.pose_score(k, init, threshold_px);
@@ -473,7 +479,7 @@ mod tests {
             Vector3::new(0.05, -0.05, 0.1),
             Vector3::new(0.03, -0.02, 0.04),
         ) * truth;
-        let found = levenberg_marquardt(&k, &start, &points, &pixels);
+        let found = levenberg_marquardt(&k, &start, &points, &pixels, 10);
         assert!(pose_change(&found, &truth) < 1e-9);
     }
 
