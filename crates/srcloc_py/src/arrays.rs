@@ -6,17 +6,26 @@ use pyo3::prelude::*;
 
 use crate::errors::input_error;
 
+/// `obj` as a contiguous numpy array of `dtype` (a numpy type name), converting any array
+/// numpy can convert (another float width, non-contiguous).
+pub fn as_contiguous<'py>(
+    py: Python<'py>,
+    obj: &Bound<'py, PyAny>,
+    dtype: &str,
+    arg: &str,
+) -> PyResult<Bound<'py, PyAny>> {
+    let np = py.import("numpy")?;
+    np.call_method1("ascontiguousarray", (obj, np.getattr(dtype)?))
+        .map_err(|e| input_error(arg, format!("cannot be read as a {dtype} array ({e})")))
+}
+
 /// Accepts any float array convertible to contiguous float64 (float32, non-contiguous).
 pub fn as_f64_array<'py>(
     py: Python<'py>,
     obj: &Bound<'py, PyAny>,
     arg: &str,
 ) -> PyResult<Bound<'py, PyAny>> {
-    let np = py.import("numpy")?;
-    let kwargs = pyo3::types::PyDict::new(py);
-    kwargs.set_item("dtype", np.getattr("float64")?)?;
-    np.call_method("ascontiguousarray", (obj,), Some(&kwargs))
-        .map_err(|e| input_error(arg, format!("cannot be read as a float64 array ({e})")))
+    as_contiguous(py, obj, "float64", arg)
 }
 
 /// An (N, C) float64 array as rows; `cols` is the required column count.

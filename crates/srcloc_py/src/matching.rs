@@ -5,21 +5,14 @@ use numpy::{IntoPyArray, PyReadonlyArray1, PyReadonlyArray2, PyUntypedArrayMetho
 use pyo3::prelude::*;
 use ransac_core::LeafBank;
 
+use crate::arrays::as_contiguous;
 use crate::errors::{from_ransac, input_error};
 
-fn contiguous<'py>(
-    py: Python<'py>,
-    obj: &Bound<'py, PyAny>,
-    dtype: &str,
-) -> PyResult<Bound<'py, PyAny>> {
-    let np = py.import("numpy")?;
-    np.call_method1("ascontiguousarray", (obj, np.getattr(dtype)?))
-}
-
+/// The argument as a read-only contiguous array of `$ty`, or an error naming it.
 macro_rules! array {
     ($py:expr, $obj:expr, $ty:ty, $dtype:literal, $arg:literal) => {
-        contiguous($py, $obj, $dtype)
-            .and_then(|a| a.extract::<$ty>().map_err(PyErr::from))
+        as_contiguous($py, $obj, $dtype, $arg)?
+            .extract::<$ty>()
             .map_err(|_| input_error($arg, concat!("must be a ", $dtype, " array of its rank")))?
     };
 }
