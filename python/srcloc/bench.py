@@ -39,6 +39,11 @@ def _report(names: Sequence[str], truths: Sequence[np.ndarray], results: Sequenc
     )
 
 
+def _spread(frames: Sequence, n: int) -> list:
+    """At most ``n`` frames, every k-th from the first."""
+    return list(frames[:: max(1, len(frames) // n)][:n])
+
+
 def _ransac_vs_poselib(trials: int, threads: int) -> tuple[float, float]:
     """Median ms of srcloc.pnp.ransac and of PoseLib on the same one-to-one problems."""
     import poselib
@@ -88,8 +93,7 @@ def run_bench(
     from srcloc.mapping import MapConfig, map_scene
 
     mapping, query_frames = demo_frames(data)
-    step = max(1, len(query_frames) // queries)
-    query_frames = query_frames[::step][:queries]
+    query_frames = _spread(query_frames, queries)
     lines = [
         f"srcloc bench on {data or 'the synthetic room'}: {len(mapping)} mapping frames, "
         f"{len(query_frames)} queries, {os.cpu_count()} CPUs, "
@@ -140,24 +144,6 @@ def run_bench(
     return lines
 
 
-def _mapping_split(data: str | None, n_frames: int) -> tuple[list, list]:
-    """``n_frames`` mapping frames spread over the sequence; the queries are the others (the
-    synthetic room's are rendered between its mapping views)."""
-    from srcloc.data import few_shot, read_frames, synthetic
-    from srcloc.demo import SYNTHETIC_QUERY_FRAMES, SYNTHETIC_QUERY_OFFSET
-
-    if data is None:
-        mapping = synthetic.make_frames(n_frames)
-        queries = synthetic.make_frames(SYNTHETIC_QUERY_FRAMES, offset=SYNTHETIC_QUERY_OFFSET)
-        for q in queries:
-            q.name = f"query-{q.name}"
-        return mapping, queries
-    frames = read_frames(data)
-    mapping = few_shot(frames, n_frames)
-    names = {f.name for f in mapping}
-    return mapping, [f for f in frames if f.name not in names]
-
-
 def run_mapping_bench(
     datas: Sequence[str | None] = (None,),
     n_frames: int = 20,
@@ -170,6 +156,7 @@ def run_mapping_bench(
     (None = the synthetic room) and the accuracy the model then reaches on other frames."""
     import torch
 
+    from srcloc.demo import demo_frames
     from srcloc.evaluation import evaluate
     from srcloc.localize import LocalizeConfig
     from srcloc.mapping import MapConfig, map_scene
@@ -182,13 +169,11 @@ def run_mapping_bench(
         "|---|---|---|---|---|",
     ]
     # Real folders are read first, so a bad one fails before any rendering or mapping.
-    splits = {
-        data: _mapping_split(data, n_frames) for data in sorted(datas, key=lambda d: d is None)
-    }
+    order = sorted(datas, key=lambda d: d is None)
+    splits = {data: demo_frames(data, n_mapping=n_frames) for data in order}
     for data in datas:
         mapping, query_frames = splits[data]
-        step = max(1, len(query_frames) // queries)
-        query_frames = query_frames[::step][:queries]
+        query_frames = _spread(query_frames, queries)
         config = map_config or MapConfig(num_threads=threads, progress=progress)
         t0 = time.perf_counter()
         model = map_scene(mapping, config)

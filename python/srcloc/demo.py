@@ -29,24 +29,32 @@ class DemoResult:
     out_dir: Path
 
 
-def demo_frames(data: str | None, seed: int = 0) -> tuple[list, list]:
-    """(mapping frames, query frames) of the synthetic room or of a real frames folder."""
+def demo_frames(data: str | None, seed: int = 0, n_mapping: int | None = None) -> tuple[list, list]:
+    """(mapping frames, query frames) of the synthetic room or of a real frames folder.
+
+    ``n_mapping``: that many mapping frames (spread over a real sequence, or rendered around
+    the room's loop) instead of the demo's 20 views / every 5th frame; the queries are the
+    other frames (the room's are rendered between its mapping views).
+    """
     if data is None:
         from srcloc.data import synthetic
 
-        mapping = synthetic.make_frames(SYNTHETIC_MAPPING_FRAMES, seed=seed)
+        mapping = synthetic.make_frames(n_mapping or SYNTHETIC_MAPPING_FRAMES, seed=seed)
         queries = synthetic.make_frames(
             SYNTHETIC_QUERY_FRAMES, seed=seed, offset=SYNTHETIC_QUERY_OFFSET
         )
         for q in queries:
             q.name = f"query-{q.name}"
         return mapping, queries
-    from srcloc.data import read_frames
+    from srcloc.data import few_shot, read_frames
 
     frames = read_frames(data)
-    if len(frames) < 2 * REAL_MAPPING_STRIDE:
+    if n_mapping is not None:
+        mapping = few_shot(frames, n_mapping)
+    elif len(frames) < 2 * REAL_MAPPING_STRIDE:
         raise InputError(f"--data {data}: needs at least {2 * REAL_MAPPING_STRIDE} frames")
-    mapping = frames[::REAL_MAPPING_STRIDE]
+    else:
+        mapping = frames[::REAL_MAPPING_STRIDE]
     names = {f.name for f in mapping}
     return mapping, [f for f in frames if f.name not in names]
 
