@@ -6,15 +6,17 @@ than the leaf boundaries allow (DESIGN.md §1). The mapping frames know more: ev
 cell with depth has an exact 3D point and a descriptor. The bank keeps those cells grouped
 by leaf; a query pixel is matched to the most similar cell (cosine) of the leaf the
 classifier predicted for it, which gives one 3D point per pixel at grid precision.
-Measured on SUN3D fragment 1 (map every 5th frame, 40 queries): refining the RANSAC pose on
-these one-to-one matches takes the median from 2.09 cm / 0.51° to 1.37 cm / 0.33° and
-recall at 5 cm / 5° from 90 % to 100 %.
+Measured with `srcloc demo --data ../shared/data/sun3d-office/fragment-1-rgbd-frames`
+(map every 5th frame, 40 queries): refining the RANSAC pose on these one-to-one matches
+takes the median from 2.09 cm / 0.51° to 1.44 cm / 0.33° and recall at 5 cm / 5° from 90 %
+to 100 %.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 import torch
@@ -88,14 +90,16 @@ class DescriptorBank:
             return "bank leaf_starts is not sorted"
         return None
 
+    @cached_property
+    def _rows_MC(self) -> np.ndarray:
+        """The descriptors as float32, converted once: the Rust search reads them in place."""
+        return self.descriptors_MC.float().numpy()
+
     def match(self, query_CN: torch.Tensor, leaf_N: np.ndarray) -> np.ndarray:
         """(N, 3) world point of the most similar bank cell in each pixel's leaf; NaN where
         the leaf has no cell. ``query_CN``: descriptors of the N pixels (any scale)."""
-        rows = self.__dict__.get("_rows_MC")
-        if rows is None:  # float32 once: the Rust search reads rows in place
-            rows = self.__dict__["_rows_MC"] = self.descriptors_MC.float().numpy()
         query = np.ascontiguousarray(query_CN.float().T.numpy())
-        best = _core.match_in_leaves(query, leaf_N, rows, self.leaf_starts)
+        best = _core.match_in_leaves(query, leaf_N, self._rows_MC, self.leaf_starts)
         out = np.full((len(best), 3), np.nan)
         out[best >= 0] = self.points_M3[best[best >= 0]]
         return out
