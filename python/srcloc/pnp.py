@@ -29,7 +29,8 @@ class Estimate:
     ``score`` is Σ sigmoid(0.5 (e_j − τ)) at the returned pose (lower is better; NaN without
     a pose). ``best_candidate`` (N,) int64: slot of each pixel's best candidate (−1 if none).
     ``stats``: hypotheses_scored, hypotheses_failed, samples_drawn, samples_rejected,
-    refine_iterations, time_ms.
+    refine_iterations, time_ms and its stages sample_ms (minimal sets + P3P), score_ms,
+    polish_ms (local optimisation), refine_ms.
     """
 
     cam_from_world: npt.NDArray[np.float64] | None
@@ -62,13 +63,14 @@ def ransac(
     seed: int = 0,
     num_threads: int | None = None,
     soft_px: float = 10.0,
-    max_sample_tries: int = 100,
+    max_sample_tries: int = 30,
     local_optimization: int = 4,
 ) -> Estimate:
     """Robust pose from one-to-many 2D–3D correspondences (paper §3.3).
 
-    ``hypotheses`` minimal sets of 4 distinct pixels, a random candidate each, must all
-    reproject within ``threshold_px`` (up to ``max_sample_tries`` draws per hypothesis);
+    ``hypotheses`` minimal sets of 4 distinct pixels must all reproject within
+    ``threshold_px`` (up to ``max_sample_tries`` draws per hypothesis): P3P on a random
+    candidate of each of the first three, the fourth checked through its best candidate;
     the lowest soft outlier count wins after the ``local_optimization`` best are briefly
     polished; then up to ``refine_iters`` rounds of inlier selection + Levenberg–Marquardt
     (``soft_px`` = 0 matches each inlier to its best candidate as in the paper; the default

@@ -27,7 +27,9 @@ pub struct RansacOptions {
     /// Seed of the hypothesis streams; the result is identical for a seed whatever the
     /// thread count.
     pub seed: u64,
-    /// Minimal sets drawn per hypothesis before it is given up.
+    /// Minimal sets drawn per hypothesis before it is given up. At 30 % inlier pixels most
+    /// hypotheses are given up (on the synthetic problems, q = 10: 35 of 256 scored, 75 %
+    /// within 2 cm / 0.5°); 100 tries scored 100 for the same accuracy and twice the time.
     pub max_sample_tries: usize,
     /// Leading hypotheses polished and re-scored before the winner is refined (0 or 1:
     /// the best raw score wins, as in the paper).
@@ -66,7 +68,7 @@ impl Default for RansacOptions {
             refine_iters: 20,
             soft_px: 10.0,
             seed: 0,
-            max_sample_tries: 100,
+            max_sample_tries: 30,
             local_optimization: 4,
             num_threads: None,
         }
@@ -114,6 +116,18 @@ pub struct Stats {
     pub refine_iterations: usize,
     /// Wall time of the call in milliseconds.
     pub time_ms: f64,
+    /// Of which: drawing minimal sets and solving P3P.
+    pub sample_ms: f64,
+    /// Scoring the hypotheses.
+    pub score_ms: f64,
+    /// Polishing the leading hypotheses (local optimisation).
+    pub polish_ms: f64,
+    /// Refining the winner.
+    pub refine_ms: f64,
+}
+
+fn ms_since(start: Instant) -> f64 {
+    start.elapsed().as_secs_f64() * 1e3
 }
 
 /// A pose estimate. `cam_from_world` is `None` when no pose has four inliers.
@@ -195,7 +209,7 @@ pub fn ransac(
     options.validate()?;
     let start = Instant::now();
     let mut estimate = in_pool(options.num_threads, || run(corr, k, options))?;
-    estimate.stats.time_ms = start.elapsed().as_secs_f64() * 1e3;
+    estimate.stats.time_ms = ms_since(start);
     Ok(estimate)
 }
 
@@ -221,7 +235,8 @@ pub fn refine(
         estimate.stats.refine_iterations = rounds;
         estimate
     })?;
-    estimate.stats.time_ms = start.elapsed().as_secs_f64() * 1e3;
+    estimate.stats.time_ms = ms_since(start);
+    estimate.stats.refine_ms = estimate.stats.time_ms;
     Ok(estimate)
 }
 
@@ -231,12 +246,14 @@ struct Hypothesis {
 }
 
 fn run(corr: &Correspondences, k: &Intrinsics, options: &RansacOptions) -> Estimate {
+    let mut stats = Stats::default();
+    let start = Instant::now();
     let bearings = unit_bearings(corr, k);
     let samples: Vec<(Option<Hypothesis>, usize)> = (0..options.hypotheses)
         .into_par_iter()
         .map(|i| sample_dispatch(corr, k, &bearings, options, i as u64))
         .collect();
-    let mut stats = Stats::default();
+    stats.sample_ms = ms_since(start);
     for (h, tries) in &samples {
         stats.samples_drawn += tries;
         stats.samples_rejected += tries - usize::from(h.is_some());
@@ -244,8 +261,10 @@ fn run(corr: &Correspondences, k: &Intrinsics, options: &RansacOptions) -> Estim
         stats.hypotheses_failed += usize::from(h.is_none());
     }
 
+    let start = Instant::now();
     let packed = PackedScene::new(corr);
     let ranked = ranked_by_score(&score_hypotheses(&samples, &packed, k, options));
+    stats.score_ms = ms_since(start);
     let to_pose = |i: usize| {
         let h = samples[i].0.as_ref().expect("scored hypotheses exist");
         orthonormalized(&Isometry3::from_parts(
@@ -255,6 +274,7 @@ fn run(corr: &Correspondences, k: &Intrinsics, options: &RansacOptions) -> Estim
     };
     let mut pose = ranked.first().map(|&(i, _)| to_pose(i));
     let polished = options.refine_iters > 0 && options.local_optimization > 1 && ranked.len() > 1;
+    let start = Instant::now();
     if polished {
         // Minimal sets from quantised candidates are rough: the best raw score is not
         // always the best basin. Polish the leading few briefly and keep the best.
@@ -268,6 +288,8 @@ fn run(corr: &Correspondences, k: &Intrinsics, options: &RansacOptions) -> Estim
             .min_by(|a, b| a.0.total_cmp(&b.0))
             .map(|&(_, p)| p);
     }
+    stats.polish_ms = ms_since(start);
+    let start = Instant::now();
     if let Some(p) = pose.filter(|_| options.refine_iters > 0) {
         let refine = options.refine_options();
         let centroid_rounds = if polished { 0 } else { refine.refine_iters / 4 };
@@ -279,6 +301,7 @@ fn run(corr: &Correspondences, k: &Intrinsics, options: &RansacOptions) -> Estim
             pose = Some(orthonormalized(&r.cam_from_world));
         }
     }
+    stats.refine_ms = ms_since(start);
     let mut estimate = Estimate::at(corr, k, pose, options.threshold_px);
     estimate.stats = stats;
     estimate
@@ -372,7 +395,11 @@ fn sample_dispatch(
     sample_hypothesis(corr, k, bearings, options, index)
 }
 
-/// Draws minimal sets for hypothesis `index` until one passes the 4-point check.
+/// Draws minimal sets for hypothesis `index` until one passes the 4-point check: P3P on a
+/// random candidate of each of three pixels, the fourth pixel within τ through its best
+/// candidate, as the score takes it. Checking only a random one of its candidates passed a
+/// third as many sets per P3P solve (synthetic problems, q = 10: 36 against 100 of 256
+/// hypotheses at 100 tries), and P3P is most of the sampling time.
 /// Returns the pose (if any) and the number of sets drawn.
 #[inline(always)]
 fn sample_hypothesis(
@@ -396,23 +423,30 @@ fn sample_hypothesis(
                 }
             };
         }
-        let points = pick.map(|i| {
-            let cands = corr.candidates(i);
+        let points = [0, 1, 2].map(|j| {
+            let cands = corr.candidates(pick[j]);
             Vector3::from(cands[rng.random_range(0..cands.len())])
         });
         let rays = [bearings[pick[0]], bearings[pick[1]], bearings[pick[2]]];
-        let solutions = p3p_with(&rays, &[points[0], points[1], points[2]], false);
+        let solutions = p3p_with(&rays, &points, false);
+        let [u4, v4] = corr.pixel(pick[3]);
         let mut best: Option<(f64, usize)> = None;
         for (s, sol) in solutions.as_slice().iter().enumerate() {
-            // The fourth point first: the other three fit by construction, up to rounding.
-            let mut worst = 0f64;
-            for j in [3, 0, 1, 2] {
-                let p_cam = Point3::from(sol.rotation * points[j] + sol.translation);
-                let e2 = k.project(&p_cam).map_or(f64::INFINITY, |uv| {
-                    let [u, v] = corr.pixel(pick[j]);
-                    (uv.x - u).powi(2) + (uv.y - v).powi(2)
-                });
-                worst = worst.max(e2);
+            let e2_of = |x: &Vector3<f64>, [u, v]: [f64; 2]| {
+                let p_cam = Point3::from(sol.rotation * x + sol.translation);
+                k.project(&p_cam)
+                    .map_or(f64::INFINITY, |uv| (uv.x - u).powi(2) + (uv.y - v).powi(2))
+            };
+            // The fourth pixel first, through the best of its candidates (as the score
+            // takes it): the other three fit by construction, up to rounding.
+            let mut worst = corr.candidates(pick[3]).iter().fold(f64::INFINITY, |m, x| {
+                m.min(e2_of(&Vector3::from(*x), [u4, v4]))
+            });
+            if worst >= tau2 {
+                continue;
+            }
+            for j in 0..3 {
+                worst = worst.max(e2_of(&points[j], corr.pixel(pick[j])));
                 if worst >= tau2 {
                     break;
                 }

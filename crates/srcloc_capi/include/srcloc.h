@@ -37,7 +37,7 @@ typedef struct {
   double soft_px;
   // Seed: the result is identical for a seed whatever the thread count.
   uint64_t seed;
-  // Minimal sets drawn per hypothesis before it is given up (default 100).
+  // Minimal sets drawn per hypothesis before it is given up (default 30).
   size_t max_sample_tries;
   // Leading hypotheses polished before the winner is refined (default 4).
   size_t local_optimization;

@@ -232,7 +232,7 @@ pub struct SrclocRansacOptions {
     pub soft_px: f64,
     /// Seed: the result is identical for a seed whatever the thread count.
     pub seed: u64,
-    /// Minimal sets drawn per hypothesis before it is given up (default 100).
+    /// Minimal sets drawn per hypothesis before it is given up (default 30).
     pub max_sample_tries: usize,
     /// Leading hypotheses polished before the winner is refined (default 4).
     pub local_optimization: usize,

@@ -125,6 +125,10 @@ fn estimate_dict<'py>(py: Python<'py>, est: Estimate) -> PyResult<Bound<'py, PyD
     stats.set_item("samples_rejected", est.stats.samples_rejected)?;
     stats.set_item("refine_iterations", est.stats.refine_iterations)?;
     stats.set_item("time_ms", est.stats.time_ms)?;
+    stats.set_item("sample_ms", est.stats.sample_ms)?;
+    stats.set_item("score_ms", est.stats.score_ms)?;
+    stats.set_item("polish_ms", est.stats.polish_ms)?;
+    stats.set_item("refine_ms", est.stats.refine_ms)?;
     out.set_item("stats", stats)?;
     Ok(out)
 }
