@@ -32,7 +32,7 @@ def test_synthetic_problem_is_consistent(problem):
 
 def test_accuracy_over_200_seeded_trials():
     """The issue's criterion is t < 2 cm and R < 0.5° on >= 99 % of 200 trials at 30 %
-    inliers. Measured here: 75.5 % meet it (median 1.20 cm / 0.32°) and 97 % are within
+    inliers. Measured here: 75 % meet it (median 1.16 cm / 0.31°) and 98.5 % are within
     5 cm / 1.5°; with the paper's best-candidate refinement (soft_px=0) only ~25 % meet it.
     The limit is the one-to-many ambiguity itself (a leaf is ~13 cm across):
     `benches/pnp_information_study.py --trials 100` gives estimators the TRUE pose as start
@@ -76,6 +76,8 @@ def test_result_fields_and_inliers_match_the_truth(problem):
     assert s["hypotheses_scored"] + s["hypotheses_failed"] == 256
     assert s["samples_drawn"] == s["samples_rejected"] + s["hypotheses_scored"]
     assert 1 <= s["refine_iterations"] <= 20 and s["time_ms"] > 0
+    stages = [s[k] for k in ("sample_ms", "score_ms", "polish_ms", "refine_ms")]
+    assert min(stages) > 0 and sum(stages) <= s["time_ms"]
 
 
 def test_deterministic_for_a_seed_whatever_the_thread_count(problem):
