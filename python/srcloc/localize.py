@@ -23,7 +23,9 @@ class LocalizeConfig:
 
     `match_refine`: refine the RANSAC pose on one-to-one matches of each pixel to the most
     similar mapping cell of its predicted leaf (:mod:`srcloc.matching`), with inliers within
-    `match_threshold_px`; models without a descriptor bank skip it.
+    `match_threshold_px`; models without a descriptor bank skip it. `match_subcell` moves
+    each matched pixel to the sub-cell peak of its similarity first
+    (:func:`srcloc.matching.subcell_shift_cells`).
     """
 
     hypotheses: int = 256
@@ -32,6 +34,7 @@ class LocalizeConfig:
     max_pixels: int | None = 2000
     match_refine: bool = True
     match_threshold_px: float = 6.0
+    match_subcell: bool = True
     seed: int = 0
     num_threads: int | None = None
 
@@ -109,6 +112,7 @@ class Localizer:
         import torch
 
         from srcloc import pnp
+        from srcloc.matching import subcell_shift_cells
 
         cfg = (config or LocalizeConfig()).validate()
         t0 = time.perf_counter()
@@ -143,12 +147,17 @@ class Localizer:
         if cfg.match_refine and self.bank is not None and cam_from_world is not None:
             # Every pixel with a leaf: a wrong leaf gives a far match, which the gate drops.
             query_CN = features.reshape(features.shape[0], -1)[:, torch.from_numpy(valid)]
-            matched = self.bank.match(query_CN, leaf[valid])
-            have = np.isfinite(matched[:, 0])
+            best = self.bank.best_cells(query_CN, leaf[valid])
+            have = best >= 0
             if have.sum() >= 4:
+                cells, rows = valid[have], best[have]
+                matched_pixels = pixels[cells]
+                if cfg.match_subcell:
+                    shift = subcell_shift_cells(features, cells, self.bank.descriptors_of(rows))
+                    matched_pixels = matched_pixels + GRID_STRIDE * shift
                 refined = pnp.refine(
-                    pixels[valid[have]],
-                    matched[have, None],
+                    matched_pixels,
+                    self.bank.points_M3[rows, None],
                     K,
                     cam_from_world,
                     threshold_px=cfg.match_threshold_px,
@@ -158,7 +167,7 @@ class Localizer:
                 if refined.cam_from_world is not None:
                     cam_from_world = refined.cam_from_world
                     inliers[:] = False
-                    inliers[valid[have]] = refined.inliers
+                    inliers[cells] = refined.inliers
         t4 = time.perf_counter()
         cam_to_world = None if cam_from_world is None else np.linalg.inv(cam_from_world)
         timings = {

@@ -95,11 +95,63 @@ class DescriptorBank:
         """The descriptors as float32, converted once: the Rust search reads them in place."""
         return self.descriptors_MC.float().numpy()
 
+    def descriptors_of(self, rows_N: np.ndarray) -> np.ndarray:
+        """(N, C) float32 unit descriptors of bank rows ``rows_N``."""
+        return self._rows_MC[rows_N]
+
+    def best_cells(self, query_CN: torch.Tensor, leaf_N: np.ndarray) -> np.ndarray:
+        """(N,) int64 bank row of the most similar cell in each pixel's leaf, −1 where the
+        leaf has no cell. ``query_CN``: descriptors of the N pixels (any scale)."""
+        query = np.ascontiguousarray(query_CN.float().T.numpy())
+        return _core.match_in_leaves(query, leaf_N, self._rows_MC, self.leaf_starts)
+
     def match(self, query_CN: torch.Tensor, leaf_N: np.ndarray) -> np.ndarray:
         """(N, 3) world point of the most similar bank cell in each pixel's leaf; NaN where
-        the leaf has no cell. ``query_CN``: descriptors of the N pixels (any scale)."""
-        query = np.ascontiguousarray(query_CN.float().T.numpy())
-        best = _core.match_in_leaves(query, leaf_N, self._rows_MC, self.leaf_starts)
+        the leaf has no cell (see :meth:`best_cells`)."""
+        best = self.best_cells(query_CN, leaf_N)
         out = np.full((len(best), 3), np.nan)
         out[best >= 0] = self.points_M3[best[best >= 0]]
         return out
+
+
+def subcell_shift_cells(
+    features_CHW: torch.Tensor, cells_N: np.ndarray, descriptors_NC: np.ndarray
+) -> np.ndarray:
+    """(N, 2) shift (x, y), in cells, from each query cell to the sub-cell peak of its
+    cosine similarity with the bank descriptor it was matched to.
+
+    A match pairs two cell centres, but the surface point the bank cell holds is seen
+    anywhere within ±half a cell of the query cell's centre. A parabola through the
+    similarity at the cell and its two neighbours, per axis, puts the peak there (the
+    classical sub-pixel step of correlation matching); a flat or convex triple gives no
+    shift, and the shift is clamped to half a cell. ``cells_N``: row-major indices into the
+    (H, W) grid. Measured with the demo models (`srcloc demo`, 60 synthetic queries; 40
+    per SUN3D fragment): the match refinement's median went from 0.69 to 0.34 cm on the
+    synthetic room, 1.02 to 0.85 cm on fragment 2 and 1.44 to 1.40 cm on fragment 1.
+    """
+    channels, height, width = features_CHW.shape
+    # Unit cells as contiguous rows, in numpy: row gathers and row dots here cost ~0.3 ms
+    # each for 4700 cells; the same in torch measured ~3 ms.
+    table = np.ascontiguousarray(features_CHW.float().numpy().reshape(channels, -1).T)
+    table /= np.maximum(np.linalg.norm(table, axis=1, keepdims=True), 1e-12)
+    rows, cols = np.divmod(np.asarray(cells_N, dtype=np.int64), width)
+    desc = np.ascontiguousarray(descriptors_NC, dtype=np.float32)
+    if desc.shape != (len(rows), channels):
+        raise InputError(f"descriptors_NC: expected ({len(rows)}, {channels}), got {desc.shape}")
+
+    def similarity(dr: int, dc: int) -> np.ndarray:
+        # Clamping at the border repeats the edge cell: no shift out of the image.
+        r = np.clip(rows + dr, 0, height - 1)
+        c = np.clip(cols + dc, 0, width - 1)
+        return np.einsum("nc,nc->n", table[r * width + c], desc).astype(np.float64)
+
+    centre = similarity(0, 0)
+    left, right, up, down = similarity(0, -1), similarity(0, 1), similarity(-1, 0), similarity(1, 0)
+    shift = np.zeros((len(rows), 2))
+    for axis, (s_minus, s_plus) in enumerate([(left, right), (up, down)]):
+        curvature = s_minus - 2 * centre + s_plus
+        peaked = curvature < -1e-6
+        offset = np.zeros(len(rows))
+        offset[peaked] = 0.5 * (s_minus - s_plus)[peaked] / curvature[peaked]
+        shift[:, axis] = np.clip(offset, -0.5, 0.5)
+    return shift
