@@ -19,7 +19,8 @@ class LocalizeConfig:
     `max_pixels`: the RANSAC sees only this many most confident grid pixels (None: all).
     Measured on the demo scenes (synthetic, SUN3D fragments 1 and 2): 2000 of the ~4700
     pixels with a leaf halve the RANSAC time (18 -> 10, 15 -> 6, 12 -> 7 ms) and leave the
-    final pose as it was (0.69, 1.44, 1.02 cm), since the match refinement uses every pixel.
+    final pose as it was (0.69, 1.44, 1.02 cm, before the sub-cell step), since the match
+    refinement uses every pixel.
 
     `match_refine`: refine the RANSAC pose on one-to-one matches of each pixel to the most
     similar mapping cell of its predicted leaf (:mod:`srcloc.matching`), with inliers within
