@@ -26,7 +26,10 @@ class LocalizeConfig:
     similar mapping cell of its predicted leaf (:mod:`srcloc.matching`), with inliers within
     `match_threshold_px`; models without a descriptor bank skip it. `match_subcell` moves
     each matched pixel to the sub-cell peak of its similarity first
-    (:func:`srcloc.matching.subcell_shift_cells`).
+    (:func:`srcloc.matching.subcell_shift_cells`). With sub-cell positions a tighter gate
+    pays: on the demo models' queries (synthetic, SUN3D fragments 1 and 2) 6 px gave
+    0.34 / 1.40 / 0.85 cm, 4 px 0.34 / 1.39 / 0.82 cm (recall at 2 cm / 2° on the fragments
+    75 → 80 % and 90 → 95 %), 3 px 0.31 / 1.40 / 0.78 cm; 8 px 1.48 / 0.87 cm.
     """
 
     hypotheses: int = 256
@@ -34,7 +37,7 @@ class LocalizeConfig:
     refine_iters: int = 20
     max_pixels: int | None = 2000
     match_refine: bool = True
-    match_threshold_px: float = 6.0
+    match_threshold_px: float = 4.0
     match_subcell: bool = True
     seed: int = 0
     num_threads: int | None = None
