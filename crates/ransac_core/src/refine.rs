@@ -2,7 +2,7 @@
 
 use nalgebra::{Isometry3, Matrix2x6, Matrix3, Matrix6, Vector2, Vector3, Vector6};
 
-use crate::score::{PackedScene, Projector};
+use crate::score::{PackedScene, Projector, exp_clamped};
 use crate::{Correspondences, Intrinsics, MAX_CANDIDATES, RansacError};
 
 /// Refinement stops once a round moves the pose by less than this (rad and scene units).
@@ -410,7 +410,10 @@ fn select_targets(
                 let cutoff = e2_min + 60.0 * sigma * sigma;
                 for (x, e2) in cands.iter().zip(&e2s) {
                     if *e2 < cutoff {
-                        let w = exp_near_zero(-(e2 - e2_min) / (2.0 * sigma * sigma));
+                        // The scores' f32 exp: libm's was a fifth of a refinement
+                        // round (perf), and a weight needs nowhere near its last bit.
+                        let w = exp_clamped((-(e2 - e2_min) / (2.0 * sigma * sigma)) as f32);
+                        let w = f64::from(w);
                         sum += Vector3::from(*x) * w;
                         total += w;
                     }
@@ -421,27 +424,6 @@ fn select_targets(
         points.push(point);
         pixels.push(pixel);
     }
-}
-
-/// e^x for −40 ≤ x ≤ 0 to ~1e-8 relative: 2^n · 2^f, n = round(x log2 e), |f| ≤ 1/2.
-/// libm's exp was a fifth of a refinement round (measured with perf), and soft weights
-/// need nowhere near its last bit.
-#[inline(always)]
-fn exp_near_zero(x: f64) -> f64 {
-    // Adding 1.5·2^52 rounds to an integer, which then sits in the low mantissa bits.
-    const ROUNDER: f64 = 6_755_399_441_055_744.0;
-    let t = x * std::f64::consts::LOG2_E;
-    let shifted = t + ROUNDER;
-    let n = shifted - ROUNDER;
-    let y = (t - n) * std::f64::consts::LN_2;
-    // Taylor to degree 8 by Horner, 1/k as constants (a division per term doubled the cost).
-    const INV: [f64; 8] = [1.0, 0.5, 1.0 / 3.0, 0.25, 0.2, 1.0 / 6.0, 1.0 / 7.0, 0.125];
-    let mut poly = 1.0;
-    for inv in INV.iter().rev() {
-        poly = 1.0 + y * poly * inv;
-    }
-    let exponent = (shifted.to_bits() as i64 - ROUNDER.to_bits() as i64 + 1023) as u64;
-    poly * f64::from_bits(exponent << 52)
 }
 
 #[cfg(test)]
@@ -455,18 +437,6 @@ mod tests {
             525.0, 0.7, 320.0, 0.0, 530.0, 240.0, 0.0, 0.0, 1.0,
         ))
         .unwrap()
-    }
-
-    #[test]
-    fn fast_exp_matches_std() {
-        for i in 0..=4000 {
-            let x = -40.0 * i as f64 / 4000.0;
-            let (fast, exact) = (exp_near_zero(x), x.exp());
-            assert!(
-                (fast - exact).abs() <= 1e-8 * exact,
-                "x = {x}: {fast} vs {exact}"
-            );
-        }
     }
 
     #[test]

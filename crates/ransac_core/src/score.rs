@@ -310,7 +310,7 @@ fn sigmoid(x: f32) -> f32 {
 
 /// e^x for |x| ≤ 80: 2^n · 2^f with n = round(x log2 e) and |f| ≤ 1/2.
 #[inline(always)]
-fn exp_clamped(x: f32) -> f32 {
+pub(crate) fn exp_clamped(x: f32) -> f32 {
     // Adding 1.5·2^23 rounds to an integer, which then sits in the low mantissa bits.
     const ROUNDER: f32 = 12_582_912.0;
     let t = x * std::f32::consts::LOG2_E;
