@@ -278,12 +278,12 @@ fn run(corr: &Correspondences, k: &Intrinsics, options: &RansacOptions) -> Estim
     if polished {
         // Minimal sets from quantised candidates are rough: the best raw score is not
         // always the best basin. Polish the leading few briefly and keep the best.
-        let polished: Vec<(f64, Isometry3<f64>)> = ranked
+        let leaders: Vec<(f64, Isometry3<f64>)> = ranked
             .par_iter()
             .take(options.local_optimization)
             .map(|&(i, _)| coarse_refine(corr, &packed, k, &to_pose(i), options.threshold_px, 2))
             .collect();
-        pose = polished
+        pose = leaders
             .iter()
             .min_by(|a, b| a.0.total_cmp(&b.0))
             .map(|&(_, p)| p);
