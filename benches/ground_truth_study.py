@@ -32,13 +32,12 @@ def lifted_points(frame, stride: int):
     """World points (P, 3) of a frame's valid depth pixels at its ground-truth pose."""
     import numpy as np
 
-    depth = frame.depth[::stride, ::stride]
-    rows, cols = np.nonzero(depth > 0.1)
-    z = depth[rows, cols].astype(np.float64)
-    pix = np.stack([cols * stride, rows * stride, np.ones_like(z)], 1).astype(np.float64)
-    cam = (np.linalg.inv(frame.K) @ pix.T).T * z[:, None]
-    R, t = frame.cam_to_world[:3, :3], frame.cam_to_world[:3, 3]
-    return cam @ R.T + t
+    from srcloc.data.registration import lift, transform
+
+    depth = frame.depth
+    rows, cols = np.nonzero(depth[::stride, ::stride] > 0.1)
+    pixels = np.stack([cols * stride, rows * stride], 1)
+    return transform(frame.cam_to_world, lift(depth, frame.K, pixels))
 
 
 def cloud_with_normals(frames, stride: int):
@@ -60,10 +59,12 @@ def icp_correction(source_P3, points, normals, tree, start=None):
     ``start``, identity by default), and the number of pairs used in its last iteration."""
     import numpy as np
 
+    from srcloc.data.registration import transform
+
     T = np.eye(4) if start is None else start.copy()
     used = 0
     for _ in range(ICP_ITERATIONS):
-        moved = source_P3 @ T[:3, :3].T + T[:3, 3]
+        moved = transform(T, source_P3)
         dist, idx = tree.query(moved, distance_upper_bound=ICP_MAX_DISTANCE_M)
         ok = np.isfinite(dist)
         used = int(ok.sum())
