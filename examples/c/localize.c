@@ -115,6 +115,11 @@ int main(int argc, char **argv) {
         printf("pose found=%d: %.2f cm, %.3f deg from the truth; %zu/%zu inliers; %zu "
                "hypotheses; %.1f ms\n",
                s.found, dc * 100.0, dr, s.n_inliers, s.n_rows, s.hypotheses_scored, s.time_ms);
+        SrclocStageTimes t;
+        if (srcloc_estimate_stage_times(estimate, &t) == SRCLOC_OK) {
+            printf("  of which sampling %.1f, scoring %.1f, polishing %.1f, refinement %.1f ms\n",
+                   t.sample_ms, t.score_ms, t.polish_ms, t.refine_ms);
+        }
         if (!s.found || !(dc < MAX_CENTRE_ERROR_M) || !(dr < MAX_ROTATION_ERROR_DEG)) {
             fprintf(stderr, "FAIL: pose outside %.0f cm / %.1f deg\n", MAX_CENTRE_ERROR_M * 100,
                     MAX_ROTATION_ERROR_DEG);

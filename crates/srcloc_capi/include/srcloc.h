@@ -84,6 +84,21 @@ typedef struct {
   double time_ms;
 } SrclocEstimateSummary;
 
+// Where an estimate's time went, filled by [`srcloc_estimate_stage_times`]. A struct of
+// its own, so that [`SrclocEstimateSummary`]'s layout stays as version 1 defined it.
+typedef struct {
+  // Wall time of the call in milliseconds (the summary's `time_ms`).
+  double time_ms;
+  // Of which: drawing minimal sets and solving P3P (0 for [`srcloc_refine`]).
+  double sample_ms;
+  // Scoring the hypotheses (0 for [`srcloc_refine`]).
+  double score_ms;
+  // Polishing the leading hypotheses (0 for [`srcloc_refine`]).
+  double polish_ms;
+  // Refining the winner.
+  double refine_ms;
+} SrclocStageTimes;
+
 // Options of [`srcloc_partition_build`]; fill with [`srcloc_build_options_default`]. The
 // fields mirror `kmeans_tree::BuildOptions`.
 typedef struct {
@@ -207,6 +222,12 @@ SrclocStatus srcloc_refine(const double *pixels,
 // # Safety
 // `estimate` must be a live handle, `out` writable.
 SrclocStatus srcloc_estimate_summary(const SrclocEstimate *estimate, SrclocEstimateSummary *out);
+
+// Fills `out` with the per-stage wall times of `estimate`.
+//
+// # Safety
+// `estimate` must be a live handle, `out` writable.
+SrclocStatus srcloc_estimate_stage_times(const SrclocEstimate *estimate, SrclocStageTimes *out);
 
 // Per input pixel row, 1 when its best candidate reprojects within τ, else 0.
 // `inliers_len` must be `N` (the summary's `n_rows`).

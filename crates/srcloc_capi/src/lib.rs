@@ -317,6 +317,23 @@ pub struct SrclocEstimateSummary {
     pub time_ms: f64,
 }
 
+/// Where an estimate's time went, filled by [`srcloc_estimate_stage_times`]. A struct of
+/// its own, so that [`SrclocEstimateSummary`]'s layout stays as version 1 defined it.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SrclocStageTimes {
+    /// Wall time of the call in milliseconds (the summary's `time_ms`).
+    pub time_ms: f64,
+    /// Of which: drawing minimal sets and solving P3P (0 for [`srcloc_refine`]).
+    pub sample_ms: f64,
+    /// Scoring the hypotheses (0 for [`srcloc_refine`]).
+    pub score_ms: f64,
+    /// Polishing the leading hypotheses (0 for [`srcloc_refine`]).
+    pub polish_ms: f64,
+    /// Refining the winner.
+    pub refine_ms: f64,
+}
+
 /// Writes the defaults of `ransac_core::RansacOptions` (the paper's settings) to `options`.
 ///
 /// # Safety
@@ -555,6 +572,30 @@ pub unsafe extern "C" fn srcloc_estimate_summary(
             samples_rejected: e.stats.samples_rejected,
             refine_iterations: e.stats.refine_iterations,
             time_ms: e.stats.time_ms,
+        };
+        Ok(())
+    })
+}
+
+/// Fills `out` with the per-stage wall times of `estimate`.
+///
+/// # Safety
+/// `estimate` must be a live handle, `out` writable.
+#[unsafe(no_mangle)]
+pub unsafe extern "C" fn srcloc_estimate_stage_times(
+    estimate: *const SrclocEstimate,
+    out: *mut SrclocStageTimes,
+) -> SrclocStatus {
+    guard(|| {
+        // SAFETY: the caller's contract (both).
+        let e = unsafe { estimate_ref(estimate) }?;
+        let out = unsafe { output(out, 1, "out") }?;
+        out[0] = SrclocStageTimes {
+            time_ms: e.stats.time_ms,
+            sample_ms: e.stats.sample_ms,
+            score_ms: e.stats.score_ms,
+            polish_ms: e.stats.polish_ms,
+            refine_ms: e.stats.refine_ms,
         };
         Ok(())
     })

@@ -152,6 +152,18 @@ fn ransac_is_bit_identical_to_the_rust_api() {
     let rust_inliers: Vec<u8> = rust.inliers.iter().map(|&b| u8::from(b)).collect();
     assert_eq!(inliers, rust_inliers);
     assert_eq!(best, rust.best_candidate);
+    let mut t = std::mem::MaybeUninit::<SrclocStageTimes>::uninit();
+    // SAFETY: a live handle and a writable struct.
+    assert_eq!(
+        unsafe { srcloc_estimate_stage_times(e, t.as_mut_ptr()) },
+        SRCLOC_OK
+    );
+    // SAFETY: written on success.
+    let t = unsafe { t.assume_init() };
+    assert_eq!(t.time_ms.to_bits(), s.time_ms.to_bits());
+    let stages = [t.sample_ms, t.score_ms, t.polish_ms, t.refine_ms];
+    assert!(stages.iter().all(|&ms| ms > 0.0), "{t:?}");
+    assert!(stages.iter().sum::<f64>() <= t.time_ms, "{t:?}");
     // SAFETY: a live handle, freed once.
     unsafe { srcloc_estimate_free(e) };
 
@@ -405,6 +417,11 @@ fn null_pointers_are_refused_by_name() {
         );
         assert_eq!(
             srcloc_estimate_inliers(ptr::null(), ptr::null_mut(), 0),
+            SRCLOC_ERR_NULL_POINTER
+        );
+        let mut t = std::mem::MaybeUninit::uninit();
+        assert_eq!(
+            srcloc_estimate_stage_times(ptr::null(), t.as_mut_ptr()),
             SRCLOC_ERR_NULL_POINTER
         );
         assert_eq!(
