@@ -126,8 +126,9 @@ def subcell_shift_cells(
     classical sub-pixel step of correlation matching); a flat or convex triple gives no
     shift, and the shift is clamped to half a cell. ``cells_N``: row-major indices into the
     (H, W) grid. Measured with the demo models (`srcloc demo`, 60 synthetic queries; 40
-    per SUN3D fragment): the match refinement's median went from 0.69 to 0.34 cm on the
-    synthetic room, 1.02 to 0.85 cm on fragment 2 and 1.44 to 1.40 cm on fragment 1.
+    per SUN3D fragment) and the match gate at the 6 px it then had: the match refinement's
+    median went from 0.69 to 0.34 cm on the synthetic room, 1.02 to 0.85 cm on fragment 2
+    and 1.44 to 1.40 cm on fragment 1 (the 4 px gate's numbers: ``LocalizeConfig``).
     """
     channels, height, width = features_CHW.shape
     # Unit cells as contiguous rows, in numpy: row gathers and row dots here cost ~0.3 ms
