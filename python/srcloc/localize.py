@@ -27,10 +27,12 @@ class LocalizeConfig:
     `match_threshold_px`; models without a descriptor bank skip it. `match_subcell` moves
     each matched pixel to the sub-cell peak of its similarity first
     (:func:`srcloc.matching.subcell_shift_cells`). With sub-cell positions a tighter gate
-    pays: on the demo models' queries (synthetic, SUN3D fragments 1 and 2) 6 px gave
-    0.34 / 1.40 / 0.85 cm, 4 px 0.34 / 1.39 / 0.82 cm (recall at 2 cm / 2° on the fragments
-    75 → 80 % and 90 → 95 %), 3 px 0.31 / 1.40 / 0.78 cm; 8 px 1.48 / 0.87 cm. On a room
-    not used for the choice (`srcloc demo --seed 3`): 6 px 0.39 cm, 4 px 0.33 cm.
+    pays: on the demo models' queries (synthetic, SUN3D fragments 1 and 2; models trained
+    600 steps, the default then) 6 px gave 0.34 / 1.40 / 0.85 cm, 4 px 0.34 / 1.39 /
+    0.82 cm (recall at 2 cm / 2° on the fragments 75 → 80 % and 90 → 95 %), 3 px 0.31 /
+    1.40 / 0.78 cm; 8 px 1.48 / 0.87 cm. On a room not used for the choice (`srcloc demo
+    --seed 3`): 6 px 0.39 cm, 4 px 0.33 cm. With the 1200-step models: 6 px 0.35 / 1.35 /
+    0.86 cm and 0.32 cm on seed 3, 4 px 0.28 / 1.28 / 0.80 and 0.29 cm.
     """
 
     hypotheses: int = 256

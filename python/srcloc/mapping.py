@@ -59,7 +59,11 @@ class MapConfig:
     kernel_size: int = 3
     dilations: tuple[int, ...] = (4, 2)
     # training
-    steps: int = 600
+    # The held-out accuracy still climbs at 600 steps; measured on the demo's 20 synthetic
+    # views (60 unseen queries, leaf accuracy) 600 / 1200 / 2000 steps gave 0.47 / 0.59 / 0.65,
+    # and 1200 against 600 took the localization median from 0.34 to 0.28 cm (RANSAC alone
+    # 1.82 to 1.56 cm) and on SUN3D fragment 1 from 1.39 to 1.28 cm, for 100 s more mapping.
+    steps: int = 1200
     batch_size: int = 4
     crop: tuple[int, int] = (40, 56)
     lr: float = 1e-3
