@@ -22,6 +22,7 @@ import argparse
 import json
 
 import srcloc  # noqa: F401  (sets OMP_WAIT_POLICY before torch loads)
+from ground_truth_study import error_summary
 
 NEAREST_MAPPING = 3
 MAX_KEYPOINTS = 2048
@@ -77,19 +78,11 @@ class Matcher:
     def __call__(self, a: int, b: int):
         """Matched pixels (S, 2) in frame a and (S, 2) in frame b."""
         import numpy as np
-        import torch
 
-        def side(f):
-            return {
-                "keypoints": f.keypoints_N2[None],
-                "descriptors": f.descriptors_ND[None],
-                "image_size": torch.tensor([f.size_wh], dtype=torch.float32),
-            }
+        from srcloc.baselines import match_features
 
         fa, fb = self.features[a], self.features[b]
-        with torch.inference_mode():
-            pairs = self.lightglue({"image0": side(fa), "image1": side(fb)})["matches"][0]
-        pairs = pairs.numpy()
+        pairs = match_features(self.lightglue, fa, fb)
         return (
             fa.keypoints_N2.numpy()[pairs[:, 0]].astype(np.float64),
             fb.keypoints_N2.numpy()[pairs[:, 1]].astype(np.float64),
@@ -218,14 +211,6 @@ def main() -> None:
         if loc is not None and loc.cam_to_world is not None:
             model_vs_consistent.append(pose_errors(loc.cam_to_world, consistent))
 
-    def summary(errs):
-        cm, deg = np.array(errs).T
-        return {
-            "median_cm": round(float(np.median(cm)), 2),
-            "p90_cm": round(float(np.quantile(cm, 0.9)), 2),
-            "median_deg": round(float(np.median(deg)), 3),
-        }
-
     out = {
         "data": a.folder or f"synthetic room {a.synthetic}",
         "queries": len(queries),
@@ -235,12 +220,12 @@ def main() -> None:
             "pair_own_essential_matrix": round(float(np.median(fitted_E)), 3),
             "at_image_consistent_pose": round(float(np.median(at_consistent)), 3),
         },
-        "image_consistent_pose_vs_ground_truth": summary(moves),
+        "image_consistent_pose_vs_ground_truth": error_summary(moves),
         "image_consistent_centre_std_cm_median": round(float(np.median(spread_cm)), 2),
     }
     if model is not None:
-        out["model_vs_ground_truth"] = summary(model_vs_truth)
-        out["model_vs_image_consistent_pose"] = summary(model_vs_consistent)
+        out["model_vs_ground_truth"] = error_summary(model_vs_truth)
+        out["model_vs_image_consistent_pose"] = error_summary(model_vs_consistent)
         out["model_found"] = f"{len(model_vs_truth)}/{len(queries)}"
         out["model_vs_image_consistent_pose_over"] = len(model_vs_consistent)
     print(json.dumps(out, indent=1))

@@ -83,6 +83,18 @@ def icp_correction(source_P3, points, normals, tree, start=None):
     return T, used
 
 
+def error_summary(errs):
+    """Median and p90 centre error (cm) and median rotation error (°) of (cm, °) pairs."""
+    import numpy as np
+
+    cm, deg = np.array(errs).T
+    return {
+        "median_cm": round(float(np.median(cm)), 2),
+        "p90_cm": round(float(np.quantile(cm, 0.9)), 2),
+        "median_deg": round(float(np.median(deg)), 3),
+    }
+
+
 def _rodrigues(w):
     import cv2
     import numpy as np
@@ -133,18 +145,10 @@ def main() -> None:
         others = cloud_with_normals(mapping[:i] + mapping[i + 1 :], a.stride)
         rows["mapping"].append(pose_errors(corrected(f, others), f.cam_to_world))
 
-    def summary(errs):
-        cm, deg = np.array(errs).T
-        return {
-            "median_cm": round(float(np.median(cm)), 2),
-            "p90_cm": round(float(np.quantile(cm, 0.9)), 2),
-            "median_deg": round(float(np.median(deg)), 3),
-        }
-
     out = {
         "folder": a.folder,
-        "icp_correction_of_ground_truth": {k: summary(v) for k, v in rows.items()},
-        "icp_repeatability_from_2cm_05deg_off": summary(repeat),
+        "icp_correction_of_ground_truth": {k: error_summary(v) for k, v in rows.items()},
+        "icp_repeatability_from_2cm_05deg_off": error_summary(repeat),
     }
     if a.model:
         from srcloc.scene_model import SceneModel
@@ -157,8 +161,8 @@ def main() -> None:
                 continue
             vs_truth.append(pose_errors(loc.cam_to_world, f.cam_to_world))
             vs_icp.append(pose_errors(loc.cam_to_world, icp_poses[f.name]))
-        out["model_vs_ground_truth"] = summary(vs_truth)
-        out["model_vs_icp"] = summary(vs_icp)
+        out["model_vs_ground_truth"] = error_summary(vs_truth)
+        out["model_vs_icp"] = error_summary(vs_icp)
         out["model_found"] = f"{len(vs_truth)}/{len(queries)}"
     print(json.dumps(out, indent=1))
 

@@ -215,6 +215,23 @@ def _lift(feats: ImageFeatures, depth_HW: np.ndarray, K: np.ndarray, c2w: np.nda
     return pts_cam @ c2w[:3, :3].T + c2w[:3, 3]
 
 
+@torch.inference_mode()
+def match_features(lightglue: torch.nn.Module, a: ImageFeatures, b: ImageFeatures) -> np.ndarray:
+    """(S, 2) LightGlue index pairs (keypoint of ``a``, keypoint of ``b``)."""
+    if len(a.keypoints_N2) == 0 or len(b.keypoints_N2) == 0:
+        return np.zeros((0, 2), dtype=np.int64)
+
+    def side(f: ImageFeatures) -> dict:
+        return {
+            "keypoints": f.keypoints_N2[None],
+            "descriptors": f.descriptors_ND[None],
+            "image_size": torch.tensor([f.size_wh], dtype=torch.float32),
+        }
+
+    out = lightglue({"image0": side(a), "image1": side(b)})
+    return out["matches"][0].numpy()
+
+
 @dataclass
 class HlocConfig:
     """Options of the HLoc-style baseline (defaults chosen in ``benches/baselines_study.py``)."""
@@ -278,21 +295,9 @@ class HlocBaseline:
             what=what,
         )
 
-    @torch.inference_mode()
     def _match(self, q: ImageFeatures, m: ImageFeatures) -> np.ndarray:
         """(S, 2) index pairs (query keypoint, mapping keypoint)."""
-        if len(q.keypoints_N2) == 0 or len(m.keypoints_N2) == 0:
-            return np.zeros((0, 2), dtype=np.int64)
-
-        def side(f: ImageFeatures) -> dict:
-            return {
-                "keypoints": f.keypoints_N2[None],
-                "descriptors": f.descriptors_ND[None],
-                "image_size": torch.tensor([f.size_wh], dtype=torch.float32),
-            }
-
-        out = self._matcher({"image0": side(q), "image1": side(m)})
-        return out["matches"][0].numpy()
+        return match_features(self._matcher, q, m)
 
     def retrieve(self, q: ImageFeatures) -> list[int]:
         """Indices of the top-k mapping frames by global-descriptor similarity, best first."""
