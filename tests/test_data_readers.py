@@ -45,7 +45,7 @@ def test_read_frames_real_sun3d(sun3d_fragment1):
     assert depth.dtype == np.float32 and depth.shape == (480, 640)
     np.testing.assert_array_equal(depth == 0, raw == 0)
     np.testing.assert_allclose(depth[raw > 0], raw[raw > 0] / 1000.0, rtol=1e-6)
-    bgr = cv2.imread(str(sun3d_fragment1 / f"{f.name}.color.png"))
+    bgr = cv2.imread(str(sun3d_fragment1 / f"{f.name}.color.webp"))
     np.testing.assert_array_equal(f.image, bgr[..., ::-1])
     np.testing.assert_allclose(
         f.cam_to_world, np.loadtxt(sun3d_fragment1 / f"{f.name}.pose.txt"), atol=1e-4
@@ -81,6 +81,22 @@ def test_frames_jpg_colour_and_png_preferred(tmp_path, small_frames):
     # Both present: the lossless PNG is read.
     cv2.imwrite(str(folder / "frame-000001.color.png"), small_frames[1].image[..., ::-1])
     np.testing.assert_array_equal(read_frames(folder)[1].image, small_frames[1].image)
+
+
+def test_frames_lossless_webp_colour(tmp_path, small_frames):
+    folder = write_frames_folder(tmp_path / "webp", small_frames, ext="webp")
+    cv2.imwrite(
+        str(folder / "frame-000003.color.webp"),
+        small_frames[3].image[..., ::-1],
+        [cv2.IMWRITE_WEBP_QUALITY, 101],  # > 100: lossless
+    )
+    frames = read_frames(folder)
+    np.testing.assert_array_equal(frames[3].image, small_frames[3].image)
+    # A lossy JPEG beside the WebP is not read; a PNG beside it is.
+    cv2.imwrite(str(folder / "frame-000003.color.jpg"), np.zeros_like(small_frames[3].image))
+    np.testing.assert_array_equal(read_frames(folder)[3].image, small_frames[3].image)
+    cv2.imwrite(str(folder / "frame-000003.color.png"), np.zeros_like(small_frames[3].image))
+    assert read_frames(folder)[3].image.max() == 0
 
 
 def _break(folder: Path, how: str) -> Path:

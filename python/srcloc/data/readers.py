@@ -58,7 +58,9 @@ TWELVE_SCENES_FOCAL = 572.0
 CAMBRIDGE_SIZE = (480, 852)
 CAMBRIDGE_FOCAL = 744.375
 
-_FRAME_RE = re.compile(r"^(frame-\d+)\.(color\.png|color\.jpg|depth\.png|pose\.txt)$")
+_FRAME_RE = re.compile(r"^(frame-\d+)\.(color\.png|color\.webp|color\.jpg|depth\.png|pose\.txt)$")
+# When a frame has colour in several formats, the first of these is read (lossless before lossy).
+_COLOR_PREFERENCE = (".png", ".webp", ".jpg")
 
 
 @dataclass
@@ -96,7 +98,7 @@ def read_frames(
     image_size: tuple[int, int] | None = None,
     skip_bad: bool = False,
 ) -> FrameList:
-    """Read a "frames" folder: ``frame-NNNNNN.color.png|.jpg``, ``.depth.png``, ``.pose.txt``.
+    """Read a "frames" folder: ``frame-NNNNNN.color.png|.webp|.jpg``, ``.depth.png``, ``.pose.txt``.
 
     Depth PNGs are uint16 in 1/`depth_scale` m (mm by default; 0 and 65535 = invalid), poses
     are 4x4 camera-to-world in metres. `intrinsics`: a 3x3 matrix or a file (3x3, 4x4 or one
@@ -115,12 +117,13 @@ def read_frames(
         m = _FRAME_RE.match(p.name)
         if m:
             kind = m.group(2).split(".")[0]
-            if kind == "color" and "color" in groups.get(m.group(1), {}):
-                if p.suffix == ".jpg":  # both .png and .jpg: the lossless one wins
+            seen = groups.get(m.group(1), {}).get(kind)
+            if kind == "color" and seen is not None:
+                if _COLOR_PREFERENCE.index(p.suffix) > _COLOR_PREFERENCE.index(seen.suffix):
                     continue
             groups.setdefault(m.group(1), {})[kind] = p
     if not groups:
-        raise DataError(f"{folder}: no frame-NNNNNN.color.png/.jpg files found")
+        raise DataError(f"{folder}: no frame-NNNNNN.color.png/.webp/.jpg files found")
     names = sorted(groups, key=lambda s: int(s.split("-")[1]))
     want_depth = use_depth and any("depth" in groups[n] for n in names)
     specs = []
