@@ -8,18 +8,24 @@ import cv2
 import numpy as np
 import pytest
 
-SUN3D = Path(__file__).resolve().parents[2] / "shared" / "data" / "sun3d-office"
-if not SUN3D.is_dir():
-    SUN3D = Path("/work/shared/data/sun3d-office")
+# The real SUN3D sample kept in the repository (docs/design.md §4): fragment 1 has all 50
+# frames, fragment 2 its first 30; colour is lossless WebP, depth the original 16-bit PNGs.
+SUN3D = Path(__file__).resolve().parent / "data" / "sun3d-office"
+SUN3D_FRAGMENT1 = SUN3D / "fragment-1-rgbd-frames"
+
+
+def sun3d_folder(name: str = "fragment-1-rgbd-frames") -> Path:
+    """A fragment of the repository's SUN3D sample; a test failure (never a skip) if missing."""
+    folder = SUN3D / name
+    if not folder.is_dir():
+        pytest.fail(f"the real SUN3D sample is missing: {folder} (it is part of the repository)")
+    return folder
 
 
 @pytest.fixture(scope="session")
 def sun3d_fragment1() -> Path:
     """The real SUN3D sample, fragment 1 (50 registered RGB-D frames, "frames" layout)."""
-    folder = SUN3D / "fragment-1-rgbd-frames"
-    if not folder.is_dir():
-        raise FileNotFoundError(f"the real SUN3D sample is missing: {folder}")
-    return folder
+    return sun3d_folder()
 
 
 @pytest.fixture(scope="session")

@@ -7,7 +7,6 @@ Pose error convention: distance between camera centres (cm), angle of R_est^T R_
 from __future__ import annotations
 
 import os
-from pathlib import Path
 
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
@@ -16,19 +15,12 @@ import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 import torch  # noqa: E402
 
+from conftest import sun3d_folder  # noqa: E402
 from srcloc import baselines  # noqa: E402
 from srcloc.data import Frame, read_frames  # noqa: E402
 from srcloc.errors import InputError, ModelFileError  # noqa: E402
 from srcloc.evaluation import pose_errors  # noqa: E402
 
-FRAGMENT = (
-    Path(__file__).resolve().parents[1]
-    / ".."
-    / "shared"
-    / "data"
-    / "sun3d-office"
-    / ("fragment-1-rgbd-frames")
-)
 THREADS = 2
 # 512 keypoints keep the test inside its time budget; the accuracy bound below was measured with
 # them (see HLOC_* and the report of benches/baselines_study.py for the full split).
@@ -37,9 +29,7 @@ TEST_CONFIG = baselines.HlocConfig(max_keypoints=512)
 
 @pytest.fixture(scope="module")
 def split():
-    if not FRAGMENT.is_dir():
-        pytest.fail(f"{FRAGMENT}: the SUN3D sample is missing")
-    frames = read_frames(FRAGMENT)
+    frames = read_frames(sun3d_folder())
     mapping = frames[::5]
     others = [f for i, f in enumerate(frames) if i % 5]
     return [f.loaded() for f in mapping], [f.loaded() for f in others[::4]]

@@ -5,7 +5,9 @@ import sys
 
 import pytest
 
-SUN3D = "../shared/data/sun3d-office/fragment-1-rgbd-frames"
+from conftest import SUN3D_FRAGMENT1
+
+SUN3D = str(SUN3D_FRAGMENT1)
 
 
 def _cli(*args: str, cwd=None) -> subprocess.CompletedProcess:

@@ -15,19 +15,20 @@ import numpy as np
 import pytest
 
 import srcloc  # noqa: F401  (sets OMP_WAIT_POLICY before torch loads)
+from conftest import SUN3D, sun3d_folder
 from srcloc.data import read_frames
 from srcloc.evaluation import evaluate, pose_errors
 from srcloc.localize import LocalizeConfig
 from srcloc.mapping import MapConfig, map_scene
 from srcloc.scene_model import SceneModel
 
-FRAGMENT = "../shared/data/sun3d-office/fragment-1-rgbd-frames"
+FRAGMENT = SUN3D / "fragment-1-rgbd-frames"
 CONFIG = MapConfig(steps=600, aug_views=2, num_threads=2, progress=False)
 
 
 @pytest.fixture(scope="module")
 def mapped(tmp_path_factory):
-    frames = read_frames(FRAGMENT)
+    frames = read_frames(sun3d_folder())
     model = map_scene(frames[::5], CONFIG)
     path = tmp_path_factory.mktemp("e2e") / "fragment-1.srcloc"
     model.save(path)
@@ -95,9 +96,9 @@ def test_cli_localize_one_image(mapped, tmp_path):
             "--json",
             "localize",
             str(path),
-            f"{FRAGMENT}/{query.name}.color.png",
+            str(FRAGMENT / f"{query.name}.color.webp"),
             "--intrinsics",
-            "../shared/data/sun3d-office/camera-intrinsics.txt",
+            str(SUN3D / "camera-intrinsics.txt"),
         ],
         capture_output=True,
         text=True,

@@ -15,9 +15,7 @@ import srcloc
 from srcloc import _core
 from srcloc.partition import PartitionTree
 
-SUN3D = Path(__file__).resolve().parents[2] / "shared" / "data" / "sun3d-office"
-if not SUN3D.is_dir():
-    SUN3D = Path("/work/shared/data/sun3d-office")
+SUN3D = Path(__file__).resolve().parent / "data" / "sun3d-office"  # as conftest.SUN3D
 
 
 # --- point clouds (also used by benches/peers_partition.py) --------------------------------
@@ -150,7 +148,7 @@ def sklearn_level_inertia(tree, points_P3, level, seed) -> float:
 @pytest.fixture(scope="module")
 def sun3d_points() -> np.ndarray:
     if not (SUN3D / "fragment-1-rgbd-frames").is_dir():
-        pytest.fail(f"the SUN3D sample is missing at {SUN3D}")
+        pytest.fail(f"the real SUN3D sample is missing: {SUN3D} (it is part of the repository)")
     return fused_sun3d()
 
 
