@@ -7,9 +7,13 @@ without the descriptor-match refinement); DESIGN's targets are a median < 2 cm /
 recall@5cm5° >= 90 %.
 """
 
+import numpy as np
+import pytest
+
 import srcloc  # noqa: F401  (sets OMP_WAIT_POLICY before torch loads)
 from srcloc.data import synthetic
 from srcloc.demo import SYNTHETIC_MAPPING_FRAMES, SYNTHETIC_QUERY_OFFSET
+from srcloc.errors import InputError
 from srcloc.evaluation import evaluate
 from srcloc.localize import LocalizeConfig
 from srcloc.mapping import MapConfig, map_scene
@@ -34,3 +38,10 @@ def test_synthetic_room_meets_the_demo_targets():
         model, queries, LocalizeConfig(num_threads=2, match_subcell=False), progress=False
     )
     assert report.median_t_cm < 0.8 * whole_cells.median_t_cm
+
+    # Images too small to hold the scene are refused by name and size, not up-sampled.
+    K = queries[0].K
+    for h, w in [(0, 0), (7, 9), (480, 31)]:
+        with pytest.raises(InputError, match=rf"image: {h}x{w} px is too small"):
+            model.localize(np.zeros((h, w, 3), np.uint8), K)
+    assert model.localize(np.zeros((32, 32, 3), np.uint8), K) is not None

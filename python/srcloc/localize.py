@@ -78,6 +78,9 @@ def grid_pixels(height: int, width: int) -> np.ndarray:
     return np.stack([xs.ravel(), ys.ravel()], axis=1)
 
 
+MIN_QUERY_SIDE_PX = 32
+
+
 def to_working_size(
     image_HW3: np.ndarray, K_33: np.ndarray, size_hw: tuple[int, int]
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -85,10 +88,16 @@ def to_working_size(
     image = np.asarray(image_HW3)
     if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
         raise InputError(f"image: expected (H, W, 3) uint8, got {image.dtype} {image.shape}")
+    h, w = image.shape[:2]
+    if min(h, w) < MIN_QUERY_SIDE_PX:
+        # Up-sampling a thumbnail to the working size invents the detail the networks read.
+        raise InputError(
+            f"image: {h}x{w} px is too small to localize (each side must be at least "
+            f"{MIN_QUERY_SIDE_PX} px)"
+        )
     K = np.asarray(K_33, dtype=np.float64)
     if K.shape != (3, 3):
         raise InputError(f"K: must have shape (3, 3), got {K.shape}")
-    h, w = image.shape[:2]
     if (h, w) == tuple(size_hw):
         return image, K
     import cv2
