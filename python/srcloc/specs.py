@@ -74,3 +74,26 @@ def open_dataset(spec: str) -> Dataset:
     return Dataset(
         spec, reader.split("train"), reader.split("test"), getattr(reader, "few_shot_count", None)
     )
+
+
+# What marks a folder as one scene of a multi-scene layout (so a root is told from a scene).
+_SCENE_MARKERS = {"7scenes": "TrainSplit.txt", "12scenes": "data"}
+
+
+def expand_specs(specs: list[str]) -> list[str]:
+    """``7scenes:ROOT`` / ``12scenes:ROOT`` → one spec per scene folder under ROOT, sorted.
+
+    A spec naming a scene, or a folder with no scene under it, stays as it is: opening it
+    then reports what is wrong with it.
+    """
+    out = []
+    for spec in specs:
+        kind, path = parse_spec(spec)
+        marker = _SCENE_MARKERS.get(kind)
+        root = Path(path)
+        if marker is None or (root / marker).exists() or not root.is_dir():
+            out.append(spec)
+            continue
+        scenes = sorted(p.name for p in root.iterdir() if (p / marker).exists())
+        out += [f"{kind}:{root / s}" for s in scenes] if scenes else [spec]
+    return out
