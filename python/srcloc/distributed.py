@@ -10,6 +10,7 @@ cancelled or killed task leaves no partial file. Ray is the optional extra
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import dataclasses
 import io
@@ -189,31 +190,46 @@ def _ray():
     return ray
 
 
+@contextlib.contextmanager
+def _environ(**values: str):
+    """Set environment variables for the block; the old values come back after it."""
+    old = {k: os.environ.get(k) for k in values}
+    os.environ.update(values)
+    try:
+        yield
+    finally:
+        for k, v in old.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
 def _connect(address: str | None):
     """Start (address None) or join a Ray; returns the module and whether we own the Ray."""
     import logging
 
-    if address is None:
-        os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
-        # Ray binds its servers to the node's IP, the primary interface on Linux; this flag
-        # (read when ray is first imported) makes a one-machine Ray use loopback instead.
-        os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
-    ray = _ray()
-    if ray.is_initialized():  # a caller's own Ray session: use it, leave it running
-        return ray, False
-    try:
-        if address is None:
-            # "local": a new Ray even where `ray start` left one running on this machine.
-            ray.init(
-                "local",
-                num_cpus=os.cpu_count(),
-                include_dashboard=False,
-                logging_level=logging.WARNING,
-            )
-        else:
-            ray.init(address=address, logging_level=logging.WARNING)
-    except (ConnectionError, ValueError, RuntimeError) as exc:
-        raise InputError(f"address {address!r}: cannot join a Ray cluster ({exc})") from None
+    # Ray binds its servers to the node's IP, the primary interface on Linux; the first flag
+    # (read when ray is first imported) makes a one-machine Ray use loopback instead. The Ray
+    # processes keep the values they start with; later child processes do not see them.
+    local = {"RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0", "RAY_USAGE_STATS_ENABLED": "0"}
+    with _environ(**(local if address is None else {})):
+        ray = _ray()
+        if ray.is_initialized():  # a caller's own Ray session: use it, leave it running
+            return ray, False
+        try:
+            if address is None:
+                # "local": a new Ray even where `ray start` left one running on this machine.
+                ray.init(
+                    "local",
+                    num_cpus=os.cpu_count(),
+                    include_dashboard=False,
+                    logging_level=logging.WARNING,
+                )
+            else:
+                ray.init(address=address, logging_level=logging.WARNING)
+        except (ConnectionError, ValueError, RuntimeError) as exc:
+            raise InputError(f"address {address!r}: cannot join a Ray cluster ({exc})") from None
     return ray, True
 
 
