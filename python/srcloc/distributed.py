@@ -180,16 +180,6 @@ def _eval_task(model_bytes: bytes, spec: str, threads: int, seed: int):
 # ---------------------------------------------------------------------------------------------
 
 
-def _ray():
-    try:
-        import ray
-    except ImportError:
-        raise InputError(
-            "srcloc.distributed needs Ray: pip install 'srcloc[distributed]'"
-        ) from None
-    return ray
-
-
 @contextlib.contextmanager
 def _environ(**values: str):
     """Set environment variables for the block; the old values come back after it."""
@@ -205,16 +195,21 @@ def _environ(**values: str):
                 os.environ[k] = v
 
 
-def _connect(address: str | None):
+def _connect(address: str | None, cpus_per_scene: int):
     """Start (address None) or join a Ray; returns the module and whether we own the Ray."""
     import logging
 
+    if address is None and cpus_per_scene > (os.cpu_count() or 1):
+        raise InputError(f"cpus_per_scene: {cpus_per_scene} > this machine's {os.cpu_count()}")
     # Ray binds its servers to the node's IP, the primary interface on Linux; the first flag
     # (read when ray is first imported) makes a one-machine Ray use loopback instead. The Ray
     # processes keep the values they start with; later child processes do not see them.
     local = {"RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0", "RAY_USAGE_STATS_ENABLED": "0"}
     with _environ(**(local if address is None else {})):
-        ray = _ray()
+        try:
+            import ray
+        except ImportError:
+            raise InputError("map-many needs Ray: pip install 'srcloc[distributed]'") from None
         if ray.is_initialized():  # a caller's own Ray session: use it, leave it running
             return ray, False
         try:
@@ -229,7 +224,8 @@ def _connect(address: str | None):
             else:
                 ray.init(address=address, logging_level=logging.WARNING)
         except (ConnectionError, ValueError, RuntimeError) as exc:
-            raise InputError(f"address {address!r}: cannot join a Ray cluster ({exc})") from None
+            where = "a local Ray" if address is None else f"the Ray cluster at {address!r}"
+            raise InputError(f"cannot start or join {where}: {_one_line(exc)}") from None
     return ray, True
 
 
@@ -256,7 +252,7 @@ def _run(
 
     if not jobs:
         return
-    ray, owned = _connect(address)
+    ray, owned = _connect(address, cpus_per_scene)
     try:
         options = dict(
             num_cpus=cpus_per_scene,
