@@ -32,12 +32,13 @@ from srcloc.mapping import MapConfig, map_scene  # noqa: E402
 from srcloc.specs import open_dataset  # noqa: E402
 
 
-def in_process_s(spec: str, config: MapConfig, shots: int, out: Path) -> float:
+def in_process_s(spec: str, config: MapConfig, shots: int, out: Path) -> tuple[float, float]:
+    """(wall time of the whole scene, map_scene's own total_s) in this process."""
     t0 = time.perf_counter()
     dataset = open_dataset(spec)
     model = map_scene(few_shot(dataset.train, shots), config)
     model.save(out)
-    return time.perf_counter() - t0
+    return time.perf_counter() - t0, model.info["timings"]["total_s"]
 
 
 def main() -> None:
@@ -62,7 +63,7 @@ def main() -> None:
         subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
         many_s = time.perf_counter() - t0
         rows = json.loads((out / "summary.json").read_text())["scenes"]
-    slower = max(alone)
+    slower = max(wall for wall, _ in alone)
     print(
         f"distributed overhead: {len(args.specs)} scenes, {args.shots} shots, {args.steps} "
         f"steps, {os.cpu_count()} CPUs, load {os.getloadavg()[0]:.1f}"
@@ -70,7 +71,7 @@ def main() -> None:
     print("| run | wall time | per scene |")
     print("|---|---|---|")
     print(f"| in-process, 1 thread, one after the other | slower {slower:.1f} s | "
-          + ", ".join(f"{s:.1f} s" for s in alone) + " |")  # fmt: skip
+          + ", ".join(f"{w:.1f} s (map_scene {m:.1f} s)" for w, m in alone) + " |")  # fmt: skip
     print(f"| map-many --cpus-per-scene 1, side by side | {many_s:.1f} s | map_scene "
           + ", ".join(f"{r['mapping_s']:.1f} s" for r in rows) + " |")  # fmt: skip
     print(f"ratio map-many / slower in-process: {many_s / slower:.2f}x (target <= 1.15x)")

@@ -237,11 +237,13 @@ def test_map_many_joins_a_cluster_started_with_ray_start(rooms, tmp_path):
     try:
         for extra in (head, [f"--address=127.0.0.2:{port}"]):
             cmd = [ray, "start", "--node-ip-address=127.0.0.2", "--num-cpus=1", "--block", *extra]
-            log = open(tmp_path / f"node{len(nodes)}.log", "w")  # noqa: SIM115
-            # Its own process group: stopped by that group's id, whatever it started.
-            nodes.append(subprocess.Popen(cmd, stdout=log, stderr=log, start_new_session=True))
+            log = tmp_path / f"node{len(nodes)}.log"
+            with open(log, "w") as out:  # the child keeps its own copy of the descriptor
+                # Its own process group: stopped by that group's id, whatever it started.
+                node = subprocess.Popen(cmd, stdout=out, stderr=out, start_new_session=True)
+            nodes.append(node)
             time.sleep(8)
-            assert nodes[-1].poll() is None, (tmp_path / f"node{len(nodes) - 1}.log").read_text()
+            assert node.poll() is None, log.read_text()
         out = tmp_path / "models"
         proc = _cli(
             "map-many", *rooms, "-o", str(out), "--address", f"127.0.0.2:{port}",
