@@ -164,6 +164,40 @@ class FrameList(list):
         self.skipped: list[tuple[str, str]] = list(skipped)
 
 
+def check_frames(
+    frames: Sequence[Frame],
+    what: str,
+    *,
+    depth_for: str | None = None,
+    grid_stride: int | None = None,
+) -> None:
+    """Raise :class:`InputError` naming ``what`` unless ``frames`` suits its use.
+
+    Always: at least one frame. ``depth_for`` (the user, named in the message, e.g.
+    "mapping"): every frame has depth. ``grid_stride``: all frames share one size whose height
+    and width are multiples of it (the feature grid's stride).
+    """
+    if len(frames) == 0:
+        raise InputError(f"{what}: no frames given")
+    if grid_stride is not None:
+        sizes = {tuple(f.size) for f in frames}
+        if len(sizes) != 1:
+            raise InputError(f"{what}: all frames must have one size, got {sorted(sizes)}")
+        (h, w) = sizes.pop()
+        if h % grid_stride or w % grid_stride:
+            raise InputError(
+                f"{what}: height and width must be multiples of {grid_stride}, got {h}x{w}"
+            )
+    if depth_for is not None:
+        missing = [(i, f.name) for i, f in enumerate(frames) if not f.has_depth]
+        if missing:
+            i, name = missing[0]
+            raise InputError(
+                f"{what}[{i}] ({name!r}): {depth_for} needs depth "
+                f"({len(missing)} frame(s) without it)"
+            )
+
+
 def few_shot(frames: Sequence[Frame], n: int) -> list[Frame]:
     """`n` frames spread uniformly over the sequence (the paper's protocol), deterministic.
 

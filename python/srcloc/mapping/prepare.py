@@ -1,0 +1,143 @@
+"""`prepare_scene`: fuse, partition, label and extract the features of one scene's views."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+
+from srcloc.errors import InputError
+from srcloc.mapping.augment import augment_frame
+from srcloc.mapping.config import MapConfig
+from srcloc.matching import DescriptorBank
+from srcloc.models.extractors import GRID_STRIDE, Extractor, get_extractor
+
+
+@dataclass
+class ScenePool:
+    """A scene prepared for training: cached features and labels of all views.
+
+    Features are computed once per view (every training frame plus its augmented copies), so
+    a training step costs only the classifier.
+    """
+
+    tree: Any
+    leaf_id_table: np.ndarray
+    feats_VCHW: torch.Tensor  # training views (originals + augmented), bf16 or float32
+    paths_VLHW: torch.Tensor  # int64, child index per level, -1 = unlabelled
+    holdout_feats: torch.Tensor
+    holdout_paths: torch.Tensor
+    extractor_name: str
+    extractor_digest: str
+    in_channels: int
+    timings: dict[str, float] = field(default_factory=dict)
+    n_points: int = 0
+    bank: DescriptorBank | None = None  # the unaugmented views' cells, for matching
+
+
+def holdout_indices(n: int, k: int) -> list[int]:
+    """Indices of the ``k`` held-out frames of ``n``: evenly inside the sequence, never the
+    ends, so held-out views lie between mapping views."""
+    if k == 0:
+        return []
+    return sorted({int(round((i + 1) * (n - 1) / (k + 1))) for i in range(k)})
+
+
+def prepare_scene(
+    frames: Sequence, cfg: MapConfig, extractor: Extractor | None = None, progress=None
+) -> ScenePool:
+    """Fuse, partition, label and extract features of all (augmented) views of one scene.
+
+    ``frames``: posed RGB-D frames of one size (multiples of the 8 px grid); ``progress``: a
+    tqdm-like bar advanced once per extracted view.
+    """
+    from srcloc.data.frame import check_frames
+    from srcloc.data.fusion import fuse
+    from srcloc.data.labels import grid_world_points, label_frames
+    from srcloc.partition import PartitionTree
+
+    cfg.validate(len(frames))
+    check_frames(frames, "frames", depth_for="mapping", grid_stride=GRID_STRIDE)
+    timings: dict[str, float] = {}
+    t0 = time.perf_counter()
+    frames = [f.loaded() if hasattr(f, "loaded") else f for f in frames]
+    points_P3, _ = fuse(frames, voxel_m=cfg.voxel_m)
+    timings["fuse_s"] = time.perf_counter() - t0
+    if len(points_P3) < int(np.prod(cfg.branching)):
+        # The tree refuses too few points too; this message says which knob to turn.
+        raise InputError(
+            f"frames: the fused cloud has {len(points_P3)} points, fewer than the "
+            f"{int(np.prod(cfg.branching))} leaves of branching={tuple(cfg.branching)}; "
+            f"use a smaller branching or voxel_m"
+        )
+    t0 = time.perf_counter()
+    tree = PartitionTree.build(
+        points_P3,
+        branching=tuple(cfg.branching),
+        leaf_centers=cfg.leaf_centers,
+        seed=cfg.seed,
+        num_threads=cfg.num_threads,
+    )
+    timings["partition_s"] = time.perf_counter() - t0
+
+    if extractor is None:
+        extractor = get_extractor(cfg.extractor, cfg.extractor_weights)
+    held = set(holdout_indices(len(frames), cfg.holdout_frames))
+    rng = np.random.default_rng(cfg.seed)
+    train_views, held_views, originals = [], [], []
+    for i, f in enumerate(frames):
+        if i in held:
+            held_views.append(f)
+            continue
+        originals.append(len(train_views))
+        train_views.append(f)
+        for a in range(cfg.aug_views):
+            train_views.append(augment_frame(f, rng, cfg, f"{f.name}#aug{a}"))
+
+    t0 = time.perf_counter()
+    store_dtype = torch.bfloat16 if cfg.bf16 else torch.float32
+
+    def extract_all(views: list) -> tuple[torch.Tensor, torch.Tensor]:
+        if not views:
+            return torch.zeros(0), torch.zeros(0, dtype=torch.int64)
+        feats = []
+        for v in views:
+            feats.append(extractor.extract(v.image).to(store_dtype))
+            if progress is not None:
+                progress.update(1)
+        paths = torch.from_numpy(np.asarray(label_frames(views, tree), dtype=np.int64))
+        return torch.stack(feats), paths
+
+    feats, paths = extract_all(train_views)
+    hfeats, hpaths = extract_all(held_views)
+    timings["features_s"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    bank = DescriptorBank.build(
+        [feats[i] for i in originals] + list(hfeats),
+        [grid_world_points(train_views[i]) for i in originals]
+        + [grid_world_points(f) for f in held_views],
+        tree,
+        len(tree.leaf_candidates),
+    )
+    timings["bank_s"] = time.perf_counter() - t0
+    return ScenePool(
+        tree=tree,
+        leaf_id_table=np.asarray(tree.leaf_id_table, dtype=np.int64),
+        feats_VCHW=feats,
+        paths_VLHW=paths,
+        holdout_feats=hfeats,
+        holdout_paths=hpaths,
+        extractor_name=extractor.name,
+        extractor_digest=extractor.weights_digest,
+        in_channels=extractor.out_channels,
+        timings=timings,
+        n_points=len(points_P3),
+        bank=bank,
+    )
+
+
+__all__ = ["ScenePool", "holdout_indices", "prepare_scene"]
