@@ -6,8 +6,8 @@ Pose error convention: distance between camera centres (cm), angle of R_est^T R_
 
 from __future__ import annotations
 
+import dataclasses
 import os
-from pathlib import Path
 
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
@@ -19,16 +19,8 @@ import torch  # noqa: E402
 from srcloc import baselines  # noqa: E402
 from srcloc.data import Frame, read_frames  # noqa: E402
 from srcloc.errors import InputError, ModelFileError  # noqa: E402
-from srcloc.evaluation import pose_errors  # noqa: E402
+from srcloc.evaluation import pose_errors_cm_deg  # noqa: E402
 
-FRAGMENT = (
-    Path(__file__).resolve().parents[1]
-    / ".."
-    / "shared"
-    / "data"
-    / "sun3d-office"
-    / ("fragment-1-rgbd-frames")
-)
 THREADS = 2
 # 512 keypoints keep the test inside its time budget; the accuracy bound below was measured with
 # them (see HLOC_* and the report of benches/baselines_study.py for the full split).
@@ -36,10 +28,8 @@ TEST_CONFIG = baselines.HlocConfig(max_keypoints=512)
 
 
 @pytest.fixture(scope="module")
-def split():
-    if not FRAGMENT.is_dir():
-        pytest.fail(f"{FRAGMENT}: the SUN3D sample is missing")
-    frames = read_frames(FRAGMENT)
+def split(sun3d_fragment1):
+    frames = read_frames(sun3d_fragment1)
     mapping = frames[::5]
     others = [f for i, f in enumerate(frames) if i % 5]
     return [f.loaded() for f in mapping], [f.loaded() for f in others[::4]]
@@ -59,7 +49,10 @@ def hloc_results(hloc, split):
 
 def _errors(results, queries):
     return np.array(
-        [pose_errors(r.cam_to_world, q.cam_to_world) for r, q in zip(results, queries, strict=True)]
+        [
+            pose_errors_cm_deg(r.cam_to_world, q.cam_to_world)
+            for r, q in zip(results, queries, strict=True)
+        ]
     )
 
 
@@ -77,7 +70,7 @@ def test_lightglue_weights_load_strict():
 def test_corrupt_lightglue_weights_raise_model_file_error(tmp_path, monkeypatch):
     bad = tmp_path / "aliked_lightglue.pth"
     torch.save({"input_proj.weight": torch.zeros(3, 3)}, bad)
-    monkeypatch.setattr(baselines, "lightglue_weights_path", lambda: bad)
+    monkeypatch.setattr(baselines.features, "lightglue_weights_path", lambda: bad)
     with pytest.raises(ModelFileError, match="aliked_lightglue.pth"):
         baselines.load_lightglue.__wrapped__(0.1)
 
@@ -133,14 +126,16 @@ def test_nearest_frame_returns_a_mapping_pose(split):
         (best,) = r.retrieved
         assert np.array_equal(r.cam_to_world, mapping[best].cam_to_world)
         assert r.cam_to_world is not mapping[best].cam_to_world
-        t_cm, _ = pose_errors(r.cam_to_world, q.cam_to_world)
+        t_cm, _ = pose_errors_cm_deg(r.cam_to_world, q.cam_to_world)
         gap = mapping[best].cam_to_world[:3, 3] - q.cam_to_world[:3, 3]
         assert t_cm == pytest.approx(100 * np.linalg.norm(gap))
     # The retrieval is nearly the oracle: the median camera gap is within 1.25x of the gap to
     # the truly nearest mapping camera (measured here: equal, 1.23 cm; on all 40 queries of
     # fragment 2 plain mean-pooling is 2.1x the oracle, the 4x4 grid 1.3x).
     err = _errors(results, queries)
-    oracle = [min(pose_errors(m.cam_to_world, q.cam_to_world)[0] for m in mapping) for q in queries]
+    oracle = [
+        min(pose_errors_cm_deg(m.cam_to_world, q.cam_to_world)[0] for m in mapping) for q in queries
+    ]
     assert np.median(err[:, 0]) <= 1.25 * np.median(oracle)
 
 
@@ -178,7 +173,7 @@ def test_mapping_without_valid_depth_gives_no_pose(split):
     m = mapping[0]
     blind = Frame(m.image, np.zeros_like(m.depth), m.K, m.cam_to_world, "blind")
     res = baselines.hloc_baseline(
-        [blind], queries[:1], top_k=1, config=TEST_CONFIG, num_threads=THREADS
+        [blind], queries[:1], config=dataclasses.replace(TEST_CONFIG, top_k=1), num_threads=THREADS
     )
     assert res[0].cam_to_world is None and res[0].n_matches == 0
 
@@ -196,7 +191,7 @@ def test_bad_inputs_raise_one_line_input_errors(split):
     with pytest.raises(InputError, match="threshold_px"):
         baselines.HlocConfig(threshold_px=-1.0).validate()
     with pytest.raises(InputError, match="top_k"):
-        baselines.hloc_baseline(mapping, queries, top_k=0)
+        baselines.hloc_baseline(mapping, queries, config=baselines.HlocConfig(top_k=0))
     with pytest.raises(InputError, match="image must be"):
         baselines.extract_features(np.zeros((48, 64), np.uint8))
 

@@ -16,7 +16,7 @@ import pytest
 
 import srcloc  # noqa: F401  (sets OMP_WAIT_POLICY before torch loads)
 from srcloc.data import read_frames
-from srcloc.evaluation import evaluate, pose_errors
+from srcloc.evaluation import evaluate, pose_errors_cm_deg
 from srcloc.localize import LocalizeConfig
 from srcloc.mapping import MapConfig, map_scene
 from srcloc.scene_model import SceneModel
@@ -105,5 +105,5 @@ def test_cli_localize_one_image(mapped, tmp_path):
     )
     assert result.returncode == 0, result.stderr
     (only,) = json.loads(result.stdout)["results"]
-    t_cm, r_deg = pose_errors(np.array(only["cam_to_world"]), query.cam_to_world)
+    t_cm, r_deg = pose_errors_cm_deg(np.array(only["cam_to_world"]), query.cam_to_world)
     assert t_cm < 5.0 and r_deg < 2.0

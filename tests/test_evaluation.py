@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from srcloc.errors import InputError
-from srcloc.evaluation import Report, camera_centres_plot, pose_errors, rows_from_estimates
+from srcloc.evaluation import Report, camera_centres_plot, pose_errors_cm_deg, rows_from_estimates
 from srcloc.fileio import atomic_write
 
 
@@ -26,19 +26,20 @@ def _shifted(pose: np.ndarray, dx_m: float) -> np.ndarray:
     return out
 
 
-def test_pose_errors_known_translation_and_rotation():
+def test_pose_errors_cm_deg_known_translation_and_rotation():
     gt = _rot_z(10.0)
     gt[:3, 3] = [1.0, 2.0, 3.0]
     est = _rot_z(13.0)
     est[:3, 3] = [1.03, 2.04, 3.0]
-    t_cm, r_deg = pose_errors(est, gt)
+    t_cm, r_deg = pose_errors_cm_deg(est, gt)
     assert t_cm == pytest.approx(5.0, abs=1e-9)
     assert r_deg == pytest.approx(3.0, abs=1e-6)
+    assert pose_errors_cm_deg(None, gt) == (math.inf, math.inf)  # no pose: infinitely wrong
 
 
-def test_pose_errors_rejects_bad_shapes():
+def test_pose_errors_cm_deg_rejects_bad_shapes():
     with pytest.raises(InputError, match=r"cam_to_world_est: must have shape \(4, 4\)"):
-        pose_errors(np.eye(3), np.eye(4))
+        pose_errors_cm_deg(np.eye(3), np.eye(4))
 
 
 def _report() -> Report:

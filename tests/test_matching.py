@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from srcloc.errors import InputError
+from srcloc.errors import InputError, ModelFileError
 from srcloc.matching import DescriptorBank, subcell_shift_cells
 from srcloc.partition import PartitionTree
 
@@ -38,8 +38,11 @@ def test_bank_groups_cells_by_leaf_and_drops_cells_without_depth():
         assert np.all(leaves[a:b] == leaf)
     norms = bank.descriptors_MC.float().norm(dim=1)
     torch.testing.assert_close(norms, torch.ones_like(norms), atol=1e-2, rtol=0)
-    assert bank.check(5, 16) is None
-    assert "channels" in bank.check(5, 17)
+    bank.check(5, 16)  # consistent: no error
+    with pytest.raises(ModelFileError, match="bank points .* 17 channels"):
+        bank.check(5, 17)
+    with pytest.raises(ModelFileError, match="does not cover"):
+        bank.check(6, 16)
 
 
 def test_match_equals_a_brute_force_loop():

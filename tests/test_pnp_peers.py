@@ -9,10 +9,11 @@ on the one-to-many input it is built for.
 
 import cv2
 import numpy as np
-import poselib
 import pytest
 
 from srcloc import pnp
+from srcloc.baselines.pnp_peers import opencv_pnp, poselib_pnp
+from srcloc.bench import SYNTHETIC_PROBLEM_SIZE_WH
 
 TRIALS = 30
 THRESHOLD_PX = 10.0
@@ -22,49 +23,21 @@ def one_to_one(p, how):
     return np.nanmean(p["candidates_NQ3"], axis=1) if how == "mean" else pnp.oracle_candidates(p)
 
 
-def pose_44(rotation, translation):
-    m = np.eye(4)
-    m[:3, :3] = rotation
-    m[:3, 3] = np.ravel(translation)
-    return m
-
-
-def run_cv2(points_N3, pixels_N2, K_33, flags):
-    ok, rvec, tvec, _ = cv2.solvePnPRansac(
-        points_N3,
-        pixels_N2,
-        K_33,
-        None,
-        iterationsCount=256,
-        reprojectionError=THRESHOLD_PX,
-        confidence=0.999,
-        flags=flags,
-    )
-    return pose_44(cv2.Rodrigues(rvec)[0], tvec) if ok else None
-
-
-def run_poselib(points_N3, pixels_N2, K_33):
-    camera = {
-        "model": "PINHOLE",
-        "width": 640,
-        "height": 480,
-        "params": [K_33[0, 0], K_33[1, 1], K_33[0, 2], K_33[1, 2]],
-    }
-    pose, _ = poselib.estimate_absolute_pose(
-        pixels_N2,
-        points_N3,
-        camera,
-        {"max_reproj_error": THRESHOLD_PX, "max_iterations": 1000},
-        {},
-    )
-    return pose_44(pose.R, pose.t)
-
-
 SOLVERS = {
     "srcloc": lambda x, p: pnp.ransac(p["pixels_N2"], x, p["K_33"]).cam_from_world,
-    "poselib": lambda x, p: run_poselib(x, p["pixels_N2"], p["K_33"]),
-    "cv2_ap3p": lambda x, p: run_cv2(x, p["pixels_N2"], p["K_33"], cv2.SOLVEPNP_AP3P),
-    "cv2_usac": lambda x, p: run_cv2(x, p["pixels_N2"], p["K_33"], cv2.USAC_DEFAULT),
+    "poselib": lambda x, p: poselib_pnp(
+        p["pixels_N2"],
+        x,
+        p["K_33"],
+        SYNTHETIC_PROBLEM_SIZE_WH,
+        {"max_reproj_error": THRESHOLD_PX, "max_iterations": 1000},
+    )[0],
+    "cv2_ap3p": lambda x, p: opencv_pnp(
+        p["pixels_N2"], x, p["K_33"], cv2.SOLVEPNP_AP3P, iterations=256, threshold_px=THRESHOLD_PX
+    ),
+    "cv2_usac": lambda x, p: opencv_pnp(
+        p["pixels_N2"], x, p["K_33"], cv2.USAC_DEFAULT, iterations=256, threshold_px=THRESHOLD_PX
+    ),
 }
 
 

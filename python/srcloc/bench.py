@@ -15,6 +15,12 @@ from collections.abc import Sequence
 import numpy as np
 
 from srcloc.evaluation import RECALL_THRESHOLDS, Report, rows_from_estimates
+from srcloc.threads import torch_threads
+
+# Image size (width, height) of srcloc.pnp.synthetic_problem's camera, for PoseLib's camera.
+SYNTHETIC_PROBLEM_SIZE_WH = (640, 480)
+# PoseLib runs as many RANSAC iterations as srcloc draws hypotheses, at srcloc's threshold.
+POSELIB_RANSAC = {"max_reproj_error": 10.0, "min_iterations": 256, "max_iterations": 256}
 
 
 def _accuracy(report: Report) -> str:
@@ -46,9 +52,10 @@ def _spread(frames: Sequence, n: int) -> list:
 
 def _ransac_vs_poselib(trials: int, threads: int) -> tuple[float, float]:
     """Median ms of srcloc.pnp.ransac and of PoseLib on the same one-to-one problems."""
-    import poselib
-
     from srcloc import pnp
+    from srcloc.baselines.pnp_peers import import_poselib, poselib_pnp
+
+    import_poselib()  # fails before any timing when PoseLib is missing
 
     ours, theirs = [], []
     for seed in range(trials):
@@ -57,19 +64,7 @@ def _ransac_vs_poselib(trials: int, threads: int) -> tuple[float, float]:
         t0 = time.perf_counter()
         pnp.ransac(pixels, points, K, seed=seed, num_threads=threads)
         t1 = time.perf_counter()
-        camera = {
-            "model": "PINHOLE",
-            "width": 640,
-            "height": 480,
-            "params": [K[0, 0], K[1, 1], K[0, 2], K[1, 2]],
-        }
-        poselib.estimate_absolute_pose(
-            pixels,
-            points,
-            camera,
-            {"max_reproj_error": 10.0, "min_iterations": 256, "max_iterations": 256},
-            {},
-        )
+        poselib_pnp(pixels, points, K, SYNTHETIC_PROBLEM_SIZE_WH, POSELIB_RANSAC)
         t2 = time.perf_counter()
         ours.append(t1 - t0)
         theirs.append(t2 - t1)
@@ -120,7 +115,6 @@ def run_bench(
     truths = [q.cam_to_world for q in query_frames]
     names = [q.name for q in query_frames]
     for n in threads:
-        torch.set_num_threads(n)
         cfg = LocalizeConfig(num_threads=n)
         report = _report(names, truths, [model.localize(q.image, q.K, cfg) for q in query_frames])
         stages = report.median_timings_ms()
@@ -154,14 +148,11 @@ def run_mapping_bench(
 ) -> list[str]:
     """`srcloc bench mapping`: wall time of map_scene on ``n_frames`` frames of each scene
     (None = the synthetic room) and the accuracy the model then reaches on other frames."""
-    import torch
-
     from srcloc.demo import demo_frames
     from srcloc.evaluation import evaluate
     from srcloc.localize import LocalizeConfig
     from srcloc.mapping import MapConfig, map_scene
 
-    torch.set_num_threads(threads)
     lines = [
         f"srcloc bench mapping: {n_frames} mapping frames per scene, {threads} threads, "
         f"{os.cpu_count()} CPUs, load {os.getloadavg()[0]:.1f}",
@@ -171,17 +162,21 @@ def run_mapping_bench(
     # Real folders are read first, so a bad one fails before any rendering or mapping.
     order = sorted(datas, key=lambda d: d is None)
     splits = {data: demo_frames(data, n_mapping=n_frames) for data in order}
-    for data in datas:
-        mapping, query_frames = splits[data]
-        query_frames = _spread(query_frames, queries)
-        config = map_config or MapConfig(num_threads=threads, progress=progress)
-        t0 = time.perf_counter()
-        model = map_scene(mapping, config)
-        wall_s = time.perf_counter() - t0
-        report = evaluate(model, query_frames, LocalizeConfig(num_threads=threads), progress=False)
-        lines.append(
-            f"| {data or 'synthetic room'} | {len(mapping)} | {wall_s:.0f} s | "
-            f"{model.info['holdout_leaf_accuracy']:.2f} | {len(query_frames)} queries: "
-            f"{_accuracy(report)} |"
-        )
+    # map_config may leave num_threads unset: torch then runs on `threads` all the same.
+    with torch_threads(threads):
+        for data in datas:
+            mapping, query_frames = splits[data]
+            query_frames = _spread(query_frames, queries)
+            config = map_config or MapConfig(num_threads=threads, progress=progress)
+            t0 = time.perf_counter()
+            model = map_scene(mapping, config)
+            wall_s = time.perf_counter() - t0
+            report = evaluate(
+                model, query_frames, LocalizeConfig(num_threads=threads), progress=False
+            )
+            lines.append(
+                f"| {data or 'synthetic room'} | {len(mapping)} | {wall_s:.0f} s | "
+                f"{model.info['holdout_leaf_accuracy']:.2f} | {len(query_frames)} queries: "
+                f"{_accuracy(report)} |"
+            )
     return lines

@@ -18,8 +18,14 @@ from srcloc.fileio import atomic_write
 RECALL_THRESHOLDS = ((2.0, 2.0), (5.0, 5.0), (10.0, 10.0))
 
 
-def pose_errors(cam_to_world_est: np.ndarray, cam_to_world_gt: np.ndarray) -> tuple[float, float]:
-    """Translation error (cm, between camera centres) and rotation error (degrees)."""
+def pose_errors_cm_deg(
+    cam_to_world_est: np.ndarray | None, cam_to_world_gt: np.ndarray
+) -> tuple[float, float]:
+    """Errors of an estimated pose against the ground truth, both (4, 4) camera → world with
+    translations in metres: the distance between the camera centres (cm) and the angle of
+    ``R_estᵀ R_gt`` (degrees); (inf, inf) when there is no estimate (``None``)."""
+    if cam_to_world_est is None:
+        return math.inf, math.inf
     est = np.asarray(cam_to_world_est, dtype=np.float64)
     gt = np.asarray(cam_to_world_gt, dtype=np.float64)
     for name, pose in (("cam_to_world_est", est), ("cam_to_world_gt", gt)):
@@ -221,11 +227,12 @@ def rows_from_estimates(
     n_inliers: Iterable[int],
     timings_ms: Iterable[dict[str, float]],
 ) -> list[FrameResult]:
+    """One :class:`FrameResult` per query from its estimate (None: no pose) and its truth."""
     rows = []
     for name, est, gt, n, times in zip(
         names, cam_to_world_est, cam_to_world_gt, n_inliers, timings_ms, strict=True
     ):
-        t_cm, r_deg = (math.inf, math.inf) if est is None else pose_errors(est, gt)
+        t_cm, r_deg = pose_errors_cm_deg(est, gt)
         estimate = None if est is None else np.asarray(est, dtype=np.float64).tolist()
         rows.append(FrameResult(name, t_cm, r_deg, int(n), dict(times), estimate))
     return rows
@@ -245,14 +252,16 @@ def evaluate(
     queries = [f for f in frames if f.name not in mapped]
     if not queries:
         raise InputError("frames: no query frames left after leaving out the mapping frames")
-    rows = []
-    for frame in tqdm(queries, desc="localize", unit="query", disable=not progress):
-        loc = model.localize(frame.image, frame.K, config)
-        t_cm, r_deg = (
-            pose_errors(loc.cam_to_world, frame.cam_to_world) if loc.found else (math.inf, math.inf)
+    locs = [
+        model.localize(frame.image, frame.K, config)
+        for frame in tqdm(queries, desc="localize", unit="query", disable=not progress)
+    ]
+    return Report(
+        rows_from_estimates(
+            [f.name for f in queries],
+            [loc.cam_to_world for loc in locs],
+            [f.cam_to_world for f in queries],
+            [loc.n_inliers for loc in locs],
+            [loc.timings_ms for loc in locs],
         )
-        estimate = None if loc.cam_to_world is None else np.asarray(loc.cam_to_world).tolist()
-        rows.append(
-            FrameResult(frame.name, t_cm, r_deg, loc.n_inliers, dict(loc.timings_ms), estimate)
-        )
-    return Report(rows)
+    )

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field
 
@@ -16,23 +17,19 @@ GRID_STRIDE = 8
 class LocalizeConfig:
     """Options of one query.
 
-    `max_pixels`: the RANSAC sees only this many most confident grid pixels (None: all).
-    Measured on the demo scenes (synthetic, SUN3D fragments 1 and 2): 2000 of the ~4700
-    pixels with a leaf halve the RANSAC time (18 -> 10, 15 -> 6, 12 -> 7 ms) and leave the
-    final pose as it was (0.69, 1.44, 1.02 cm, before the sub-cell step), since the match
-    refinement uses every pixel.
+    The one-to-many RANSAC (:func:`srcloc.pnp.ransac`) draws ``hypotheses`` minimal sets,
+    counts inliers within ``threshold_px`` (px) and refines its winner for up to
+    ``refine_iters`` rounds; it sees only the ``max_pixels`` most confident grid pixels
+    (None: all), since the match refinement afterwards uses every pixel.
 
-    `match_refine`: refine the RANSAC pose on one-to-one matches of each pixel to the most
+    ``match_refine``: refine the RANSAC pose on one-to-one matches of each pixel to the most
     similar mapping cell of its predicted leaf (:mod:`srcloc.matching`), with inliers within
-    `match_threshold_px`; models without a descriptor bank skip it. `match_subcell` moves
-    each matched pixel to the sub-cell peak of its similarity first
-    (:func:`srcloc.matching.subcell_shift_cells`). With sub-cell positions a tighter gate
-    pays: on the demo models' queries (synthetic, SUN3D fragments 1 and 2; models trained
-    600 steps, the default then) 6 px gave 0.34 / 1.40 / 0.85 cm, 4 px 0.34 / 1.39 /
-    0.82 cm (recall at 2 cm / 2° on the fragments 75 → 80 % and 90 → 95 %), 3 px 0.31 /
-    1.40 / 0.78 cm; 8 px 1.48 / 0.87 cm. On a room not used for the choice (`srcloc demo
-    --seed 3`): 6 px 0.39 cm, 4 px 0.33 cm. With the 1200-step models: 6 px 0.35 / 1.35 /
-    0.86 cm and 0.32 cm on seed 3, 4 px 0.28 / 1.28 / 0.80 and 0.29 cm.
+    ``match_threshold_px`` (px); models without a descriptor bank skip it. ``match_subcell``
+    moves each matched pixel to the sub-cell peak of its similarity first
+    (:func:`srcloc.matching.subcell_shift_cells`), which is what makes a gate tighter than
+    the 8 px grid pay. ``seed`` makes the RANSAC deterministic; ``num_threads`` (None: torch's
+    and rayon's defaults) applies to this query only. The measurements behind ``max_pixels``
+    and ``match_threshold_px`` are in ``docs/measurements.md`` ("Localization").
     """
 
     hypotheses: int = 256
@@ -46,10 +43,36 @@ class LocalizeConfig:
     num_threads: int | None = None
 
     def validate(self) -> LocalizeConfig:
-        if self.max_pixels is not None and self.max_pixels < 4:
-            raise InputError(f"max_pixels: must be >= 4 or None, got {self.max_pixels}")
-        if not self.match_threshold_px > 0:
-            raise InputError(f"match_threshold_px: must be > 0, got {self.match_threshold_px}")
+        """Return self, or raise :class:`InputError` naming the first bad field."""
+
+        def integer(value: object) -> bool:
+            return isinstance(value, int | np.integer) and not isinstance(value, bool)
+
+        def number(value: object) -> bool:
+            return isinstance(value, int | float | np.number) and not isinstance(value, bool)
+
+        def need(ok: bool, name: str, what: str) -> None:
+            if not ok:
+                raise InputError(f"LocalizeConfig.{name}: {what}, got {getattr(self, name)!r}")
+
+        need(integer(self.hypotheses) and self.hypotheses >= 1, "hypotheses", "an int >= 1")
+        for name in ("threshold_px", "match_threshold_px"):
+            value = getattr(self, name)
+            need(number(value) and math.isfinite(value) and value > 0, name, "a number > 0")
+        need(integer(self.refine_iters) and self.refine_iters >= 0, "refine_iters", "an int >= 0")
+        need(
+            self.max_pixels is None or (integer(self.max_pixels) and self.max_pixels >= 4),
+            "max_pixels",
+            "an int >= 4 or None",
+        )
+        for name in ("match_refine", "match_subcell"):
+            need(isinstance(getattr(self, name), bool), name, "True or False")
+        need(integer(self.seed) and self.seed >= 0, "seed", "an int >= 0")
+        need(
+            self.num_threads is None or (integer(self.num_threads) and self.num_threads >= 1),
+            "num_threads",
+            "an int >= 1 or None",
+        )
         return self
 
 
@@ -120,15 +143,15 @@ class Localizer:
 
         from srcloc import pnp
         from srcloc.matching import subcell_shift_cells
+        from srcloc.threads import torch_threads
 
         cfg = (config or LocalizeConfig()).validate()
         t0 = time.perf_counter()
         image, K = to_working_size(image_HW3, K_33, self.image_size)
-        if cfg.num_threads:
-            torch.set_num_threads(cfg.num_threads)
-        features = self.extractor.extract(image)
-        t1 = time.perf_counter()
-        leaf_BHW, prob_BHW, _ = self.classifier.predict(features[None], self.leaf_id_table)
+        with torch_threads(cfg.num_threads):
+            features = self.extractor.extract(image)
+            t1 = time.perf_counter()
+            leaf_BHW, prob_BHW, _ = self.classifier.predict(features[None], self.leaf_id_table)
         leaf = leaf_BHW[0].numpy().ravel()
         prob = prob_BHW[0].numpy().ravel()
         t2 = time.perf_counter()

@@ -23,7 +23,7 @@ import torch
 import torch.nn.functional as F
 
 from srcloc import _core
-from srcloc.errors import InputError
+from srcloc.errors import InputError, ModelFileError
 
 
 @dataclass
@@ -75,20 +75,23 @@ class DescriptorBank:
     def from_dict(cls, d: dict) -> DescriptorBank:
         return cls(d["descriptors"], d["points"].numpy(), d["leaf_starts"].numpy())
 
-    def check(self, n_leaves: int, channels: int) -> str | None:
-        """What is inconsistent about the bank, or None."""
+    def check(self, n_leaves: int, channels: int, where: str = "descriptor bank") -> None:
+        """Raise :class:`ModelFileError` (prefixed with ``where``, e.g. the model file) unless
+        the bank holds ``channels``-channel descriptors sorted over ``n_leaves`` leaves."""
         m = len(self.points_M3)
         if self.points_M3.shape != (m, 3) or tuple(self.descriptors_MC.shape) != (m, channels):
-            return (
-                f"bank points {self.points_M3.shape} / descriptors "
+            raise ModelFileError(
+                f"{where}: bank points {self.points_M3.shape} / descriptors "
                 f"{tuple(self.descriptors_MC.shape)} do not match {channels} channels"
             )
         starts = self.leaf_starts
         if starts.shape != (n_leaves + 1,) or starts[0] != 0 or starts[-1] != m:
-            return f"bank leaf_starts {starts.shape} does not cover {m} cells of {n_leaves} leaves"
+            raise ModelFileError(
+                f"{where}: bank leaf_starts {starts.shape} does not cover {m} cells of "
+                f"{n_leaves} leaves"
+            )
         if np.any(np.diff(starts) < 0):
-            return "bank leaf_starts is not sorted"
-        return None
+            raise ModelFileError(f"{where}: bank leaf_starts is not sorted")
 
     @cached_property
     def _rows_MC(self) -> np.ndarray:

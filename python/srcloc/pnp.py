@@ -161,7 +161,7 @@ def pose_errors(
 ) -> tuple[float, float]:
     """Camera-centre distance (scene units) and rotation angle (degrees) between two
     ``cam_from_world`` poses; (inf, inf) when ``found`` is None (no pose)."""
-    from srcloc.evaluation import pose_errors as centre_cm_and_deg
+    from srcloc.evaluation import pose_errors_cm_deg as centre_cm_and_deg
 
     if found_cam_from_world is None:
         return np.inf, np.inf

@@ -20,6 +20,7 @@ import torch.nn.functional as F
 
 from srcloc.errors import InputError
 from srcloc.models.extractors import AlikedExtractor, Extractor, aliked_weights_path, get_extractor
+from srcloc.threads import torch_threads
 
 
 def nn_precision(
@@ -89,8 +90,6 @@ def extractor_study(
     from srcloc.data.labels import grid_world_points
     from srcloc.data.readers import read_frames
 
-    if num_threads is not None:
-        torch.set_num_threads(num_threads)
     sequences = [read_frames(f) for f in folders]
     pairs: dict[int, list] = {}
     for gap in gaps:
@@ -104,34 +103,35 @@ def extractor_study(
     frames = {key: sequences[key[0]][key[1]].loaded() for key in needed}
     points = {key: grid_world_points(f) for key, f in frames.items()}
     rows = []
-    for name in extractors:
-        if name == "aliked-n16-random":
-            ex = _random_aliked()
-        elif name == "aliked-n16-fullres":
-            ex = _FullResAliked()
-        else:
-            ex = get_extractor(name)
-        ex.extract(frames[needed[0]].image)  # warm-up
-        feats, t0 = {}, time.perf_counter()
-        for key, f in frames.items():
-            feats[key] = ex.extract(f.image)
-        ms = 1000 * (time.perf_counter() - t0) / len(frames)
-        for gap, ps in pairs.items():
-            right = total = 0
-            for s, a, b in ps:
-                r, t = nn_precision(
-                    feats[(s, a)], points[(s, a)], feats[(s, b)], points[(s, b)], radius_m
+    with torch_threads(num_threads):
+        for name in extractors:
+            if name == "aliked-n16-random":
+                ex = _random_aliked()
+            elif name == "aliked-n16-fullres":
+                ex = _FullResAliked()
+            else:
+                ex = get_extractor(name)
+            ex.extract(frames[needed[0]].image)  # warm-up
+            feats, t0 = {}, time.perf_counter()
+            for key, f in frames.items():
+                feats[key] = ex.extract(f.image)
+            ms = 1000 * (time.perf_counter() - t0) / len(frames)
+            for gap, ps in pairs.items():
+                right = total = 0
+                for s, a, b in ps:
+                    r, t = nn_precision(
+                        feats[(s, a)], points[(s, a)], feats[(s, b)], points[(s, b)], radius_m
+                    )
+                    right, total = right + r, total + t
+                rows.append(
+                    {
+                        "extractor": name,
+                        "gap": gap,
+                        "pairs": len(ps),
+                        "precision": right / total if total else float("nan"),
+                        "cells": total,
+                        "ms_per_image": ms,
+                        "threads": torch.get_num_threads(),
+                    }
                 )
-                right, total = right + r, total + t
-            rows.append(
-                {
-                    "extractor": name,
-                    "gap": gap,
-                    "pairs": len(ps),
-                    "precision": right / total if total else float("nan"),
-                    "cells": total,
-                    "ms_per_image": ms,
-                    "threads": torch.get_num_threads(),
-                }
-            )
     return rows
