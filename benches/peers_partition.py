@@ -1,7 +1,7 @@
 """The scene partition (64×64 tree + q=10 candidates per leaf) of a real fused cloud: srcloc
 vs scikit-learn ``KMeans`` per node vs ``MiniBatchKMeans`` per node, at 1 and 2 threads.
 
-    OMP_WAIT_POLICY=PASSIVE python benches/peers_partition.py [--points 300000] [--quick]
+    python benches/peers_partition.py [--points 300000] [--quick]
 
 Prints one table: build wall time, CPU time of all threads (the host is shared: wall time
 includes waiting for a core), and the inertia of every level (sum of squared distances of
@@ -11,21 +11,17 @@ the ratio to scikit-learn's ``KMeans`` at the same thread count.
 
 from __future__ import annotations
 
+from common import fused_sun3d  # first: it sets OMP_WAIT_POLICY before an OpenMP runtime loads
+
+# isort: split
 import argparse
-import os
-import sys
 import time
-from pathlib import Path
 
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+import numpy as np
+from sklearn.cluster import KMeans, MiniBatchKMeans
+from threadpoolctl import threadpool_limits
 
-import numpy as np  # noqa: E402
-from sklearn.cluster import KMeans, MiniBatchKMeans  # noqa: E402
-from threadpoolctl import threadpool_limits  # noqa: E402
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
-from srcloc.partition import PartitionTree  # noqa: E402
-from test_partition import fused_sun3d  # noqa: E402
+from srcloc.partition import PartitionTree
 
 
 def tree_inertia(

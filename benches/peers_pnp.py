@@ -12,62 +12,41 @@ reduction that favours them). Peers run 256 iterations, as srcloc runs h = 256.
 
 from __future__ import annotations
 
+from common import timed  # first: it sets OMP_WAIT_POLICY before an OpenMP runtime loads
+
+# isort: split
 import argparse
 import os
-import time
 
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+import cv2
+import numpy as np
 
-import cv2  # noqa: E402
-import numpy as np  # noqa: E402
-import poselib  # noqa: E402
-
-from srcloc import pnp  # noqa: E402
+from srcloc import pnp
+from srcloc.baselines.pnp_peers import import_poselib, opencv_pnp, poselib_pnp
+from srcloc.bench import SYNTHETIC_PROBLEM_SIZE_WH
 
 THRESHOLD_PX = 10.0
 ITERATIONS = 256
 
 
-def pose_44(rotation, translation):
-    m = np.eye(4)
-    m[:3, :3] = rotation
-    m[:3, 3] = np.ravel(translation)
-    return m
-
-
 def cv2_solver(flags):
     def solve(points_N3, pixels_N2, K_33, threads):
         cv2.setNumThreads(threads)
-        ok, rvec, tvec, _ = cv2.solvePnPRansac(
-            points_N3,
-            pixels_N2,
-            K_33,
-            None,
-            iterationsCount=ITERATIONS,
-            reprojectionError=THRESHOLD_PX,
-            confidence=0.999,
-            flags=flags,
+        return opencv_pnp(
+            pixels_N2, points_N3, K_33, flags, iterations=ITERATIONS, threshold_px=THRESHOLD_PX
         )
-        return pose_44(cv2.Rodrigues(rvec)[0], tvec) if ok else None
 
     return solve
 
 
 def poselib_solve(points_N3, pixels_N2, K_33, threads):
     del threads  # PoseLib's RANSAC is single-threaded
-    camera = {
-        "model": "PINHOLE",
-        "width": 640,
-        "height": 480,
-        "params": [K_33[0, 0], K_33[1, 1], K_33[0, 2], K_33[1, 2]],
-    }
     options = {
         "max_reproj_error": THRESHOLD_PX,
         "min_iterations": ITERATIONS,
         "max_iterations": ITERATIONS,
     }
-    pose, _ = poselib.estimate_absolute_pose(pixels_N2, points_N3, camera, options, {})
-    return pose_44(pose.R, pose.t)
+    return poselib_pnp(pixels_N2, points_N3, K_33, SYNTHETIC_PROBLEM_SIZE_WH, options)[0]
 
 
 PEERS = {
@@ -77,19 +56,12 @@ PEERS = {
 }
 
 
-def timed(fn, *args, **kwargs):
-    """Result, wall ms and process CPU ms (all threads): on a shared, loaded machine the
-    single-thread CPU time is the better estimate of the wall time on an idle one."""
-    start, cpu = time.perf_counter(), time.process_time()
-    out = fn(*args, **kwargs)
-    return out, ((time.perf_counter() - start) * 1e3, (time.process_time() - cpu) * 1e3)
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--trials", type=int, default=50)
     parser.add_argument("--threads", type=int, nargs="+", default=[1, 2])
     args = parser.parse_args()
+    import_poselib()  # fails before any timing when PoseLib is missing
 
     problems = {
         q: [pnp.synthetic_problem(seed=s, q=q) for s in range(args.trials)] for q in (1, 10)

@@ -35,7 +35,7 @@ def test_accuracy_over_200_seeded_trials():
     inliers. Measured here: 75 % meet it (median 1.16 cm / 0.31°) and 98.5 % are within
     5 cm / 1.5°; with the paper's best-candidate refinement (soft_px=0) only ~25 % meet it.
     The limit is the one-to-many ambiguity itself (a leaf is ~13 cm across):
-    `benches/pnp_information_study.py --trials 100` gives estimators the TRUE pose as start
+    `benches/studies/pnp_information_study.py --trials 100` gives estimators the TRUE pose as start
     and the TRUE inlier set; the maximum-likelihood fit of a Gaussian mixture over each
     pixel's candidates meets it on 75–79 %, least squares on the candidate centroids on
     28 %, and only an oracle that knows the candidate nearest each hidden true point on

@@ -10,7 +10,7 @@ estimates are also compared with both the ground truth and the ICP-corrected pos
 two independent estimates, one from colour and one from depth, agree with each other more
 than either agrees with the ground truth, the ground truth is the noisier party.
 
-    OMP_WAIT_POLICY=PASSIVE python benches/ground_truth_study.py \\
+    python benches/studies/ground_truth_study.py \\
         ../shared/data/sun3d-office/fragment-1-rgbd-frames [--model scene.srcloc]
 """
 
@@ -19,7 +19,7 @@ from __future__ import annotations
 import argparse
 import json
 
-import srcloc  # noqa: F401  (sets OMP_WAIT_POLICY before torch loads)
+from study_tools import demo_split, error_summary  # first: it sets OMP_WAIT_POLICY
 
 ICP_ITERATIONS = 30
 # Pairs farther apart than this at the ground-truth pose are not the same surface.
@@ -83,18 +83,6 @@ def icp_correction(source_P3, points, normals, tree, start=None):
     return T, used
 
 
-def error_summary(errs):
-    """Median and p90 centre error (cm) and median rotation error (°) of (cm, °) pairs."""
-    import numpy as np
-
-    cm, deg = np.array(errs).T
-    return {
-        "median_cm": round(float(np.median(cm)), 2),
-        "p90_cm": round(float(np.quantile(cm, 0.9)), 2),
-        "median_deg": round(float(np.median(deg)), 3),
-    }
-
-
 def _rodrigues(w):
     import cv2
     import numpy as np
@@ -105,9 +93,7 @@ def _rodrigues(w):
 def main() -> None:
     import numpy as np
 
-    from srcloc.data import read_frames
-    from srcloc.demo import REAL_MAPPING_STRIDE
-    from srcloc.evaluation import pose_errors
+    from srcloc.evaluation import pose_errors_cm_deg
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("folder")
@@ -115,10 +101,7 @@ def main() -> None:
     p.add_argument("--stride", type=int, default=SUBSAMPLE)
     a = p.parse_args()
 
-    frames = [f.loaded() for f in read_frames(a.folder)]
-    mapping = frames[::REAL_MAPPING_STRIDE]
-    names = {f.name for f in mapping}
-    queries = [f for f in frames if f.name not in names]
+    mapping, queries = demo_split(a.folder)
     cloud = cloud_with_normals(mapping, a.stride)
 
     def corrected(frame, target, start=None):
@@ -131,7 +114,7 @@ def main() -> None:
     icp_poses = {}
     for f in queries:
         icp_poses[f.name] = corrected(f, cloud)
-        rows["query"].append(pose_errors(icp_poses[f.name], f.cam_to_world))
+        rows["query"].append(pose_errors_cm_deg(icp_poses[f.name], f.cam_to_world))
         # ICP's own repeatability: from the ground truth moved by 2 cm and 0.5° about the
         # camera, it should land where it landed from the ground truth.
         shift = np.eye(4)
@@ -140,10 +123,10 @@ def main() -> None:
         direction = rng.normal(size=3)
         shift[:3, 3] = 0.02 * direction / np.linalg.norm(direction)
         start = f.cam_to_world @ shift @ np.linalg.inv(f.cam_to_world)
-        repeat.append(pose_errors(corrected(f, cloud, start), icp_poses[f.name]))
+        repeat.append(pose_errors_cm_deg(corrected(f, cloud, start), icp_poses[f.name]))
     for i, f in enumerate(mapping):
         others = cloud_with_normals(mapping[:i] + mapping[i + 1 :], a.stride)
-        rows["mapping"].append(pose_errors(corrected(f, others), f.cam_to_world))
+        rows["mapping"].append(pose_errors_cm_deg(corrected(f, others), f.cam_to_world))
 
     out = {
         "folder": a.folder,
@@ -159,8 +142,8 @@ def main() -> None:
             loc = model.localize(f.image, f.K)
             if loc.cam_to_world is None:
                 continue
-            vs_truth.append(pose_errors(loc.cam_to_world, f.cam_to_world))
-            vs_icp.append(pose_errors(loc.cam_to_world, icp_poses[f.name]))
+            vs_truth.append(pose_errors_cm_deg(loc.cam_to_world, f.cam_to_world))
+            vs_icp.append(pose_errors_cm_deg(loc.cam_to_world, icp_poses[f.name]))
         out["model_vs_ground_truth"] = error_summary(vs_truth)
         out["model_vs_icp"] = error_summary(vs_icp)
         out["model_found"] = f"{len(vs_truth)}/{len(queries)}"

@@ -11,9 +11,9 @@ pose that minimises it — the pose the images themselves support — and report
 is from the query's ground truth. `--synthetic` runs the same on a rendered room with exact
 poses, as the control: there the distance is the matcher's noise and the move is close to 0.
 
-    OMP_WAIT_POLICY=PASSIVE python benches/epipolar_study.py \\
+    python benches/studies/epipolar_study.py \\
         ../shared/data/sun3d-office/fragment-1-rgbd-frames [--model scene.srcloc]
-    OMP_WAIT_POLICY=PASSIVE python benches/epipolar_study.py --synthetic 0
+    python benches/studies/epipolar_study.py --synthetic 0
 """
 
 from __future__ import annotations
@@ -21,8 +21,9 @@ from __future__ import annotations
 import argparse
 import json
 
-import srcloc  # noqa: F401  (sets OMP_WAIT_POLICY before torch loads)
-from ground_truth_study import error_summary
+from study_tools import error_summary  # first: it sets OMP_WAIT_POLICY
+
+# isort: split
 
 NEAREST_MAPPING = 3
 MAX_KEYPOINTS = 2048
@@ -155,7 +156,7 @@ def main() -> None:
     import numpy as np
 
     from srcloc.demo import REAL_MAPPING_STRIDE
-    from srcloc.evaluation import pose_errors
+    from srcloc.evaluation import pose_errors_cm_deg
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("folder", nargs="?", help="a frames folder (SUN3D sample)")
@@ -200,16 +201,16 @@ def main() -> None:
         at_truth.append(np.median(r_truth))
         loc = model.localize(frames[q].image, K) if model is not None else None
         if loc is not None and loc.cam_to_world is not None:
-            model_vs_truth.append(pose_errors(loc.cam_to_world, truth))
+            model_vs_truth.append(pose_errors_cm_deg(loc.cam_to_world, truth))
         if at_bound:
             # No minimum near the ground truth: named, not averaged in.
             unbounded.append(frames[q].name)
             continue
         spread_cm.append(100 * std_m)
         at_consistent.append(np.median(r_consistent))
-        moves.append(pose_errors(consistent, truth))
+        moves.append(pose_errors_cm_deg(consistent, truth))
         if loc is not None and loc.cam_to_world is not None:
-            model_vs_consistent.append(pose_errors(loc.cam_to_world, consistent))
+            model_vs_consistent.append(pose_errors_cm_deg(loc.cam_to_world, consistent))
 
     out = {
         "data": a.folder or f"synthetic room {a.synthetic}",

@@ -1,6 +1,6 @@
 """Accuracy and speed of the two baselines on the SUN3D sample, and the choices behind them.
 
-    OMP_WAIT_POLICY=PASSIVE python benches/baselines_study.py [--threads 1 2] [--study]
+    python benches/studies/baselines_study.py [--threads 1 2] [--study]
 
 Split (issue 7): per fragment, every 5th frame maps (10 frames), the other 40 are queries.
 Errors: distance between camera centres (cm) and the angle of R_est^T R_gt (degrees).
@@ -9,38 +9,32 @@ Errors: distance between camera centres (cm) and the angle of R_est^T R_gt (degr
 
 from __future__ import annotations
 
+from study_tools import demo_split  # first: it sets OMP_WAIT_POLICY
+
+# isort: split
 import argparse
 import copy
 import json
-import os
 import sys
 import time
 from pathlib import Path
 
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+import numpy as np
+import torch
+import torch.nn.functional as F
 
-import numpy as np  # noqa: E402
-import torch  # noqa: E402
-import torch.nn.functional as F  # noqa: E402
+from srcloc import baselines
+from srcloc.evaluation import pose_errors_cm_deg
 
-from srcloc import baselines  # noqa: E402
-from srcloc.data import read_frames  # noqa: E402
-from srcloc.evaluation import pose_errors  # noqa: E402
-
-DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "sun3d-office"
+DATA = Path(__file__).resolve().parents[3] / "shared" / "data" / "sun3d-office"
+if not DATA.is_dir():
+    DATA = Path("/work/shared/data/sun3d-office")
 FRAGMENTS = ("fragment-1-rgbd-frames", "fragment-2-rgbd-frames")
-
-
-def split(folder: Path) -> tuple[list, list]:
-    frames = [f.loaded() for f in read_frames(folder)]
-    return frames[::5], [f for i, f in enumerate(frames) if i % 5]
 
 
 def summarise(results, queries) -> dict:
     errs = [
-        pose_errors(r.cam_to_world, q.cam_to_world)
-        if r.cam_to_world is not None
-        else (np.inf, np.inf)
+        pose_errors_cm_deg(r.cam_to_world, q.cam_to_world)
         for r, q in zip(results, queries, strict=True)
     ]
     t, r = np.array(errs).T
@@ -58,7 +52,9 @@ def summarise(results, queries) -> dict:
 
 def oracle_nearest(mapping, queries) -> dict:
     """The best any retrieval could do: the mapping camera nearest to the query's."""
-    t = [min(pose_errors(m.cam_to_world, q.cam_to_world)[0] for m in mapping) for q in queries]
+    t = [
+        min(pose_errors_cm_deg(m.cam_to_world, q.cam_to_world)[0] for m in mapping) for q in queries
+    ]
     return {"median_cm": float(np.median(t))}
 
 
@@ -66,7 +62,7 @@ def pooling_study(mapping, queries, image_scale: float) -> dict:
     """Nearest-frame error per pooling, from one ALIKED pass per frame at ``image_scale``."""
     out = {}
     with torch.inference_mode():
-        net = baselines._aliked(1024)
+        net = baselines.load_aliked(1024)
 
         def fmap(img):
             x = torch.from_numpy(img).permute(2, 0, 1)[None].float() / 255
@@ -76,19 +72,19 @@ def pooling_study(mapping, queries, image_scale: float) -> dict:
 
         # Pool at once: a full-resolution map is 157 MB.
         pooled_m = [
-            {p: baselines._pool(m, p) for p in baselines.GLOBAL_POOLINGS}
+            {p: baselines.pool_global(m, p) for p in baselines.GLOBAL_POOLINGS}
             for m in map(fmap, (f.image for f in mapping))
         ]
         pooled_q = [
-            {p: baselines._pool(m, p) for p in baselines.GLOBAL_POOLINGS}
+            {p: baselines.pool_global(m, p) for p in baselines.GLOBAL_POOLINGS}
             for m in map(fmap, (f.image for f in queries))
         ]
         for pooling in baselines.GLOBAL_POOLINGS:
             gm = np.stack([d[pooling] for d in pooled_m])
             errs = []
             for dq, fq in zip(pooled_q, queries, strict=True):
-                best = baselines._retrieve(dq[pooling], gm, 1)[0]
-                errs.append(pose_errors(mapping[best].cam_to_world, fq.cam_to_world))
+                best = baselines.retrieve(dq[pooling], gm, 1)[0]
+                errs.append(pose_errors_cm_deg(mapping[best].cam_to_world, fq.cam_to_world))
             t, r = np.array(errs).T
             out[pooling] = {"median_cm": float(np.median(t)), "median_deg": float(np.median(r))}
     return out
@@ -116,7 +112,7 @@ def hloc_study(mapping, queries) -> dict:
                 for thr in (4.0, 8.0, 12.0):
                     loc.config = baselines.HlocConfig(max_keypoints=kp, threshold_px=thr)
                     pose, _ = loc.solve(pix, pts, q.K, fq.size_wh)
-                    e = pose_errors(pose, q.cam_to_world) if pose is not None else (np.inf,) * 2
+                    e = pose_errors_cm_deg(pose, q.cam_to_world)
                     errs.setdefault(f"kp{kp}_top{k}_thr{thr:g}", []).append(e)
         for key, e in errs.items():
             t, r = np.array(e).T
@@ -142,7 +138,7 @@ def main() -> int:
     args = ap.parse_args()
     report: dict = {}
     for frag in FRAGMENTS:
-        mapping, queries = split(DATA / frag)
+        mapping, queries = demo_split(DATA / frag)
         queries = queries[: args.limit]
         rep = report[frag] = {"oracle_nearest": oracle_nearest(mapping, queries)}
         if args.study:
@@ -157,9 +153,7 @@ def main() -> int:
             for kp in args.max_keypoints:
                 cfg = baselines.HlocConfig(max_keypoints=kp)
                 rep[f"hloc_kp{kp}@{nt}t"] = summarise(
-                    baselines.hloc_baseline(
-                        mapping, queries, cfg.top_k, config=cfg, num_threads=nt
-                    ),
+                    baselines.hloc_baseline(mapping, queries, config=cfg, num_threads=nt),
                     queries,
                 )
             print(f"{frag} {nt} threads: {time.perf_counter() - t0:.0f} s", file=sys.stderr)

@@ -5,7 +5,7 @@ an unseen synthetic scene from the Reptile initialisation and from random initia
 (same pool, same batches, same seed) and prints the held-out leaf accuracy every
 ``--eval-every`` steps and the first step at which each reaches the thresholds.
 
-    OMP_WAIT_POLICY=PASSIVE python benches/reptile_study.py --threads 2
+    python benches/studies/reptile_study.py --threads 2
 """
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ import argparse
 import json
 import time
 
-import srcloc  # noqa: F401  (sets OMP_WAIT_POLICY before torch loads)
+import study_tools  # noqa: F401  (first: it sets OMP_WAIT_POLICY)
 
 
 def _first_step(log: dict, threshold: float) -> int | None:
@@ -40,11 +40,11 @@ def _first_window(means: list[float], every: int, threshold: float) -> int | Non
 
 def main() -> None:
     import numpy as np
-    import torch
 
     from srcloc.data.synthetic import DEFAULT_K, make_frames
     from srcloc.mapping import MapConfig, prepare_scene, reptile, train_classifier
     from srcloc.models.extractors import get_extractor
+    from srcloc.threads import torch_threads
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--pretrain-seeds", type=int, nargs="+", default=[1, 2, 3, 4])
@@ -77,30 +77,30 @@ def main() -> None:
         progress=False,
         num_threads=a.threads,
     )
-    torch.set_num_threads(a.threads)
-    extractor = get_extractor(cfg.extractor)
-    K = np.diag([a.size[0] / 480, a.size[0] / 480, 1.0]) @ DEFAULT_K
-    t0 = time.perf_counter()
-    pools = [
-        prepare_scene(make_frames(a.frames, seed=s, size=tuple(a.size), K=K), cfg, extractor)
-        for s in a.pretrain_seeds
-    ]
-    test_pool = prepare_scene(
-        make_frames(a.frames, seed=a.test_seed, size=tuple(a.size), K=K), cfg, extractor
-    )
-    t_prep = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    init = reptile(
-        pools,
-        cfg,
-        outer_steps=a.outer_steps,
-        inner_lr=a.inner_lr,
-        epsilon=a.epsilon,
-        seed=1,
-    )
-    t_meta = time.perf_counter() - t0
-    _, log_rand = train_classifier(test_pool, cfg)
-    _, log_meta = train_classifier(test_pool, cfg, init)
+    with torch_threads(a.threads):
+        extractor = get_extractor(cfg.extractor)
+        K = np.diag([a.size[0] / 480, a.size[0] / 480, 1.0]) @ DEFAULT_K
+        t0 = time.perf_counter()
+        pools = [
+            prepare_scene(make_frames(a.frames, seed=s, size=tuple(a.size), K=K), cfg, extractor)
+            for s in a.pretrain_seeds
+        ]
+        test_pool = prepare_scene(
+            make_frames(a.frames, seed=a.test_seed, size=tuple(a.size), K=K), cfg, extractor
+        )
+        t_prep = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        init = reptile(
+            pools,
+            cfg,
+            outer_steps=a.outer_steps,
+            inner_lr=a.inner_lr,
+            epsilon=a.epsilon,
+            seed=1,
+        )
+        t_meta = time.perf_counter() - t0
+        _, log_rand = train_classifier(test_pool, cfg)
+        _, log_meta = train_classifier(test_pool, cfg, init)
     train_rand = _window_means(log_rand, a.eval_every)
     train_meta = _window_means(log_meta, a.eval_every)
     result = {

@@ -12,21 +12,21 @@ pose and is given the TRUE inlier set, so only the candidates' information limit
 
 Prints the share within 2 cm / 0.5° and the median errors.
 
-    python benches/pnp_information_study.py --trials 20
+    python benches/studies/pnp_information_study.py --trials 20
 """
 
 from __future__ import annotations
 
+import study_tools  # noqa: F401, I001  (first: it sets OMP_WAIT_POLICY)
+
+# isort: split
 import argparse
-import os
 
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+import numpy as np
+from scipy.optimize import least_squares, minimize
+from scipy.spatial.transform import Rotation
 
-import numpy as np  # noqa: E402
-from scipy.optimize import least_squares, minimize  # noqa: E402
-from scipy.spatial.transform import Rotation  # noqa: E402
-
-from srcloc import pnp  # noqa: E402
+from srcloc import pnp
 
 
 def _pose(x: np.ndarray) -> np.ndarray:
