@@ -22,8 +22,9 @@ from srcloc.errors import InputError, ModelFileError  # noqa: E402
 from srcloc.evaluation import pose_errors_cm_deg  # noqa: E402
 
 THREADS = 2
-# 512 keypoints keep the test inside its time budget; the accuracy bound below was measured with
-# them (see HLOC_* and the report of benches/baselines_study.py for the full split).
+# 512 keypoints keep the test inside its time budget; the accuracy bounds below hold with them
+# (docs/measurements.md, "Baselines", has what they measured; benches/studies/baselines_study.py
+# measures the full split).
 TEST_CONFIG = baselines.HlocConfig(max_keypoints=512)
 
 
@@ -78,10 +79,9 @@ def test_corrupt_lightglue_weights_raise_model_file_error(tmp_path, monkeypatch)
 def test_hloc_localizes_sun3d_queries(hloc_results, split):
     _, queries = split
     err = _errors(hloc_results, queries)
-    # Measured on this split (512 keypoints, 2 threads): median 1.21 cm / 0.24 deg, worst
-    # 2.43 cm / 0.64 deg (the nearest-frame baseline: median 1.23 cm / 0.59 deg, so the
-    # rotation bound is one only real localization meets; the full 40-query split of both
-    # fragments is in benches/baselines_study.py's report).
+    # The bounds leave a margin over what this split measured (docs/measurements.md,
+    # "Baselines"); the nearest-frame baseline's median rotation error is above 0.5 deg, so
+    # the rotation bound is one only real localization meets.
     assert np.median(err[:, 0]) < 2.0
     assert np.median(err[:, 1]) < 0.5
     assert np.all(err[:, 0] < 5.0) and np.all(err[:, 1] < 2.0)
@@ -130,8 +130,7 @@ def test_nearest_frame_returns_a_mapping_pose(split):
         gap = mapping[best].cam_to_world[:3, 3] - q.cam_to_world[:3, 3]
         assert t_cm == pytest.approx(100 * np.linalg.norm(gap))
     # The retrieval is nearly the oracle: the median camera gap is within 1.25x of the gap to
-    # the truly nearest mapping camera (measured here: equal, 1.23 cm; on all 40 queries of
-    # fragment 2 plain mean-pooling is 2.1x the oracle, the 4x4 grid 1.3x).
+    # the truly nearest mapping camera (measured: docs/measurements.md, "Baselines").
     err = _errors(results, queries)
     oracle = [
         min(pose_errors_cm_deg(m.cam_to_world, q.cam_to_world)[0] for m in mapping) for q in queries
@@ -154,8 +153,8 @@ def test_downscaled_keypoints_map_back_to_original_pixels(split):
     dist = np.linalg.norm(d, axis=2)
     offsets = d[np.arange(len(kp)), dist.argmin(axis=1)]
     close = dist.min(axis=1) < 1.0
-    # Measured: 89 % within 1 px, median offset (-0.03, 0.03) px; a centre-convention slip
-    # (x / s instead of (x + 0.5) / s - 0.5) would move every keypoint by 0.5 px.
+    # A centre-convention slip (x / s instead of (x + 0.5) / s - 0.5) would move every
+    # keypoint by 0.5 px; what the right convention measures: docs/measurements.md.
     assert close.mean() > 0.75
     assert np.all(np.abs(np.median(offsets[close], axis=0)) < 0.15)
 

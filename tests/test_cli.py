@@ -99,7 +99,7 @@ def test_demo_with_a_missing_folder(tmp_path):
 def test_extractor_study_ranks_the_shipped_weights_above_random_ones():
     """DESIGN.md §5's measurement on the SUN3D sample: with the pretrained ALIKED weights a
     grid descriptor's nearest neighbour 10 frames later is the same 3D spot far more often
-    than with random weights (measured: 0.80 vs 0.54 over 4 pairs, 0.64 vs 0.23 at gap 25)."""
+    than with random weights (measured values: docs/measurements.md, "Extractor")."""
     import json
 
     result = _cli("--json", "extractor-study", SUN3D, "--gaps", "10", "--pairs", "2")

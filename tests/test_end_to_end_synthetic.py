@@ -1,10 +1,8 @@
 """The demo's pipeline on the synthetic room: map 20 rendered views, localize 20 views
-between them (never seen in training) — DESIGN.md's synthetic targets with a margin.
+between them (never seen in training) and hold it to DESIGN.md's synthetic targets.
 
-`make demo` measured on this scene: median 0.28 cm / 0.07°, recall@5cm5° and @2cm2°
-100 % of 60 queries, no misses (0.58 cm / 0.16° without the sub-cell step, 1.56 cm / 0.36°
-without the descriptor-match refinement); DESIGN's targets are a median < 2 cm / 1° and
-recall@5cm5° >= 90 %.
+The bounds are DESIGN's targets, a median < 2 cm / 1° and recall@5cm5° >= 90 %; what
+`make demo` measures on this scene is in docs/measurements.md ("End to end").
 """
 
 import srcloc  # noqa: F401  (sets OMP_WAIT_POLICY before torch loads)

@@ -16,7 +16,8 @@ from srcloc.scene_model import SceneModel
 
 SIZE = (240, 320)
 K_HALF = np.diag([0.5, 0.5, 1.0]) @ DEFAULT_K  # the default camera at half resolution
-# Small enough for ~3 min on 2 shared cores; the bound below is on views the model never saw.
+# Small enough to train in minutes on 2 shared cores; the bound below is on views the model
+# never saw.
 CFG = dict(
     branching=(4, 4),
     width=64,

@@ -66,8 +66,8 @@ def success(e, t_m, r_deg):
 @pytest.mark.parametrize("peer", ["poselib", "cv2_ap3p", "cv2_usac"])
 def test_srcloc_is_at_least_as_accurate_on_the_same_one_to_one_input(results, peer):
     """On the noisy ``mean`` reduction (most pixels' point is not within τ) nobody meets
-    2 cm / 0.5°, so it is compared at 10 cm / 2°: measured srcloc 83 %, PoseLib 23 %,
-    cv2 USAC 13 %, AP3P 0 % (PoseLib led, 33 % vs 27 %, before refinement gated at 2 τ)."""
+    2 cm / 0.5°, so it is compared at 10 cm / 2° (measured shares: docs/measurements.md,
+    "PnP peers")."""
     ours, theirs = results["oracle"]["srcloc"], results["oracle"][peer]
     # One trial of slack: 1/TRIALS is the resolution of a success rate.
     assert success(ours, 0.02, 0.5) >= success(theirs, 0.02, 0.5) - 1.0 / TRIALS

@@ -131,5 +131,5 @@ def test_aliked_describes_the_room_as_well_as_real_imagery(synthetic_scene, sun3
         [(sc.render(sc.pose_at(s)), sc.render(sc.pose_at(s + 0.025))) for s in (0, 0.5)]
     )
     real = read_frames(sun3d_fragment1)
-    ref = precision([(real[15], real[25])])  # measured 0.78 here; the synthetic pair 0.83
+    ref = precision([(real[15], real[25])])  # measured: docs/measurements.md, "Extractor"
     assert syn > 0.7 and syn > ref - 0.05

@@ -2,8 +2,9 @@
 
 import os
 
-# On hosts that time-slice the 2 vCPUs, OpenMP's default spin-waiting makes 2-thread
-# torch/sklearn 3-25x slower than 1 thread (measured); this must be set before torch loads.
+# On hosts that time-slice their vCPUs, OpenMP's default spin-waiting makes 2-thread
+# torch/sklearn several times slower than 1 thread (docs/measurements.md, "Threads"); this
+# must be set before torch loads.
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 from srcloc import _core, partition, pnp  # noqa: E402

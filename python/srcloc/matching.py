@@ -5,11 +5,9 @@ knows where a pixel's 3D point is only to within a leaf; its refinement cannot d
 than the leaf boundaries allow (DESIGN.md §1). The mapping frames know more: every grid
 cell with depth has an exact 3D point and a descriptor. The bank keeps those cells grouped
 by leaf; a query pixel is matched to the most similar cell (cosine) of the leaf the
-classifier predicted for it, which gives one 3D point per pixel at grid precision.
-Measured with `srcloc demo --data ../shared/data/sun3d-office/fragment-1-rgbd-frames`
-(map every 5th frame, 40 queries): refining the RANSAC pose on these one-to-one matches
-takes the median from 2.09 cm / 0.51° to 1.44 cm / 0.33° and recall at 5 cm / 5° from 90 %
-to 100 %.
+classifier predicted for it, which gives one 3D point per pixel at grid precision, and the
+final refinement of :mod:`srcloc.localize` runs on these one-to-one matches
+(``docs/measurements.md``, "Descriptor matching", has what it gains).
 """
 
 from __future__ import annotations
@@ -127,15 +125,13 @@ def subcell_shift_cells(
     anywhere within ±half a cell of the query cell's centre. A parabola through the
     similarity at the cell and its two neighbours, per axis, puts the peak there (the
     classical sub-pixel step of correlation matching); a flat or convex triple gives no
-    shift, and the shift is clamped to half a cell. ``cells_N``: row-major indices into the
-    (H, W) grid. Measured with the demo models (`srcloc demo`, 60 synthetic queries; 40
-    per SUN3D fragment) and the match gate at the 6 px it then had: the match refinement's
-    median went from 0.69 to 0.34 cm on the synthetic room, 1.02 to 0.85 cm on fragment 2
-    and 1.44 to 1.40 cm on fragment 1 (the 4 px gate's numbers: ``LocalizeConfig``).
+    shift, and the shift is clamped to half a cell. ``features_CHW``: the query's descriptor
+    map; ``cells_N``: row-major indices into its (H, W) grid; ``descriptors_NC``: the bank
+    descriptor each cell was matched to. What it gains: ``docs/measurements.md``.
     """
     channels, height, width = features_CHW.shape
-    # Unit cells as contiguous rows, in numpy: row gathers and row dots here cost ~0.3 ms
-    # each for 4700 cells; the same in torch measured ~3 ms.
+    # Unit cells as contiguous rows, in numpy: its row gathers and row dots are an order of
+    # magnitude faster than torch's here (docs/measurements.md).
     table = np.ascontiguousarray(features_CHW.float().numpy().reshape(channels, -1).T)
     table /= np.maximum(np.linalg.norm(table, axis=1, keepdims=True), 1e-12)
     rows, cols = np.divmod(np.asarray(cells_N, dtype=np.int64), width)

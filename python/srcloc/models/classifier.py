@@ -27,9 +27,9 @@ from srcloc.errors import InputError
 class ClassifierConfig:
     """Shape of the classifier. ``branching`` comes from the partition tree.
 
-    The defaults are the CPU configuration chosen by measurement (see ``benches/``): 3×3
-    convolutions 128 wide, dilation 4 at level 1 and 2 below — the paper's 5×5 convs
-    256→512 wide (≈70 GFLOP per map) train far too slowly on 2 cores.
+    The defaults are a configuration for 2 CPU cores: 3×3 convolutions 128 wide, dilation 4
+    at level 1 and 2 below — the paper's 5×5 convs 256→512 wide (≈70 GFLOP per map) train
+    far too slowly there.
     """
 
     in_channels: int = 128
