@@ -106,30 +106,32 @@ def test_bad_render_arguments():
 
 def test_aliked_describes_the_room_as_well_as_real_imagery(synthetic_scene, sun3d_fragment1):
     """Nearest-neighbour descriptor matching between nearby views (DESIGN.md §5 protocol)."""
-    import torch
-
     from srcloc.data import read_frames
     from srcloc.data.labels import grid_world_points
     from srcloc.models.extractor_study import nn_precision
     from srcloc.models.extractors import get_extractor
+    from srcloc.threads import torch_threads
 
-    ex = get_extractor("aliked-n16")
-    torch.set_num_threads(1)
+    with torch_threads(1):
+        ex = get_extractor("aliked-n16")
 
-    def precision(pairs):
-        right = total = 0
-        for a, b in pairs:
-            r, t = nn_precision(
-                ex.extract(a.image), grid_world_points(a), ex.extract(b.image), grid_world_points(b)
-            )
-            right, total = right + r, total + t
-        return right / total
+        def precision(pairs):
+            right = total = 0
+            for a, b in pairs:
+                r, t = nn_precision(
+                    ex.extract(a.image),
+                    grid_world_points(a),
+                    ex.extract(b.image),
+                    grid_world_points(b),
+                )
+                right, total = right + r, total + t
+            return right / total
 
-    sc = synthetic_scene
-    # Half the spacing of 20 mapping views: where the demo's queries sit.
-    syn = precision(
-        [(sc.render(sc.pose_at(s)), sc.render(sc.pose_at(s + 0.025))) for s in (0, 0.5)]
-    )
-    real = read_frames(sun3d_fragment1)
-    ref = precision([(real[15], real[25])])  # measured: docs/measurements.md, "Extractor"
-    assert syn > 0.7 and syn > ref - 0.05
+        sc = synthetic_scene
+        # Half the spacing of 20 mapping views: where the demo's queries sit.
+        syn = precision(
+            [(sc.render(sc.pose_at(s)), sc.render(sc.pose_at(s + 0.025))) for s in (0, 0.5)]
+        )
+        real = read_frames(sun3d_fragment1)
+        ref = precision([(real[15], real[25])])  # measured: docs/measurements.md, "Extractor"
+        assert syn > 0.7 and syn > ref - 0.05
