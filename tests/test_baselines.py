@@ -6,6 +6,7 @@ Pose error convention: distance between camera centres (cm), angle of R_est^T R_
 
 from __future__ import annotations
 
+import dataclasses
 import os
 
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
@@ -15,21 +16,21 @@ import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 import torch  # noqa: E402
 
-from conftest import sun3d_folder  # noqa: E402
 from srcloc import baselines  # noqa: E402
 from srcloc.data import Frame, read_frames  # noqa: E402
 from srcloc.errors import InputError, ModelFileError  # noqa: E402
-from srcloc.evaluation import pose_errors  # noqa: E402
+from srcloc.evaluation import pose_errors_cm_deg  # noqa: E402
 
 THREADS = 2
-# 512 keypoints keep the test inside its time budget; the accuracy bound below was measured with
-# them (see HLOC_* and the report of benches/baselines_study.py for the full split).
+# 512 keypoints keep the test inside its time budget; the accuracy bounds below hold with them
+# (docs/measurements.md, "Baselines", has what they measured; benches/studies/baselines_study.py
+# measures the full split).
 TEST_CONFIG = baselines.HlocConfig(max_keypoints=512)
 
 
 @pytest.fixture(scope="module")
-def split():
-    frames = read_frames(sun3d_folder())
+def split(sun3d_fragment1):
+    frames = read_frames(sun3d_fragment1)
     mapping = frames[::5]
     others = [f for i, f in enumerate(frames) if i % 5]
     return [f.loaded() for f in mapping], [f.loaded() for f in others[::4]]
@@ -49,7 +50,10 @@ def hloc_results(hloc, split):
 
 def _errors(results, queries):
     return np.array(
-        [pose_errors(r.cam_to_world, q.cam_to_world) for r, q in zip(results, queries, strict=True)]
+        [
+            pose_errors_cm_deg(r.cam_to_world, q.cam_to_world)
+            for r, q in zip(results, queries, strict=True)
+        ]
     )
 
 
@@ -67,7 +71,7 @@ def test_lightglue_weights_load_strict():
 def test_corrupt_lightglue_weights_raise_model_file_error(tmp_path, monkeypatch):
     bad = tmp_path / "aliked_lightglue.pth"
     torch.save({"input_proj.weight": torch.zeros(3, 3)}, bad)
-    monkeypatch.setattr(baselines, "lightglue_weights_path", lambda: bad)
+    monkeypatch.setattr(baselines.features, "lightglue_weights_path", lambda: bad)
     with pytest.raises(ModelFileError, match="aliked_lightglue.pth"):
         baselines.load_lightglue.__wrapped__(0.1)
 
@@ -75,10 +79,9 @@ def test_corrupt_lightglue_weights_raise_model_file_error(tmp_path, monkeypatch)
 def test_hloc_localizes_sun3d_queries(hloc_results, split):
     _, queries = split
     err = _errors(hloc_results, queries)
-    # Measured on this split (512 keypoints, 2 threads): median 1.21 cm / 0.24 deg, worst
-    # 2.43 cm / 0.64 deg (the nearest-frame baseline: median 1.23 cm / 0.59 deg, so the
-    # rotation bound is one only real localization meets; the full 40-query split of both
-    # fragments is in benches/baselines_study.py's report).
+    # The bounds leave a margin over what this split measured (docs/measurements.md,
+    # "Baselines"); the nearest-frame baseline's median rotation error is above 0.5 deg, so
+    # the rotation bound is one only real localization meets.
     assert np.median(err[:, 0]) < 2.0
     assert np.median(err[:, 1]) < 0.5
     assert np.all(err[:, 0] < 5.0) and np.all(err[:, 1] < 2.0)
@@ -123,14 +126,15 @@ def test_nearest_frame_returns_a_mapping_pose(split):
         (best,) = r.retrieved
         assert np.array_equal(r.cam_to_world, mapping[best].cam_to_world)
         assert r.cam_to_world is not mapping[best].cam_to_world
-        t_cm, _ = pose_errors(r.cam_to_world, q.cam_to_world)
+        t_cm, _ = pose_errors_cm_deg(r.cam_to_world, q.cam_to_world)
         gap = mapping[best].cam_to_world[:3, 3] - q.cam_to_world[:3, 3]
         assert t_cm == pytest.approx(100 * np.linalg.norm(gap))
     # The retrieval is nearly the oracle: the median camera gap is within 1.25x of the gap to
-    # the truly nearest mapping camera (measured here: equal, 1.23 cm; on all 40 queries of
-    # fragment 2 plain mean-pooling is 2.1x the oracle, the 4x4 grid 1.3x).
+    # the truly nearest mapping camera (measured: docs/measurements.md, "Baselines").
     err = _errors(results, queries)
-    oracle = [min(pose_errors(m.cam_to_world, q.cam_to_world)[0] for m in mapping) for q in queries]
+    oracle = [
+        min(pose_errors_cm_deg(m.cam_to_world, q.cam_to_world)[0] for m in mapping) for q in queries
+    ]
     assert np.median(err[:, 0]) <= 1.25 * np.median(oracle)
 
 
@@ -149,8 +153,8 @@ def test_downscaled_keypoints_map_back_to_original_pixels(split):
     dist = np.linalg.norm(d, axis=2)
     offsets = d[np.arange(len(kp)), dist.argmin(axis=1)]
     close = dist.min(axis=1) < 1.0
-    # Measured: 89 % within 1 px, median offset (-0.03, 0.03) px; a centre-convention slip
-    # (x / s instead of (x + 0.5) / s - 0.5) would move every keypoint by 0.5 px.
+    # A centre-convention slip (x / s instead of (x + 0.5) / s - 0.5) would move every
+    # keypoint by 0.5 px; what the right convention measures: docs/measurements.md.
     assert close.mean() > 0.75
     assert np.all(np.abs(np.median(offsets[close], axis=0)) < 0.15)
 
@@ -168,7 +172,7 @@ def test_mapping_without_valid_depth_gives_no_pose(split):
     m = mapping[0]
     blind = Frame(m.image, np.zeros_like(m.depth), m.K, m.cam_to_world, "blind")
     res = baselines.hloc_baseline(
-        [blind], queries[:1], top_k=1, config=TEST_CONFIG, num_threads=THREADS
+        [blind], queries[:1], config=dataclasses.replace(TEST_CONFIG, top_k=1), num_threads=THREADS
     )
     assert res[0].cam_to_world is None and res[0].n_matches == 0
 
@@ -186,7 +190,7 @@ def test_bad_inputs_raise_one_line_input_errors(split):
     with pytest.raises(InputError, match="threshold_px"):
         baselines.HlocConfig(threshold_px=-1.0).validate()
     with pytest.raises(InputError, match="top_k"):
-        baselines.hloc_baseline(mapping, queries, top_k=0)
+        baselines.hloc_baseline(mapping, queries, config=baselines.HlocConfig(top_k=0))
     with pytest.raises(InputError, match="image must be"):
         baselines.extract_features(np.zeros((48, 64), np.uint8))
 

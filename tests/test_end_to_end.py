@@ -1,10 +1,9 @@
-"""Map the real SUN3D sample from every 5th frame and localize the other 40 (DESIGN.md §4).
+"""Map the real SUN3D sample from every 5th frame and localize the other 40 (docs/design.md §4).
 
-The bounds are what this configuration measured (median 1.39 cm / 0.26°, recall@5cm5° 100 %,
-no misses on fragment 1, `srcloc demo --data`; 2.09 cm / 0.51° and 90 % without the
-descriptor-match refinement) with a margin; they fail for a classifier that has not learned
-the scene, since the queries sit 1.6–2.4 cm from the nearest mapping camera only at the
-median and a wrong leaf per pixel gives no consistent pose at all.
+The bounds are what this configuration measured on fragment 1 (docs/measurements.md, "End to
+end") with a margin; they fail for a classifier that has not learned the scene, since the
+queries sit only centimetres from the nearest mapping camera at the median ("Baselines") and
+a wrong leaf per pixel gives no consistent pose at all.
 """
 
 import json
@@ -17,7 +16,7 @@ import pytest
 import srcloc  # noqa: F401  (sets OMP_WAIT_POLICY before torch loads)
 from conftest import SUN3D, sun3d_folder
 from srcloc.data import read_frames
-from srcloc.evaluation import evaluate, pose_errors
+from srcloc.evaluation import evaluate, pose_errors_cm_deg
 from srcloc.localize import LocalizeConfig
 from srcloc.mapping import MapConfig, map_scene
 from srcloc.scene_model import SceneModel
@@ -106,5 +105,5 @@ def test_cli_localize_one_image(mapped, tmp_path):
     )
     assert result.returncode == 0, result.stderr
     (only,) = json.loads(result.stdout)["results"]
-    t_cm, r_deg = pose_errors(np.array(only["cam_to_world"]), query.cam_to_world)
+    t_cm, r_deg = pose_errors_cm_deg(np.array(only["cam_to_world"]), query.cam_to_world)
     assert t_cm < 5.0 and r_deg < 2.0

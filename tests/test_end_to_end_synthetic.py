@@ -1,10 +1,8 @@
 """The demo's pipeline on the synthetic room: map 20 rendered views, localize 20 views
-between them (never seen in training) — DESIGN.md's synthetic targets with a margin.
+between them (never seen in training) and hold it to the project's synthetic targets.
 
-`make demo` measured on this scene: median 0.28 cm / 0.07°, recall@5cm5° and @2cm2°
-100 % of 60 queries, no misses (0.58 cm / 0.16° without the sub-cell step, 1.56 cm / 0.36°
-without the descriptor-match refinement); DESIGN's targets are a median < 2 cm / 1° and
-recall@5cm5° >= 90 %.
+The targets were a median < 2 cm / 1° and recall@5cm5° >= 90 % (the bounds below are
+tighter); what `make demo` measures on this scene is in docs/measurements.md ("End to end").
 """
 
 import numpy as np

@@ -139,7 +139,7 @@ SUBCOMMANDS: dict[str, tuple[str, Builder]] = {
     "demo": ("map and localize a synthetic scene (no arguments, no network)", _demo_args),
     "bench": ("time each stage against its peers, as a table", _bench_args),
     "extractor-study": (
-        "nearest-neighbour precision of grid descriptors between frames (DESIGN.md 5)",
+        "nearest-neighbour precision of grid descriptors between frames (docs/design.md §5)",
         _extractor_study_args,
     ),
     "map-many": ("map many scenes, one Ray task each (local or on a cluster)", _map_many_args),

@@ -2,14 +2,12 @@
 
 A leaf is ~10 cm across and holds only its q K-Means centres, so the one-to-many RANSAC
 knows where a pixel's 3D point is only to within a leaf; its refinement cannot do better
-than the leaf boundaries allow (DESIGN.md §1). The mapping frames know more: every grid
+than the leaf boundaries allow (docs/design.md §1). The mapping frames know more: every grid
 cell with depth has an exact 3D point and a descriptor. The bank keeps those cells grouped
 by leaf; a query pixel is matched to the most similar cell (cosine) of the leaf the
-classifier predicted for it, which gives one 3D point per pixel at grid precision.
-Measured with `srcloc demo --data ../shared/data/sun3d-office/fragment-1-rgbd-frames`
-(map every 5th frame, 40 queries): refining the RANSAC pose on these one-to-one matches
-takes the median from 2.09 cm / 0.51° to 1.44 cm / 0.33° and recall at 5 cm / 5° from 90 %
-to 100 %.
+classifier predicted for it, which gives one 3D point per pixel at grid precision, and the
+final refinement of :mod:`srcloc.localize` runs on these one-to-one matches
+(``docs/measurements.md``, "Descriptor matching", has what it gains).
 """
 
 from __future__ import annotations
@@ -23,7 +21,7 @@ import torch
 import torch.nn.functional as F
 
 from srcloc import _core
-from srcloc.errors import InputError
+from srcloc.errors import InputError, ModelFileError
 
 
 @dataclass
@@ -75,20 +73,23 @@ class DescriptorBank:
     def from_dict(cls, d: dict) -> DescriptorBank:
         return cls(d["descriptors"], d["points"].numpy(), d["leaf_starts"].numpy())
 
-    def check(self, n_leaves: int, channels: int) -> str | None:
-        """What is inconsistent about the bank, or None."""
+    def check(self, n_leaves: int, channels: int, where: str = "descriptor bank") -> None:
+        """Raise :class:`ModelFileError` (prefixed with ``where``, e.g. the model file) unless
+        the bank holds ``channels``-channel descriptors sorted over ``n_leaves`` leaves."""
         m = len(self.points_M3)
         if self.points_M3.shape != (m, 3) or tuple(self.descriptors_MC.shape) != (m, channels):
-            return (
-                f"bank points {self.points_M3.shape} / descriptors "
+            raise ModelFileError(
+                f"{where}: bank points {self.points_M3.shape} / descriptors "
                 f"{tuple(self.descriptors_MC.shape)} do not match {channels} channels"
             )
         starts = self.leaf_starts
         if starts.shape != (n_leaves + 1,) or starts[0] != 0 or starts[-1] != m:
-            return f"bank leaf_starts {starts.shape} does not cover {m} cells of {n_leaves} leaves"
+            raise ModelFileError(
+                f"{where}: bank leaf_starts {starts.shape} does not cover {m} cells of "
+                f"{n_leaves} leaves"
+            )
         if np.any(np.diff(starts) < 0):
-            return "bank leaf_starts is not sorted"
-        return None
+            raise ModelFileError(f"{where}: bank leaf_starts is not sorted")
 
     @cached_property
     def _rows_MC(self) -> np.ndarray:
@@ -124,15 +125,13 @@ def subcell_shift_cells(
     anywhere within ±half a cell of the query cell's centre. A parabola through the
     similarity at the cell and its two neighbours, per axis, puts the peak there (the
     classical sub-pixel step of correlation matching); a flat or convex triple gives no
-    shift, and the shift is clamped to half a cell. ``cells_N``: row-major indices into the
-    (H, W) grid. Measured with the demo models (`srcloc demo`, 60 synthetic queries; 40
-    per SUN3D fragment) and the match gate at the 6 px it then had: the match refinement's
-    median went from 0.69 to 0.34 cm on the synthetic room, 1.02 to 0.85 cm on fragment 2
-    and 1.44 to 1.40 cm on fragment 1 (the 4 px gate's numbers: ``LocalizeConfig``).
+    shift, and the shift is clamped to half a cell. ``features_CHW``: the query's descriptor
+    map; ``cells_N``: row-major indices into its (H, W) grid; ``descriptors_NC``: the bank
+    descriptor each cell was matched to. What it gains: ``docs/measurements.md``.
     """
     channels, height, width = features_CHW.shape
-    # Unit cells as contiguous rows, in numpy: row gathers and row dots here cost ~0.3 ms
-    # each for 4700 cells; the same in torch measured ~3 ms.
+    # Unit cells as contiguous rows, in numpy: its row gathers and row dots are an order of
+    # magnitude faster than torch's here (docs/measurements.md).
     table = np.ascontiguousarray(features_CHW.float().numpy().reshape(channels, -1).T)
     table /= np.maximum(np.linalg.norm(table, axis=1, keepdims=True), 1e-12)
     rows, cols = np.divmod(np.asarray(cells_N, dtype=np.int64), width)

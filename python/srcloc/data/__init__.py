@@ -1,4 +1,4 @@
-"""Everything between dataset files on disk and training tensors (DESIGN.md §1, §3, §4).
+"""Everything between dataset files on disk and training tensors (docs/design.md §1, §3, §4).
 
 Readers return lists of :class:`Frame` (pixels loaded lazily, the whole set validated up
 front); :mod:`~srcloc.data.fusion` fuses depth into a world point cloud,

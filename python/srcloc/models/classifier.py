@@ -1,4 +1,4 @@
-"""The hierarchical scene-region classifier (SRC, §3.2 of the paper; DESIGN.md §1 step 4).
+"""The hierarchical scene-region classifier (SRC, §3.2 of the paper; docs/design.md §1 step 4).
 
 One network per tree level. Level 1: two dilated k×k convolutions and a 1×1 MLP → ``m_1``
 logits. Level ``l ≥ 2``: the same body, with every hidden layer modulated by FiLM
@@ -27,9 +27,9 @@ from srcloc.errors import InputError
 class ClassifierConfig:
     """Shape of the classifier. ``branching`` comes from the partition tree.
 
-    The defaults are the CPU configuration chosen by measurement (see ``benches/``): 3×3
-    convolutions 128 wide, dilation 4 at level 1 and 2 below — the paper's 5×5 convs
-    256→512 wide (≈70 GFLOP per map) train far too slowly on 2 cores.
+    The defaults are a configuration for 2 CPU cores: 3×3 convolutions 128 wide, dilation 4
+    at level 1 and 2 below — the paper's 5×5 convs 256→512 wide (≈70 GFLOP per map) train
+    far too slowly there.
     """
 
     in_channels: int = 128
