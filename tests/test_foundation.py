@@ -77,23 +77,51 @@ def test_error_hierarchy():
     assert not issubclass(srcloc.ModelFileError, ValueError)
 
 
+def _bad_tree_file(tmp_path):
+    path = tmp_path / "tree.bin"
+    path.write_bytes(b"not a partition tree")
+    return path
+
+
+# Each core error variant, reached through real bad input (no test-only entry point ships).
 CORE_ERROR_VARIANTS = {
-    ("ransac_core", "InvalidInput"): srcloc.InputError,
-    ("kmeans_tree", "InvalidInput"): srcloc.InputError,
-    ("kmeans_tree", "BadFile"): srcloc.ModelFileError,
-    ("kmeans_tree", "Io"): OSError,
+    "ransac_core::InvalidInput": (
+        lambda tmp_path: srcloc.pnp.ransac(np.zeros((4, 2)), np.zeros((4, 3)), np.eye(3) * 0),
+        srcloc.InputError,
+    ),
+    "descriptor_bank::InvalidInput": (
+        lambda tmp_path: _core.match_in_leaves(
+            np.zeros((1, 4), np.float32),
+            np.array([5]),
+            np.zeros((2, 4), np.float32),
+            np.array([0, 2]),
+        ),
+        srcloc.InputError,
+    ),
+    "kmeans_tree::InvalidInput": (
+        lambda tmp_path: srcloc.partition.PartitionTree.build(np.full((10, 3), np.nan)),
+        srcloc.InputError,
+    ),
+    "kmeans_tree::BadFile": (
+        lambda tmp_path: srcloc.partition.PartitionTree.load(_bad_tree_file(tmp_path)),
+        srcloc.ModelFileError,
+    ),
+    "kmeans_tree::Io": (
+        lambda tmp_path: srcloc.partition.PartitionTree.load(tmp_path / "missing.bin"),
+        FileNotFoundError,
+    ),
 }
 
 
-@pytest.mark.parametrize(("core", "variant"), sorted(CORE_ERROR_VARIANTS))
-def test_every_core_error_variant_maps_to_its_exception(core, variant):
-    with pytest.raises(CORE_ERROR_VARIANTS[(core, variant)]):
-        _core.raise_core_error(core, variant)
+@pytest.mark.parametrize("variant", sorted(CORE_ERROR_VARIANTS))
+def test_every_core_error_variant_maps_to_its_exception(variant, tmp_path):
+    call, cls = CORE_ERROR_VARIANTS[variant]
+    with pytest.raises(cls):
+        call(tmp_path)
 
 
-def test_unknown_variant_is_rejected():
-    with pytest.raises(srcloc.InputError, match="unknown"):
-        _core.raise_core_error("ransac_core", "NoSuchVariant")
+def test_no_test_only_entry_point_ships():
+    assert not hasattr(_core, "raise_core_error")
 
 
 def _cli(*args: str) -> subprocess.CompletedProcess:

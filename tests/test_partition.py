@@ -12,7 +12,6 @@ from hypothesis import strategies as st
 from sklearn.cluster import KMeans
 
 import srcloc
-from srcloc import _core
 from srcloc.partition import PartitionTree
 
 SUN3D = Path(__file__).resolve().parents[2] / "shared" / "data" / "sun3d-office"
@@ -340,19 +339,6 @@ def test_bad_input_is_a_one_line_input_error():
             PartitionTree.build(**kwargs)
     with pytest.raises(ValueError):
         tree.level_centers(1)
-
-
-@pytest.mark.parametrize(
-    ("variant", "cls"),
-    [
-        ("InvalidInput", srcloc.InputError),
-        ("BadFile", srcloc.ModelFileError),
-        ("Io", FileNotFoundError),
-    ],
-)
-def test_every_core_error_variant_maps(variant, cls):
-    with pytest.raises(cls):
-        _core.raise_core_error("kmeans_tree", variant)
 
 
 # --- properties ------------------------------------------------------------------------------

@@ -10,9 +10,6 @@ def project_points(
 ) -> npt.NDArray[np.float64]:
     """(N, 2) pixels of world points; NaN rows for points behind the camera."""
 
-def raise_core_error(core: str, variant: str) -> None:
-    """Raise the Python exception that a core error variant maps to (for tests)."""
-
 # --- partition (crates/srcloc_py/src/partition.rs over crates/kmeans_tree) ---------------------
 
 class PartitionTree:
@@ -56,6 +53,9 @@ class PartitionTree:
     def level_centers(self, level: int) -> npt.NDArray[np.float64]: ...
 
 # --- pnp (crates/srcloc_py/src/pnp.rs); wrapped by srcloc.pnp ---
+
+def ransac_defaults() -> dict[str, object]:
+    """``ransac_core::RansacOptions::default()`` under srcloc.pnp.ransac's keyword names."""
 
 def pnp_ransac(
     pixels_N2: npt.ArrayLike,

@@ -8,6 +8,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from srcloc.errors import InputError
+from srcloc.pnp import RANSAC_DEFAULTS
 
 GRID_STRIDE = 8
 
@@ -35,14 +36,14 @@ class LocalizeConfig:
     0.86 cm and 0.32 cm on seed 3, 4 px 0.28 / 1.28 / 0.80 and 0.29 cm.
     """
 
-    hypotheses: int = 256
-    threshold_px: float = 10.0
-    refine_iters: int = 20
+    hypotheses: int = RANSAC_DEFAULTS["hypotheses"]
+    threshold_px: float = RANSAC_DEFAULTS["threshold_px"]
+    refine_iters: int = RANSAC_DEFAULTS["refine_iters"]
     max_pixels: int | None = 2000
     match_refine: bool = True
     match_threshold_px: float = 4.0
     match_subcell: bool = True
-    seed: int = 0
+    seed: int = RANSAC_DEFAULTS["seed"]
     num_threads: int | None = None
 
     def validate(self) -> LocalizeConfig:

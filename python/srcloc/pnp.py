@@ -9,7 +9,9 @@ naming the argument; "no pose" is ``Estimate.cam_from_world is None``, not an er
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass, field
+from types import MappingProxyType
 from typing import Any
 
 import numpy as np
@@ -17,7 +19,20 @@ import numpy.typing as npt
 
 from srcloc import _core
 
-__all__ = ["Estimate", "oracle_candidates", "pose_errors", "ransac", "refine", "synthetic_problem"]
+__all__ = [
+    "RANSAC_DEFAULTS",
+    "Estimate",
+    "oracle_candidates",
+    "pose_errors",
+    "ransac",
+    "refine",
+    "synthetic_problem",
+]
+
+#: The keyword defaults of :func:`ransac` and :func:`refine`, read from the Rust
+#: ``RansacOptions::default()`` (crates/ransac_core/src/options.rs), their one source.
+RANSAC_DEFAULTS: Mapping[str, Any] = MappingProxyType(_core.ransac_defaults())
+_D = RANSAC_DEFAULTS
 
 
 @dataclass(frozen=True)
@@ -28,9 +43,10 @@ class Estimate:
     ``inliers`` (N,) bool: the pixel's best candidate reprojects within ``threshold_px``.
     ``score`` is Σ sigmoid(0.5 (e_j − τ)) at the returned pose (lower is better; NaN without
     a pose). ``best_candidate`` (N,) int64: slot of each pixel's best candidate (−1 if none).
-    ``stats``: hypotheses_scored, hypotheses_failed, samples_drawn, samples_rejected,
-    refine_iterations, time_ms and its stages sample_ms (minimal sets + P3P), score_ms,
-    polish_ms (local optimisation), refine_ms.
+    ``stats``: the fields of the Rust ``ransac_core::Stats`` by name — hypotheses_scored,
+    hypotheses_failed, samples_drawn, samples_rejected, refine_iterations, time_ms and its
+    stages sample_ms (minimal sets + P3P), score_ms, polish_ms (local optimisation),
+    refine_ms.
     """
 
     cam_from_world: npt.NDArray[np.float64] | None
@@ -57,14 +73,14 @@ def ransac(
     candidates_NQ3: npt.ArrayLike,
     K_33: npt.ArrayLike,
     *,
-    hypotheses: int = 256,
-    threshold_px: float = 10.0,
-    refine_iters: int = 20,
-    seed: int = 0,
-    num_threads: int | None = None,
-    soft_px: float = 10.0,
-    max_sample_tries: int = 30,
-    local_optimization: int = 4,
+    hypotheses: int = _D["hypotheses"],
+    threshold_px: float = _D["threshold_px"],
+    refine_iters: int = _D["refine_iters"],
+    seed: int = _D["seed"],
+    num_threads: int | None = _D["num_threads"],
+    soft_px: float = _D["soft_px"],
+    max_sample_tries: int = _D["max_sample_tries"],
+    local_optimization: int = _D["local_optimization"],
 ) -> Estimate:
     """Robust pose from one-to-many 2D–3D correspondences (paper §3.3).
 
@@ -75,7 +91,8 @@ def ransac(
     polished; then up to ``refine_iters`` rounds of inlier selection + Levenberg–Marquardt
     (``soft_px`` = 0 matches each inlier to its best candidate as in the paper; the default
     matches it to a soft candidate average, which does not drift). Deterministic for a
-    ``seed`` whatever ``num_threads`` (None: all cores). The GIL is released.
+    ``seed`` whatever ``num_threads`` (None: all cores). The GIL is released. The defaults
+    are :data:`RANSAC_DEFAULTS`; bad options raise :class:`srcloc.InputError` naming them.
     """
     return Estimate._from_core(
         _core.pnp_ransac(
@@ -100,10 +117,10 @@ def refine(
     K_33: npt.ArrayLike,
     cam_from_world: npt.ArrayLike,
     *,
-    threshold_px: float = 10.0,
-    refine_iters: int = 20,
-    soft_px: float = 10.0,
-    num_threads: int | None = None,
+    threshold_px: float = _D["threshold_px"],
+    refine_iters: int = _D["refine_iters"],
+    soft_px: float = _D["soft_px"],
+    num_threads: int | None = _D["num_threads"],
 ) -> Estimate:
     """Refines ``cam_from_world`` (4, 4) as :func:`ransac` refines its winner.
 

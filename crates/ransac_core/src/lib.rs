@@ -5,10 +5,17 @@
 //! [`RansacError`] instead of panicking; "no pose found" is an outcome
 //! (`Estimate::cam_from_world == None`), not an error.
 //!
-//! - [`p3p`]: Lambda Twist P3P.
-//! - [`Correspondences`]: pixels with 1..=64 candidate world points each (NaN padding).
-//! - [`ransac()`]: hypotheses, soft inlier scoring ([`score`]), refinement ([`mod@refine`]).
-//! - [`matching`]: the most similar mapping cell of a pixel's predicted leaf.
+//! The modules depend one way, each on those above it:
+//!
+//! - [`camera`], [`correspondences`], [`options`] (every option, default and bound),
+//!   [`error`]: the inputs.
+//! - [`p3p`]: Lambda Twist P3P, the minimal solver; [`P3pPose`] is the rotation-matrix pose
+//!   of the inner loops.
+//! - [`score`]: soft inlier scoring of a pose against all candidates.
+//! - [`estimate`]: the [`Estimate`] at a pose and the run's [`Stats`].
+//! - [`lm`]: Levenberg–Marquardt on the reprojection error; [`mod@refine`]: rounds of
+//!   {select targets, LM}, and [`refine()`].
+//! - [`mod@ransac`]: hypotheses, scoring, local optimisation, refinement of the winner.
 //! - [`synthetic`]: a realistic problem generator for tests, benchmarks and examples.
 //!
 //! # Example
@@ -52,7 +59,9 @@
 pub mod camera;
 pub mod correspondences;
 pub mod error;
-pub mod matching;
+pub mod estimate;
+pub mod lm;
+pub mod options;
 pub mod p3p;
 pub mod ransac;
 pub mod refine;
@@ -62,6 +71,8 @@ pub mod synthetic;
 pub use camera::{Intrinsics, project_points};
 pub use correspondences::{Correspondences, MAX_CANDIDATES};
 pub use error::RansacError;
-pub use matching::LeafBank;
-pub use ransac::{Estimate, RansacOptions, Stats, ransac, refine};
-pub use refine::RefineOptions;
+pub use estimate::{Estimate, Stats};
+pub use options::{RansacOptions, RefineOptions};
+pub use p3p::P3pPose;
+pub use ransac::ransac;
+pub use refine::refine;

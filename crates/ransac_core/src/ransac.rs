@@ -3,200 +3,16 @@
 
 use std::time::Instant;
 
-use nalgebra::{Isometry3, Matrix3, Point3, Rotation3, Translation3, UnitQuaternion, Vector3};
+use nalgebra::{Isometry3, Point3, Rotation3, Translation3, UnitQuaternion, Vector3};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 
-use crate::p3p::p3p_with;
-use crate::refine::{RefineOptions, coarse_refine, refine_pose, refine_pose_after};
-use crate::score::{PackedScene, best_candidates, exact_score};
-use crate::{Correspondences, Intrinsics, RansacError};
-
-/// Options of [`ransac`].
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct RansacOptions {
-    /// h: minimal sets that pass the 4-point check and get scored.
-    pub hypotheses: usize,
-    /// τ in pixels, for the 4-point check, the score and the inlier set.
-    pub threshold_px: f64,
-    /// Most refinement rounds of the winner (0: none).
-    pub refine_iters: usize,
-    /// See [`RefineOptions::soft_px`].
-    pub soft_px: f64,
-    /// Seed of the hypothesis streams; the result is identical for a seed whatever the
-    /// thread count.
-    pub seed: u64,
-    /// Minimal sets drawn per hypothesis before it is given up. At 30 % inlier pixels most
-    /// hypotheses are given up (on the synthetic problems, q = 10: 35 of 256 scored, 75 %
-    /// within 2 cm / 0.5°); 100 tries scored 100 for the same accuracy and twice the time.
-    pub max_sample_tries: usize,
-    /// Leading hypotheses polished and re-scored before the winner is refined (0 or 1:
-    /// the best raw score wins, as in the paper).
-    pub local_optimization: usize,
-    /// Threads of a local pool; `None` runs on rayon's global pool.
-    pub num_threads: Option<usize>,
-}
-
-/// Bounds of [`RansacOptions`].
-pub const MAX_HYPOTHESES: usize = 1 << 20;
-/// Most minimal sets per hypothesis accepted.
-pub const MAX_SAMPLE_TRIES: usize = 1 << 20;
-/// Most worker threads accepted.
-pub const MAX_THREADS: usize = 1024;
-
-pub(crate) fn in_range(
-    arg: &'static str,
-    value: usize,
-    min: usize,
-    max: usize,
-) -> Result<(), RansacError> {
-    if value < min || value > max {
-        return Err(RansacError::invalid(
-            arg,
-            format!("must be in {min}..={max}, got {value}"),
-        ));
-    }
-    Ok(())
-}
-
-impl Default for RansacOptions {
-    fn default() -> Self {
-        Self {
-            hypotheses: 256,
-            threshold_px: 10.0,
-            refine_iters: 20,
-            soft_px: 10.0,
-            seed: 0,
-            max_sample_tries: 30,
-            local_optimization: 4,
-            num_threads: None,
-        }
-    }
-}
-
-impl RansacOptions {
-    /// Checks every option; the error names the first bad one.
-    pub fn validate(&self) -> Result<(), RansacError> {
-        // Upper bounds keep a typo from allocating or spinning without end.
-        in_range("hypotheses", self.hypotheses, 1, MAX_HYPOTHESES)?;
-        in_range(
-            "max_sample_tries",
-            self.max_sample_tries,
-            1,
-            MAX_SAMPLE_TRIES,
-        )?;
-        if let Some(n) = self.num_threads {
-            in_range("num_threads", n, 1, MAX_THREADS)?;
-        }
-        self.refine_options().validate()
-    }
-
-    fn refine_options(&self) -> RefineOptions {
-        RefineOptions {
-            threshold_px: self.threshold_px,
-            refine_iters: self.refine_iters,
-            soft_px: self.soft_px,
-        }
-    }
-}
-
-/// Counters of one run.
-#[derive(Debug, Clone, Copy, Default, PartialEq)]
-pub struct Stats {
-    /// Hypotheses that passed the 4-point check and were scored.
-    pub hypotheses_scored: usize,
-    /// Hypotheses given up after `max_sample_tries` failing minimal sets.
-    pub hypotheses_failed: usize,
-    /// Minimal sets drawn in all.
-    pub samples_drawn: usize,
-    /// Minimal sets rejected (no P3P solution, or a point off by τ or behind the camera).
-    pub samples_rejected: usize,
-    /// Refinement rounds run.
-    pub refine_iterations: usize,
-    /// Wall time of the call in milliseconds.
-    pub time_ms: f64,
-    /// Of which: drawing minimal sets and solving P3P.
-    pub sample_ms: f64,
-    /// Scoring the hypotheses.
-    pub score_ms: f64,
-    /// Polishing the leading hypotheses (local optimisation).
-    pub polish_ms: f64,
-    /// Refining the winner.
-    pub refine_ms: f64,
-}
-
-fn ms_since(start: Instant) -> f64 {
-    start.elapsed().as_secs_f64() * 1e3
-}
-
-/// A pose estimate. `cam_from_world` is `None` when no pose has four inliers.
-#[derive(Debug, Clone)]
-pub struct Estimate {
-    /// world → camera, or `None` when no pose has four inliers.
-    pub cam_from_world: Option<Isometry3<f64>>,
-    /// Per input row: the best candidate reprojects within τ (all false without a pose).
-    pub inliers: Vec<bool>,
-    /// True entries of `inliers`.
-    pub n_inliers: usize,
-    /// Σ sigmoid(0.5 (e_j − τ)) at the returned pose (f64); NaN without a pose.
-    pub score: f64,
-    /// Per input row: the slot of the best candidate at the returned pose, or −1.
-    pub best_candidate: Vec<i64>,
-    /// Counters of the run.
-    pub stats: Stats,
-}
-
-impl Estimate {
-    /// The estimate at `pose` (inliers, score), or the empty one.
-    fn at(corr: &Correspondences, k: &Intrinsics, pose: Option<Isometry3<f64>>, tau: f64) -> Self {
-        let mut inliers = vec![false; corr.n_rows()];
-        let mut best_candidate = vec![-1; corr.n_rows()];
-        let (mut n_inliers, mut score) = (0, f64::NAN);
-        if let Some(pose) = pose {
-            let best = best_candidates(corr, k, &pose);
-            for (i, &(e2, slot)) in best.iter().enumerate() {
-                best_candidate[corr.row(i)] = slot as i64;
-                if e2 < tau * tau {
-                    inliers[corr.row(i)] = true;
-                    n_inliers += 1;
-                }
-            }
-            score = exact_score(&best, tau);
-        }
-        let found = n_inliers >= 4;
-        if !found {
-            inliers.fill(false);
-            n_inliers = 0;
-            score = f64::NAN;
-        }
-        Self {
-            cam_from_world: pose.filter(|_| found),
-            inliers,
-            n_inliers,
-            score,
-            best_candidate,
-            stats: Stats::default(),
-        }
-    }
-}
-
-/// Runs `f` on a local pool of `num_threads`, or on the global pool.
-fn in_pool<T: Send>(
-    num_threads: Option<usize>,
-    f: impl FnOnce() -> T + Send,
-) -> Result<T, RansacError> {
-    match num_threads {
-        None => Ok(f()),
-        Some(n) => rayon::ThreadPoolBuilder::new()
-            .num_threads(n)
-            .build()
-            .map(|pool| pool.install(f))
-            .map_err(|e| {
-                RansacError::invalid("num_threads", format!("cannot start a thread pool: {e}"))
-            }),
-    }
-}
+use crate::estimate::{Estimate, Stats, in_pool, ms_since, orthonormalized};
+use crate::p3p::{P3pPose, p3p_with};
+use crate::refine::{coarse_refine, refine_pose_after};
+use crate::score::PackedScene;
+use crate::{Correspondences, Intrinsics, RansacError, RansacOptions};
 
 /// Robust pose from one-to-many correspondences. Deterministic for a seed whatever the
 /// thread count: hypothesis `i` draws from its own ChaCha stream `(seed, i)` and the winner
@@ -213,43 +29,11 @@ pub fn ransac(
     Ok(estimate)
 }
 
-/// Refines `cam_from_world` on its own (see [`refine_pose`]).
-pub fn refine(
-    corr: &Correspondences,
-    k: &Intrinsics,
-    cam_from_world: &Isometry3<f64>,
-    options: &RefineOptions,
-    num_threads: Option<usize>,
-) -> Result<Estimate, RansacError> {
-    options.validate()?;
-    if let Some(n) = num_threads {
-        in_range("num_threads", n, 1, MAX_THREADS)?;
-    }
-    let start = Instant::now();
-    let mut estimate = in_pool(num_threads, || {
-        let packed = PackedScene::new(corr);
-        let refined = refine_pose(corr, &packed, k, cam_from_world, options);
-        let rounds = refined.as_ref().map_or(0, |r| r.rounds);
-        let pose = refined.map(|r| orthonormalized(&r.cam_from_world));
-        let mut estimate = Estimate::at(corr, k, pose, options.threshold_px);
-        estimate.stats.refine_iterations = rounds;
-        estimate
-    })?;
-    estimate.stats.time_ms = ms_since(start);
-    estimate.stats.refine_ms = estimate.stats.time_ms;
-    Ok(estimate)
-}
-
-struct Hypothesis {
-    rotation: Matrix3<f64>,
-    translation: Vector3<f64>,
-}
-
 fn run(corr: &Correspondences, k: &Intrinsics, options: &RansacOptions) -> Estimate {
     let mut stats = Stats::default();
     let start = Instant::now();
     let bearings = unit_bearings(corr, k);
-    let samples: Vec<(Option<Hypothesis>, usize)> = (0..options.hypotheses)
+    let samples: Vec<(Option<P3pPose>, usize)> = (0..options.hypotheses)
         .into_par_iter()
         .map(|i| sample_dispatch(corr, k, &bearings, options, i as u64))
         .collect();
@@ -273,7 +57,8 @@ fn run(corr: &Correspondences, k: &Intrinsics, options: &RansacOptions) -> Estim
         ))
     };
     let mut pose = ranked.first().map(|&(i, _)| to_pose(i));
-    let polished = options.refine_iters > 0 && options.local_optimization > 1 && ranked.len() > 1;
+    let polished =
+        options.refine.refine_iters > 0 && options.local_optimization > 1 && ranked.len() > 1;
     let start = Instant::now();
     if polished {
         // Minimal sets from quantised candidates are rough: the best raw score is not
@@ -281,7 +66,7 @@ fn run(corr: &Correspondences, k: &Intrinsics, options: &RansacOptions) -> Estim
         let leaders: Vec<(f64, Isometry3<f64>)> = ranked
             .par_iter()
             .take(options.local_optimization)
-            .map(|&(i, _)| coarse_refine(corr, &packed, k, &to_pose(i), options.threshold_px, 2))
+            .map(|&(i, _)| coarse_refine(corr, &packed, k, &to_pose(i), options.threshold_px(), 2))
             .collect();
         pose = leaders
             .iter()
@@ -290,10 +75,10 @@ fn run(corr: &Correspondences, k: &Intrinsics, options: &RansacOptions) -> Estim
     }
     stats.polish_ms = ms_since(start);
     let start = Instant::now();
-    if let Some(p) = pose.filter(|_| options.refine_iters > 0) {
-        let refine = options.refine_options();
+    if let Some(p) = pose.filter(|_| options.refine.refine_iters > 0) {
+        let refine = &options.refine;
         let centroid_rounds = if polished { 0 } else { refine.refine_iters / 4 };
-        let refined = refine_pose_after(corr, &packed, k, &p, &refine, centroid_rounds);
+        let refined = refine_pose_after(corr, &packed, k, &p, refine, centroid_rounds);
         stats.refine_iterations = refined.as_ref().map_or(0, |r| r.rounds);
         // Refinement never returns a pose scoring worse than its start; it returns none
         // only when the start has fewer than four inliers, and the start is kept then.
@@ -302,7 +87,7 @@ fn run(corr: &Correspondences, k: &Intrinsics, options: &RansacOptions) -> Estim
         }
     }
     stats.refine_ms = ms_since(start);
-    let mut estimate = Estimate::at(corr, k, pose, options.threshold_px);
+    let mut estimate = Estimate::at(corr, k, pose, options.threshold_px());
     estimate.stats = stats;
     estimate
 }
@@ -332,7 +117,7 @@ fn ranked_by_score(scores: &[Option<f64>]) -> Vec<(usize, f64)> {
 /// abandon hypotheses outside the overall top `local_optimization`, so the ranked leaders
 /// that local optimisation polishes are the same at any thread count.
 fn score_hypotheses(
-    samples: &[(Option<Hypothesis>, usize)],
+    samples: &[(Option<P3pPose>, usize)],
     packed: &PackedScene,
     k: &Intrinsics,
     options: &RansacOptions,
@@ -346,7 +131,13 @@ fn score_hypotheses(
             .par_iter()
             .map(|(h, _)| {
                 let h = h.as_ref()?;
-                packed.score(k, &h.rotation, &h.translation, options.threshold_px, bound)
+                packed.score(
+                    k,
+                    &h.rotation,
+                    &h.translation,
+                    options.threshold_px(),
+                    bound,
+                )
             })
             .collect();
         scores.extend(chunk_scores);
@@ -359,12 +150,6 @@ fn score_hypotheses(
     scores
 }
 
-fn orthonormalized(pose: &Isometry3<f64>) -> Isometry3<f64> {
-    let mut pose = *pose;
-    pose.rotation.renormalize();
-    pose
-}
-
 /// [`sample_hypothesis`] compiled for AVX2 where the CPU has it. Rust never contracts to
 /// FMA by itself and the math functions are the same, so both paths give identical bits.
 fn sample_dispatch(
@@ -373,7 +158,7 @@ fn sample_dispatch(
     bearings: &[Vector3<f64>],
     options: &RansacOptions,
     index: u64,
-) -> (Option<Hypothesis>, usize) {
+) -> (Option<P3pPose>, usize) {
     #[cfg(target_arch = "x86_64")]
     {
         #[target_feature(enable = "avx2,fma")]
@@ -383,7 +168,7 @@ fn sample_dispatch(
             bearings: &[Vector3<f64>],
             options: &RansacOptions,
             index: u64,
-        ) -> (Option<Hypothesis>, usize) {
+        ) -> (Option<P3pPose>, usize) {
             sample_hypothesis(corr, k, bearings, options, index)
         }
         if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
@@ -397,9 +182,9 @@ fn sample_dispatch(
 
 /// Draws minimal sets for hypothesis `index` until one passes the 4-point check: P3P on a
 /// random candidate of each of three pixels, the fourth pixel within τ through its best
-/// candidate, as the score takes it. Checking only a random one of its candidates passed a
-/// third as many sets per P3P solve (synthetic problems, q = 10: 36 against 100 of 256
-/// hypotheses at 100 tries), and P3P is most of the sampling time.
+/// candidate, as the score takes it: checking only a random one of its candidates passes
+/// far fewer sets per P3P solve (docs/measurements-rust.md), and P3P is most of the
+/// sampling time.
 /// Returns the pose (if any) and the number of sets drawn.
 #[inline(always)]
 fn sample_hypothesis(
@@ -408,11 +193,11 @@ fn sample_hypothesis(
     bearings: &[Vector3<f64>],
     options: &RansacOptions,
     index: u64,
-) -> (Option<Hypothesis>, usize) {
+) -> (Option<P3pPose>, usize) {
     let mut rng = ChaCha8Rng::seed_from_u64(options.seed);
     rng.set_stream(index);
     let n = corr.len();
-    let tau2 = options.threshold_px * options.threshold_px;
+    let tau2 = options.threshold_px() * options.threshold_px();
     for tries in 1..=options.max_sample_tries {
         let mut pick = [0usize; 4];
         for j in 0..4 {
@@ -462,7 +247,7 @@ fn sample_hypothesis(
                 *Rotation3::from_matrix_eps(&sol.rotation, 1e-12, 20, Rotation3::identity())
                     .matrix();
             return (
-                Some(Hypothesis {
+                Some(P3pPose {
                     rotation,
                     translation: sol.translation,
                 }),
@@ -476,7 +261,9 @@ fn sample_hypothesis(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::RefineOptions;
     use crate::synthetic::{SyntheticOptions, synthetic_problem};
+    use nalgebra::Matrix3;
 
     fn errors(found: &Isometry3<f64>, truth: &Isometry3<f64>) -> (f64, f64) {
         let centre = |p: &Isometry3<f64>| p.inverse().translation.vector;
@@ -493,7 +280,7 @@ mod tests {
         let k = problem.intrinsics();
         let options = RansacOptions::default();
         let bearings = unit_bearings(&corr, &k);
-        let samples: Vec<(Option<Hypothesis>, usize)> = (0..options.hypotheses)
+        let samples: Vec<(Option<P3pPose>, usize)> = (0..options.hypotheses)
             .map(|i| sample_dispatch(&corr, &k, &bearings, &options, i as u64))
             .collect();
         let packed = PackedScene::new(&corr);
@@ -519,8 +306,7 @@ mod tests {
 
     #[test]
     fn finds_the_pose_at_30_percent_inliers() {
-        // Measured over 200 seeds (tests/test_pnp.py): median 1.2 cm / 0.32°, 90th
-        // percentile 2.2 cm; 96.5 % within 5 cm / 1.5°.
+        // The accuracy over 200 seeds is in docs/measurements-rust.md.
         let mut close = 0;
         for seed in 0..10 {
             let problem = synthetic_problem(&SyntheticOptions {
@@ -561,7 +347,10 @@ mod tests {
                 &k,
                 &RansacOptions {
                     num_threads: Some(threads),
-                    refine_iters: 0,
+                    refine: RefineOptions {
+                        refine_iters: 0,
+                        ..Default::default()
+                    },
                     ..Default::default()
                 },
             )
@@ -666,7 +455,10 @@ mod tests {
                 ..d
             },
             RansacOptions {
-                refine_iters: 0,
+                refine: RefineOptions {
+                    refine_iters: 0,
+                    ..d.refine
+                },
                 ..d
             },
         ];
@@ -680,7 +472,7 @@ mod tests {
             assert_eq!(est.n_inliers, 50);
             assert!(est.best_candidate.iter().all(|&s| s == 0));
         }
-        let refined = refine(&corr, &k, &truth, &RefineOptions::default(), None).unwrap();
+        let refined = crate::refine(&corr, &k, &truth, &RefineOptions::default(), None).unwrap();
         assert!(pose_error(&refined.cam_from_world.unwrap(), &truth) < 1e-9);
         assert_eq!(refined.n_inliers, 50);
         // The reported case, one shared offset: the decoys are the true points moved
@@ -700,64 +492,6 @@ mod tests {
     }
 
     fn pose_error(a: &Isometry3<f64>, b: &Isometry3<f64>) -> f64 {
-        crate::refine::pose_change(a, b)
-    }
-
-    #[test]
-    fn rejects_bad_options_by_name() {
-        let arg = |o: RansacOptions| match o.validate().unwrap_err() {
-            RansacError::InvalidInput { arg, .. } => arg,
-        };
-        let d = RansacOptions::default();
-        assert_eq!(arg(RansacOptions { hypotheses: 0, ..d }), "hypotheses");
-        assert_eq!(
-            arg(RansacOptions {
-                threshold_px: 0.0,
-                ..d
-            }),
-            "threshold_px"
-        );
-        assert_eq!(
-            arg(RansacOptions {
-                threshold_px: f64::NAN,
-                ..d
-            }),
-            "threshold_px"
-        );
-        assert_eq!(
-            arg(RansacOptions {
-                num_threads: Some(0),
-                ..d
-            }),
-            "num_threads"
-        );
-        assert_eq!(
-            arg(RansacOptions {
-                max_sample_tries: 0,
-                ..d
-            }),
-            "max_sample_tries"
-        );
-        assert_eq!(
-            arg(RansacOptions {
-                hypotheses: MAX_HYPOTHESES + 1,
-                ..d
-            }),
-            "hypotheses"
-        );
-        assert_eq!(
-            arg(RansacOptions {
-                num_threads: Some(MAX_THREADS + 1),
-                ..d
-            }),
-            "num_threads"
-        );
-        assert_eq!(
-            arg(RansacOptions {
-                refine_iters: crate::refine::MAX_REFINE_ITERS + 1,
-                ..d
-            }),
-            "refine_iters"
-        );
+        crate::lm::pose_change(a, b)
     }
 }

@@ -36,6 +36,12 @@ pub fn from_ransac(e: ransac_core::RansacError) -> PyErr {
     }
 }
 
+pub fn from_bank(e: descriptor_bank::BankError) -> PyErr {
+    match e {
+        descriptor_bank::BankError::InvalidInput { arg, reason } => input_error(arg, reason),
+    }
+}
+
 pub fn from_kmeans(e: kmeans_tree::KmeansError) -> PyErr {
     use kmeans_tree::KmeansError;
     use pyo3::exceptions::{PyFileNotFoundError, PyOSError, PyPermissionError};
@@ -49,38 +55,4 @@ pub fn from_kmeans(e: kmeans_tree::KmeansError) -> PyErr {
             _ => PyOSError::new_err(message),
         },
     }
-}
-
-/// `_core.raise_core_error(core, variant)`: raises the exception a core error variant maps
-/// to, so tests can check the mapping of every variant from Python.
-#[pyfunction]
-fn raise_core_error(core: &str, variant: &str) -> PyResult<()> {
-    let err = match (core, variant) {
-        ("ransac_core", "InvalidInput") => {
-            from_ransac(ransac_core::RansacError::invalid("K", "is not invertible"))
-        }
-        ("kmeans_tree", "InvalidInput") => from_kmeans(kmeans_tree::KmeansError::invalid(
-            "points",
-            "row 3 is not finite",
-        )),
-        ("kmeans_tree", "BadFile") => from_kmeans(kmeans_tree::KmeansError::bad_file(
-            std::path::Path::new("tree.bin"),
-            "wrong magic bytes",
-        )),
-        ("kmeans_tree", "Io") => from_kmeans(kmeans_tree::KmeansError::io(
-            std::path::Path::new("tree.bin"),
-            &std::io::Error::from(std::io::ErrorKind::NotFound),
-        )),
-        _ => {
-            return Err(input_error(
-                "variant",
-                format!("unknown: {core}::{variant}"),
-            ));
-        }
-    };
-    Err(err)
-}
-
-pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
-    m.add_function(wrap_pyfunction!(raise_core_error, m)?)
 }

@@ -18,7 +18,6 @@ mod pnp;
 fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     camera::register(m)?;
-    errors::register(m)?;
     pnp::register(m)?;
     partition::register(m)?;
     matching::register(m)?;

@@ -1,12 +1,12 @@
 //! `srcloc.matching` glue: the most similar bank cell of each pixel's leaf.
 
+use descriptor_bank::LeafBank;
 use numpy::ndarray::Array1;
 use numpy::{IntoPyArray, PyReadonlyArray1, PyReadonlyArray2, PyUntypedArrayMethods};
 use pyo3::prelude::*;
-use ransac_core::LeafBank;
 
 use crate::arrays::as_contiguous;
-use crate::errors::{from_ransac, input_error};
+use crate::errors::{from_bank, input_error};
 
 /// The argument as a read-only contiguous array of `$ty`, or an error naming it.
 macro_rules! array {
@@ -57,7 +57,7 @@ fn match_in_leaves<'py>(
     let (q, l, b) = (query.as_slice()?, leaf.as_slice()?, bank.as_slice()?);
     let best = py
         .detach(|| LeafBank::new(b, &starts, c).and_then(|bank| bank.best_cells(q, l)))
-        .map_err(from_ransac)?;
+        .map_err(from_bank)?;
     let out: Array1<i64> = best.iter().map(|b| b.map_or(-1, |i| i as i64)).collect();
     Ok(out.into_pyarray(py).into_any())
 }

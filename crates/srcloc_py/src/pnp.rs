@@ -67,23 +67,22 @@ fn problem(
     Ok((corr, k))
 }
 
-/// An integer argument ≥ `min`; wrong types and out-of-range values are `InputError`s.
-fn int_arg(obj: &Bound<'_, PyAny>, min: u64, arg: &str) -> PyResult<u64> {
-    let value: i128 = obj
-        .extract()
-        .map_err(|_| input_error(arg, format!("must be an integer, got {obj}")))?;
-    if value < min as i128 || value > u64::MAX as i128 {
-        return Err(input_error(
+/// A Python integer as a `u64`, naming `arg` when it is not one: pyo3's own extraction
+/// raises TypeError/OverflowError without the argument's name, and srcloc promises an
+/// `InputError` that names it. Bounds are the cores' `validate()`'s job.
+fn int_arg(obj: &Bound<'_, PyAny>, arg: &str) -> PyResult<u64> {
+    obj.extract::<u64>().map_err(|_| {
+        input_error(
             arg,
-            format!("must be an integer in {min}..={}, got {value}", u64::MAX),
-        ));
-    }
-    Ok(value as u64)
+            format!("must be an integer in 0..={}, got {obj}", u64::MAX),
+        )
+    })
 }
 
-fn count_arg(obj: &Bound<'_, PyAny>, min: u64, arg: &str) -> PyResult<usize> {
-    // The cores bound counts far below usize::MAX; saturate and let them say so.
-    Ok(usize::try_from(int_arg(obj, min, arg)?).unwrap_or(usize::MAX))
+/// [`int_arg`] as a count: the cores bound counts far below `usize::MAX`, so saturating
+/// leaves them to say so.
+fn count_arg(obj: &Bound<'_, PyAny>, arg: &str) -> PyResult<usize> {
+    Ok(usize::try_from(int_arg(obj, arg)?).unwrap_or(usize::MAX))
 }
 
 fn float_arg(obj: &Bound<'_, PyAny>, arg: &str) -> PyResult<f64> {
@@ -94,8 +93,20 @@ fn float_arg(obj: &Bound<'_, PyAny>, arg: &str) -> PyResult<f64> {
 fn threads(num_threads: Option<&Bound<'_, PyAny>>) -> PyResult<Option<usize>> {
     num_threads
         .filter(|n| !n.is_none())
-        .map(|n| count_arg(n, 1, "num_threads"))
+        .map(|n| count_arg(n, "num_threads"))
         .transpose()
+}
+
+fn refine_options(
+    threshold_px: &Bound<'_, PyAny>,
+    refine_iters: &Bound<'_, PyAny>,
+    soft_px: &Bound<'_, PyAny>,
+) -> PyResult<RefineOptions> {
+    Ok(RefineOptions {
+        threshold_px: float_arg(threshold_px, "threshold_px")?,
+        refine_iters: count_arg(refine_iters, "refine_iters")?,
+        soft_px: float_arg(soft_px, "soft_px")?,
+    })
 }
 
 fn pose_array<'py>(py: Python<'py>, pose: &Isometry3<f64>) -> Bound<'py, PyAny> {
@@ -119,17 +130,31 @@ fn estimate_dict<'py>(py: Python<'py>, est: Estimate) -> PyResult<Bound<'py, PyD
         Array1::from(est.best_candidate).into_pyarray(py),
     )?;
     let stats = PyDict::new(py);
-    stats.set_item("hypotheses_scored", est.stats.hypotheses_scored)?;
-    stats.set_item("hypotheses_failed", est.stats.hypotheses_failed)?;
-    stats.set_item("samples_drawn", est.stats.samples_drawn)?;
-    stats.set_item("samples_rejected", est.stats.samples_rejected)?;
-    stats.set_item("refine_iterations", est.stats.refine_iterations)?;
-    stats.set_item("time_ms", est.stats.time_ms)?;
-    stats.set_item("sample_ms", est.stats.sample_ms)?;
-    stats.set_item("score_ms", est.stats.score_ms)?;
-    stats.set_item("polish_ms", est.stats.polish_ms)?;
-    stats.set_item("refine_ms", est.stats.refine_ms)?;
+    for (name, count) in est.stats.counts() {
+        stats.set_item(name, count)?;
+    }
+    for (name, ms) in est.stats.times_ms() {
+        stats.set_item(name, ms)?;
+    }
     out.set_item("stats", stats)?;
+    Ok(out)
+}
+
+/// `_core.ransac_defaults() -> dict`: `ransac_core::RansacOptions::default()` under the
+/// keyword names of `srcloc.pnp.ransac` (`num_threads` None: all cores), the one source of
+/// the defaults that `srcloc.pnp` and `LocalizeConfig` read.
+#[pyfunction]
+fn ransac_defaults(py: Python<'_>) -> PyResult<Bound<'_, PyDict>> {
+    let d = RansacOptions::default();
+    let out = PyDict::new(py);
+    out.set_item("hypotheses", d.hypotheses)?;
+    out.set_item("threshold_px", d.refine.threshold_px)?;
+    out.set_item("refine_iters", d.refine.refine_iters)?;
+    out.set_item("seed", d.seed)?;
+    out.set_item("num_threads", d.num_threads)?;
+    out.set_item("soft_px", d.refine.soft_px)?;
+    out.set_item("max_sample_tries", d.max_sample_tries)?;
+    out.set_item("local_optimization", d.local_optimization)?;
     Ok(out)
 }
 
@@ -153,16 +178,13 @@ fn pnp_ransac<'py>(
     local_optimization: &Bound<'py, PyAny>,
 ) -> PyResult<Bound<'py, PyDict>> {
     let options = RansacOptions {
-        hypotheses: count_arg(hypotheses, 1, "hypotheses")?,
-        threshold_px: float_arg(threshold_px, "threshold_px")?,
-        refine_iters: count_arg(refine_iters, 0, "refine_iters")?,
-        soft_px: float_arg(soft_px, "soft_px")?,
-        seed: int_arg(seed, 0, "seed")?,
-        max_sample_tries: count_arg(max_sample_tries, 1, "max_sample_tries")?,
-        local_optimization: count_arg(local_optimization, 0, "local_optimization")?,
+        hypotheses: count_arg(hypotheses, "hypotheses")?,
+        seed: int_arg(seed, "seed")?,
+        max_sample_tries: count_arg(max_sample_tries, "max_sample_tries")?,
+        local_optimization: count_arg(local_optimization, "local_optimization")?,
         num_threads: threads(num_threads)?,
+        refine: refine_options(threshold_px, refine_iters, soft_px)?,
     };
-    options.validate().map_err(from_ransac)?;
     let (corr, k) = problem(py, pixels_N2, candidates, K_33)?;
     let est = py
         .detach(|| ransac_core::ransac(&corr, &k, &options))
@@ -186,12 +208,7 @@ fn pnp_refine<'py>(
     soft_px: &Bound<'py, PyAny>,
     num_threads: Option<&Bound<'py, PyAny>>,
 ) -> PyResult<Bound<'py, PyDict>> {
-    let options = RefineOptions {
-        threshold_px: float_arg(threshold_px, "threshold_px")?,
-        refine_iters: count_arg(refine_iters, 0, "refine_iters")?,
-        soft_px: float_arg(soft_px, "soft_px")?,
-    };
-    options.validate().map_err(from_ransac)?;
+    let options = refine_options(threshold_px, refine_iters, soft_px)?;
     let num_threads = threads(num_threads)?;
     let init = isometry(py, cam_from_world, "cam_from_world")?;
     let (corr, k) = problem(py, pixels_N2, candidates, K_33)?;
@@ -213,10 +230,10 @@ fn pnp_synthetic_problem<'py>(
     noise_px: &Bound<'py, PyAny>,
 ) -> PyResult<Bound<'py, PyDict>> {
     let options = SyntheticOptions {
-        seed: int_arg(seed, 0, "seed")?,
+        seed: int_arg(seed, "seed")?,
         inlier_ratio: float_arg(inlier_ratio, "inlier_ratio")?,
-        q: count_arg(q, 1, "q")?,
-        scene_seed: int_arg(scene_seed, 0, "scene_seed")?,
+        q: count_arg(q, "q")?,
+        scene_seed: int_arg(scene_seed, "scene_seed")?,
         noise_px: float_arg(noise_px, "noise_px")?,
     };
     let p = py
@@ -238,6 +255,7 @@ fn pnp_synthetic_problem<'py>(
 }
 
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add_function(wrap_pyfunction!(ransac_defaults, m)?)?;
     m.add_function(wrap_pyfunction!(pnp_ransac, m)?)?;
     m.add_function(wrap_pyfunction!(pnp_refine, m)?)?;
     m.add_function(wrap_pyfunction!(pnp_synthetic_problem, m)?)

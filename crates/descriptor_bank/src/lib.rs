@@ -1,4 +1,4 @@
-//! Descriptor matching restricted to a pixel's predicted leaf.
+//! Descriptor matching restricted to a pixel's predicted leaf (`srcloc.matching`).
 //!
 //! A leaf's K-Means centres place a pixel's 3D point only to within the leaf. The mapping
 //! frames' grid cells carry exact 3D points and descriptors; grouped by leaf, each query
@@ -6,9 +6,32 @@
 //! correspondences of a final refinement. The bank rows are unit length, so the largest dot
 //! product is the largest cosine whatever the query's scale.
 
-use rayon::prelude::*;
+#![warn(missing_docs)]
 
-use crate::RansacError;
+use rayon::prelude::*;
+use thiserror::Error;
+
+/// Everything that can go wrong in `descriptor_bank`.
+#[derive(Debug, Clone, PartialEq, Error)]
+pub enum BankError {
+    /// An argument is malformed; `arg` names it as the public API spells it.
+    #[error("{arg}: {reason}")]
+    InvalidInput {
+        /// The argument, as the public API spells it.
+        arg: &'static str,
+        /// What is wrong with it.
+        reason: String,
+    },
+}
+
+impl BankError {
+    fn invalid(arg: &'static str, reason: impl Into<String>) -> Self {
+        BankError::InvalidInput {
+            arg,
+            reason: reason.into(),
+        }
+    }
+}
 
 /// The cells of a descriptor bank, sorted by leaf.
 #[derive(Debug, Clone, Copy)]
@@ -25,9 +48,9 @@ impl<'a> LeafBank<'a> {
         descriptors: &'a [f32],
         leaf_starts: &'a [usize],
         channels: usize,
-    ) -> Result<Self, RansacError> {
+    ) -> Result<Self, BankError> {
         if channels == 0 || descriptors.len() % channels != 0 {
-            return Err(RansacError::invalid(
+            return Err(BankError::invalid(
                 "bank_descriptors",
                 format!(
                     "{} values do not make rows of {channels} channels",
@@ -40,7 +63,7 @@ impl<'a> LeafBank<'a> {
             || leaf_starts.last() != Some(&m)
             || leaf_starts.windows(2).any(|w| w[0] > w[1])
         {
-            return Err(RansacError::invalid(
+            return Err(BankError::invalid(
                 "leaf_starts",
                 format!("must run from 0 to the {m} bank cells without decreasing"),
             ));
@@ -63,10 +86,10 @@ impl<'a> LeafBank<'a> {
         &self,
         queries: &[f32],
         leaves: &[i64],
-    ) -> Result<Vec<Option<usize>>, RansacError> {
+    ) -> Result<Vec<Option<usize>>, BankError> {
         let c = self.channels;
         if queries.len() != leaves.len() * c {
-            return Err(RansacError::invalid(
+            return Err(BankError::invalid(
                 "query",
                 format!(
                     "{} values are not {} rows of {c} channels",
@@ -76,7 +99,7 @@ impl<'a> LeafBank<'a> {
             ));
         }
         if let Some(&bad) = leaves.iter().find(|&&l| l >= self.n_leaves() as i64) {
-            return Err(RansacError::invalid(
+            return Err(BankError::invalid(
                 "leaf",
                 format!("{bad} is not below the bank's {} leaves", self.n_leaves()),
             ));
@@ -161,7 +184,7 @@ mod tests {
     #[test]
     fn malformed_input_names_its_argument() {
         let bank = [0f32; 12];
-        let err = |r: Result<LeafBank, RansacError>| r.unwrap_err().to_string();
+        let err = |r: Result<LeafBank, BankError>| r.unwrap_err().to_string();
         assert!(err(LeafBank::new(&bank, &[0, 2, 3], 5)).starts_with("bank_descriptors"));
         assert!(err(LeafBank::new(&bank, &[0, 2, 1, 3], 4)).starts_with("leaf_starts"));
         assert!(err(LeafBank::new(&bank, &[0, 2], 4)).starts_with("leaf_starts"));

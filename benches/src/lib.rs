@@ -1,1 +1,0 @@
-//! Shared problem generators for the Criterion benches.
