@@ -278,6 +278,21 @@ def test_save_load_round_trip_is_exact(tmp_path):
     assert path.read_bytes() == (tmp_path / "scene.tree").read_bytes()
 
 
+def test_bytes_are_the_file_format(tmp_path):
+    tree = PartitionTree.build(gaussian_blobs(2_000, 5), branching=(4, 4), leaf_centers=3)
+    path = tmp_path / "scene.tree"
+    tree.save(path)
+    data = tree.to_bytes()
+    assert isinstance(data, bytes) and data == path.read_bytes()
+    loaded = PartitionTree.from_bytes(data)
+    assert loaded.to_bytes() == data
+    np.testing.assert_array_equal(loaded.leaf_candidates, tree.leaf_candidates)
+    with pytest.raises(srcloc.ModelFileError, match="checksum"):
+        PartitionTree.from_bytes(data[:-1] + bytes([data[-1] ^ 1]))
+    with pytest.raises(srcloc.ModelFileError, match="magic"):
+        PartitionTree.from_bytes(b"")
+
+
 @pytest.mark.parametrize(
     ("corrupt", "message"),
     [

@@ -87,6 +87,16 @@ class PartitionTree:
         """Writes the tree (versioned little-endian binary with a checksum) atomically."""
         self._core.save(os.fspath(path))
 
+    def to_bytes(self) -> bytes:
+        """The bytes :meth:`save` writes, for containers that embed the tree (a model file)."""
+        return self._core.to_bytes()
+
+    @classmethod
+    def from_bytes(cls, data: bytes) -> PartitionTree:
+        """Parses :meth:`to_bytes` output or a tree file's contents; bad bytes raise
+        :class:`srcloc.ModelFileError` saying why."""
+        return cls(_core.PartitionTree.from_bytes(bytes(data)))
+
     @property
     def branching(self) -> tuple[int, ...]:
         return tuple(self._core.branching)

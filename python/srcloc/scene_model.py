@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import io
 import os
-import tempfile
 import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -73,13 +72,7 @@ class SceneModel:
         """The :class:`srcloc.partition.PartitionTree` (deserialised from ``tree_bytes``)."""
         from srcloc.partition import PartitionTree
 
-        fd, tmp = tempfile.mkstemp(suffix=".tree")
-        try:
-            with os.fdopen(fd, "wb") as f:
-                f.write(self.tree_bytes)
-            return PartitionTree.load(tmp)
-        finally:
-            os.unlink(tmp)
+        return PartitionTree.from_bytes(self.tree_bytes)
 
     def extractor(self, weights_path: str | Path | None = None):
         """Build the extractor this model was trained on; refuse weights with another digest."""

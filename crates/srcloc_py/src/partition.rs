@@ -7,9 +7,10 @@ use kmeans_tree::{BuildOptions, Point};
 use numpy::ndarray::{Array1, Array2, Array3, ArrayD, IxDyn};
 use numpy::{IntoPyArray, PyArray1, PyArray2, PyArray3, PyArrayDyn, PyReadonlyArray1};
 use pyo3::prelude::*;
+use pyo3::types::PyBytes;
 
 use crate::arrays::{as_f64_array, rows};
-use crate::errors::{from_kmeans, input_error};
+use crate::errors::{from_kmeans, input_error, model_file_error};
 
 #[pyclass(frozen, module = "srcloc._core", name = "PartitionTree")]
 pub struct PyPartitionTree {
@@ -76,6 +77,19 @@ impl PyPartitionTree {
 
     fn save(&self, py: Python<'_>, path: PathBuf) -> PyResult<()> {
         py.detach(|| self.tree.save(&path)).map_err(from_kmeans)
+    }
+
+    /// The bytes `save` writes (the same format), for containers that embed the tree.
+    fn to_bytes<'py>(&self, py: Python<'py>) -> Bound<'py, PyBytes> {
+        PyBytes::new(py, &self.tree.to_bytes())
+    }
+
+    /// Parses bytes from `to_bytes` or a tree file; `ModelFileError` says what is wrong.
+    #[staticmethod]
+    fn from_bytes(data: &[u8]) -> PyResult<Self> {
+        let tree = kmeans_tree::PartitionTree::from_bytes(data)
+            .map_err(|reason| model_file_error(format!("partition tree bytes: {reason}")))?;
+        Ok(Self { tree })
     }
 
     #[getter]
