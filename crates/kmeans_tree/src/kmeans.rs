@@ -1,12 +1,14 @@
-//! Weighted flat K-Means of one tree node: greedy k-means++ seeding, then Lloyd iterations.
+//! Weighted flat K-Means of one tree node: greedy k-means++ seeding ([`crate::seeding`]),
+//! then Lloyd iterations.
 //!
 //! Every reduction over points is formed per fixed chunk of [`CHUNK`] points and the chunk
 //! results are added in chunk order, so a clustering does not depend on how rayon spreads
 //! the chunks over threads.
 
-use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
+
+use crate::seeding::kmeans_pp;
 
 pub type Point = [f64; 3];
 
@@ -169,38 +171,12 @@ fn nearest2_among(p: &Point, soa: &Soa, candidates: &[u32]) -> (u32, f64, f64) {
 }
 
 #[inline]
-fn weight(weights: Option<&[f64]>, i: usize) -> f64 {
+pub(crate) fn weight(weights: Option<&[f64]>, i: usize) -> f64 {
     weights.map_or(1.0, |w| w[i])
 }
 
-/// Draws an index with probability proportional to `contrib(i)`, given the per-block sums
-/// of `contrib` and their total. Only an index with a positive contribution is returned.
-fn sample(
-    contrib: impl Fn(usize) -> f64,
-    block_sums: &[f64],
-    total: f64,
-    n: usize,
-    rng: &mut ChaCha8Rng,
-) -> usize {
-    let mut r = rng.random::<f64>() * total;
-    for (b, &s) in block_sums.iter().enumerate() {
-        if r < s {
-            let mut acc = 0.0;
-            for i in b * BLOCK..((b + 1) * BLOCK).min(n) {
-                acc += contrib(i);
-                if acc > r && contrib(i) > 0.0 {
-                    return i;
-                }
-            }
-        }
-        r -= s;
-    }
-    // Rounding left `r` past the end: take the last index that can be drawn at all.
-    (0..n).rev().find(|&i| contrib(i) > 0.0).unwrap_or(0)
-}
-
 /// Bounding box of a block of points.
-fn bounding_box(block: &[Point]) -> (Point, Point) {
+pub(crate) fn bounding_box(block: &[Point]) -> (Point, Point) {
     let mut lo = [f64::INFINITY; 3];
     let mut hi = [f64::NEG_INFINITY; 3];
     for p in block {
@@ -214,117 +190,13 @@ fn bounding_box(block: &[Point]) -> (Point, Point) {
 
 /// Squared distance from `p` to the box (0 inside).
 #[inline]
-fn box_dist2(p: &Point, (lo, hi): &(Point, Point)) -> f64 {
+pub(crate) fn box_dist2(p: &Point, (lo, hi): &(Point, Point)) -> f64 {
     (0..3)
         .map(|a| {
             let gap = (lo[a] - p[a]).max(p[a] - hi[a]).max(0.0);
             gap * gap
         })
         .sum()
-}
-
-/// Fills `out` (one row of `width` values per block) with `f(block, row)`, in parallel for
-/// many blocks when `parallel`.
-fn per_block(out: &mut [f64], width: usize, parallel: bool, f: impl Fn(usize, &mut [f64]) + Sync) {
-    if !parallel || out.len() <= 64 * width {
-        out.chunks_mut(width)
-            .enumerate()
-            .for_each(|(b, row)| f(b, row));
-    } else {
-        out.par_chunks_mut(width)
-            .with_min_len(64)
-            .enumerate()
-            .for_each(|(b, row)| f(b, row));
-    }
-}
-
-/// Greedy k-means++ (as scikit-learn: 2 + ⌊ln k⌋ candidates per centre, the one that lowers
-/// the potential most wins). Stops early when every point sits on a centre, so duplicate
-/// points give fewer, always distinct, centres. A block of points whose bounding box is
-/// farther from a candidate than all its points are from their closest centre keeps its
-/// potential without a distance computation.
-fn kmeans_pp(
-    points: &[Point],
-    weights: Option<&[f64]>,
-    k: usize,
-    parallel: bool,
-    rng: &mut ChaCha8Rng,
-) -> Vec<Point> {
-    let n = points.len();
-    let n_blocks = n.div_ceil(BLOCK);
-    let range = |b: usize| b * BLOCK..((b + 1) * BLOCK).min(n);
-    let boxes: Vec<(Point, Point)> = (0..n_blocks)
-        .map(|b| bounding_box(&points[range(b)]))
-        .collect();
-    let trials = 2 + (k as f64).ln().floor() as usize;
-    let weight_sums: Vec<f64> = (0..n_blocks)
-        .map(|b| range(b).map(|i| weight(weights, i)).sum())
-        .collect();
-    let total_weight: f64 = weight_sums.iter().sum();
-    let first = sample(|i| weight(weights, i), &weight_sums, total_weight, n, rng);
-    let mut centres = vec![points[first]];
-    let mut closest: Vec<f64> = points.iter().map(|p| dist2(p, &points[first])).collect();
-    // Per block: potential (sum of weight × closest) and the largest `closest`.
-    let mut block_pot = vec![0.0; n_blocks];
-    let mut block_max = vec![0.0; n_blocks];
-    for b in 0..n_blocks {
-        block_pot[b] = range(b).map(|i| weight(weights, i) * closest[i]).sum();
-        block_max[b] = range(b).map(|i| closest[i]).fold(0.0, f64::max);
-    }
-    let mut trial_pot = vec![0.0; n_blocks * trials];
-    while centres.len() < k {
-        let pot: f64 = block_pot.iter().sum();
-        if pot <= 0.0 {
-            break;
-        }
-        let candidates: Vec<Point> = (0..trials)
-            .map(|_| points[sample(|i| weight(weights, i) * closest[i], &block_pot, pot, n, rng)])
-            .collect();
-        per_block(&mut trial_pot, trials, parallel, |b, row| {
-            for (t, cand) in candidates.iter().enumerate() {
-                row[t] = if box_dist2(cand, &boxes[b]) >= block_max[b] {
-                    block_pot[b]
-                } else {
-                    range(b)
-                        .map(|i| weight(weights, i) * closest[i].min(dist2(&points[i], cand)))
-                        .sum()
-                };
-            }
-        });
-        let totals: Vec<f64> = (0..trials)
-            .map(|t| trial_pot.chunks(trials).map(|row| row[t]).sum())
-            .collect();
-        let best = (0..trials).fold(0, |b, t| if totals[t] < totals[b] { t } else { b });
-        let chosen = candidates[best];
-        for b in 0..n_blocks {
-            block_pot[b] = trial_pot[b * trials + best];
-        }
-        let update = |(b, (closest, max)): (usize, (&mut [f64], &mut f64))| {
-            if box_dist2(&chosen, &boxes[b]) < *max {
-                let start = b * BLOCK;
-                for (o, d) in closest.iter_mut().enumerate() {
-                    *d = d.min(dist2(&points[start + o], &chosen));
-                }
-                *max = closest.iter().copied().fold(0.0, f64::max);
-            }
-        };
-        if parallel {
-            closest
-                .par_chunks_mut(BLOCK)
-                .zip(block_max.par_iter_mut())
-                .enumerate()
-                .with_min_len(64)
-                .for_each(update);
-        } else {
-            closest
-                .chunks_mut(BLOCK)
-                .zip(block_max.iter_mut())
-                .enumerate()
-                .for_each(update);
-        }
-        centres.push(chosen);
-    }
-    centres
 }
 
 /// Per-chunk result of an assignment step: weighted coordinate sums and weight per centre.
@@ -604,7 +476,7 @@ fn compact(centres: Vec<Point>, mut labels: Vec<u32>, inertia: f64) -> Clusterin
 #[cfg(test)]
 mod tests {
     use super::*;
-    use rand::SeedableRng;
+    use rand::{Rng, SeedableRng};
 
     const STOP: StopRule = StopRule {
         max_iter: 100,

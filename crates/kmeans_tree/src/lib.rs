@@ -43,6 +43,7 @@
 mod error;
 mod io;
 mod kmeans;
+mod seeding;
 mod tree;
 mod voxel;
 

@@ -489,10 +489,10 @@ impl PartitionTree {
 
     /// Slot of `p` at every level, descending to the nearest child at each level.
     ///
-    /// A plain scan of the (SoA) children: measured here on 300k queries, a kiddo
-    /// `ImmutableKdTree` is no faster up to k = 64 centres (190 vs 178 ns/query, scalar scan)
-    /// and a scan keeps numpy's first-index tie-break; kiddo wins from k ≈ 256 (278 vs 767
-    /// ns) and by 32× over 4096 leaf centres, so `leaf_of(exact)` uses it.
+    /// A plain scan of the (SoA) children: for the few tens of children of a node a kiddo
+    /// `ImmutableKdTree` is no faster, and a scan keeps numpy's first-index tie-break; over
+    /// all leaf centres kiddo wins by far, so `leaf_of(exact)` uses it (the crossover:
+    /// docs/measurements-rust.md).
     #[inline]
     fn descend(&self, p: &Point, mut visit: impl FnMut(usize, u32)) -> usize {
         let mut slot = 0usize;

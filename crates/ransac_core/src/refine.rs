@@ -219,9 +219,9 @@ fn select_targets(
     let screen = (tau2 * (1.0 + 1e-3) + 1e-2) as f32;
     points.clear();
     pixels.clear();
-    // After the screen this is ~10 µs of work, so it runs on this thread: a parallel join
-    // per round costs more than it saves, and on a shared host it can stall on a
-    // descheduled worker (docs/measurements-rust.md).
+    // After the screen this is little work, so it runs on this thread: a parallel join per
+    // round costs more than it saves, and on a shared host it can stall on a descheduled
+    // worker (docs/measurements-rust.md).
     let mut e2s = [0.0; MAX_CANDIDATES];
     for (i, &screened) in packed.min_errors2(k, pose).iter().enumerate() {
         if screened >= screen {
@@ -251,8 +251,9 @@ fn select_targets(
                 let cutoff = e2_min + 60.0 * sigma * sigma;
                 for (x, e2) in cands.iter().zip(&e2s) {
                     if *e2 < cutoff {
-                        // The scores' f32 exp: libm's was a fifth of a refinement
-                        // round (perf), and a weight needs nowhere near its last bit.
+                        // The scores' f32 exp: libm's is slow here (a large share of a
+                        // round, docs/measurements-rust.md), and a weight needs nowhere
+                        // near its last bit.
                         let w = exp_clamped((-(e2 - e2_min) / (2.0 * sigma * sigma)) as f32);
                         let w = f64::from(w);
                         sum += Vector3::from(*x) * w;
