@@ -6,13 +6,13 @@ use std::path::Path;
 fn checked_in_header_is_current() {
     let dir = Path::new(env!("CARGO_MANIFEST_DIR"));
     let config = cbindgen::Config::from_file(dir.join("cbindgen.toml")).expect("cbindgen.toml");
-    // The source files one by one: no `cargo metadata` run, so the test works offline and
-    // fast. The order is that of the header's sections.
-    let mut builder = cbindgen::Builder::new().with_config(config);
-    for file in ["lib.rs", "ransac.rs", "partition.rs"] {
-        builder = builder.with_src(dir.join("src").join(file));
-    }
-    let bindings = builder.generate().expect("cbindgen parses src/");
+    // From the crate root, whose `mod` items cbindgen follows: no `cargo metadata` run, so
+    // the test works offline and fast.
+    let bindings = cbindgen::Builder::new()
+        .with_config(config)
+        .with_src(dir.join("src/lib.rs"))
+        .generate()
+        .expect("cbindgen parses src/");
     let mut generated = Vec::new();
     bindings.write(&mut generated);
     let path = dir.join("include/srcloc.h");
