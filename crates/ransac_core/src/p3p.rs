@@ -359,6 +359,19 @@ mod tests {
         [Vector3<f64>; 3],
     );
 
+    /// The largest entry error of the solution closest to the true (r, t).
+    fn closest(sols: &P3pSolutions, r: &Matrix3<f64>, t: &Vector3<f64>) -> f64 {
+        sols.as_slice()
+            .iter()
+            .map(|s| {
+                (s.rotation - r)
+                    .abs()
+                    .max()
+                    .max((s.translation - t).abs().max())
+            })
+            .fold(f64::INFINITY, f64::min)
+    }
+
     fn random_problem(rng: &mut ChaCha8Rng) -> Problem {
         let axis = Unit::new_normalize(Vector3::new(
             rng.random_range(-1.0..1.0),
@@ -394,16 +407,7 @@ mod tests {
             let (r, t, bearings, points) = random_problem(&mut rng);
             let sols = p3p(&bearings, &points);
             assert!(!sols.is_empty() && sols.len() <= 4);
-            let best = sols
-                .as_slice()
-                .iter()
-                .map(|s| {
-                    (s.rotation - r)
-                        .abs()
-                        .max()
-                        .max((s.translation - t).abs().max())
-                })
-                .fold(f64::INFINITY, f64::min);
+            let best = closest(&sols, &r, &t);
             assert!(best < 1e-9, "closest solution is off by {best:e}");
             for s in sols.as_slice() {
                 for i in 0..3 {
@@ -421,16 +425,7 @@ mod tests {
         let mut worst = Vec::new();
         for _ in 0..2000 {
             let (r, t, bearings, points) = random_problem(&mut rng);
-            let best = p3p_with(&bearings, &points, false)
-                .as_slice()
-                .iter()
-                .map(|s| {
-                    (s.rotation - r)
-                        .abs()
-                        .max()
-                        .max((s.translation - t).abs().max())
-                })
-                .fold(f64::INFINITY, f64::min);
+            let best = closest(&p3p_with(&bearings, &points, false), &r, &t);
             worst.push(best);
         }
         worst.sort_by(f64::total_cmp);

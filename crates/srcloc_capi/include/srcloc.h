@@ -107,32 +107,34 @@ typedef struct {
   double score;
   // Pixel rows given (the length of [`srcloc_estimate_inliers`]' output).
   size_t n_rows;
-  // Hypotheses that passed the 4-point check and were scored.
+  // The counters of `ransac_core::Stats` (crates/ransac_core/src/estimate.rs), where
+  // each is defined, and its `time_ms` (milliseconds).
   size_t hypotheses_scored;
-  // Hypotheses given up after `max_sample_tries` failing minimal sets.
+  // See `hypotheses_scored`.
   size_t hypotheses_failed;
-  // Minimal sets drawn in all.
+  // See `hypotheses_scored`.
   size_t samples_drawn;
-  // Minimal sets rejected.
+  // See `hypotheses_scored`.
   size_t samples_rejected;
-  // Refinement rounds run.
+  // See `hypotheses_scored`.
   size_t refine_iterations;
-  // Wall time of the call in milliseconds.
+  // See `hypotheses_scored`.
   double time_ms;
 } SrclocEstimateSummary;
 
 // Where an estimate's time went, filled by [`srcloc_estimate_stage_times`]. A struct of
 // its own, so that [`SrclocEstimateSummary`]'s layout stays as version 1 defined it.
 typedef struct {
-  // Wall time of the call in milliseconds (the summary's `time_ms`).
+  // The wall times in milliseconds of `ransac_core::Stats`, where each is defined
+  // (the stages other than `refine_ms` are 0 for [`srcloc_refine`]).
   double time_ms;
-  // Of which: drawing minimal sets and solving P3P (0 for [`srcloc_refine`]).
+  // See `time_ms`.
   double sample_ms;
-  // Scoring the hypotheses (0 for [`srcloc_refine`]).
+  // See `time_ms`.
   double score_ms;
-  // Polishing the leading hypotheses (0 for [`srcloc_refine`]).
+  // See `time_ms`.
   double polish_ms;
-  // Refining the winner.
+  // See `time_ms`.
   double refine_ms;
 } SrclocStageTimes;
 

@@ -206,6 +206,19 @@ pub(crate) unsafe fn free_handle<H>(ptr: *mut H) {
     }
 }
 
+/// The options at `ptr`, or `default` for a null pointer (how C callers ask for the
+/// defaults).
+///
+/// # Safety
+/// `ptr` must be null or point to a readable `T`.
+pub(crate) unsafe fn options_or<T: Copy>(ptr: *const T, default: T) -> Result<T, Failure> {
+    if ptr.is_null() {
+        return Ok(default);
+    }
+    // SAFETY: the caller's contract.
+    Ok(unsafe { input(ptr, 1, "options") }?[0])
+}
+
 /// A NUL-terminated UTF-8 path.
 pub(crate) fn path_arg<'a>(path: *const c_char) -> Result<&'a Path, Failure> {
     non_null(path, "path")?;

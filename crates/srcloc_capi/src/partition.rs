@@ -6,8 +6,8 @@ use std::ffi::c_char;
 use kmeans_tree::{BuildOptions, PartitionTree};
 
 use crate::ffi::{
-    Failure, check_len, clear_out, free_handle, guard, hand_out, handle_ref, input, output,
-    path_arg, rows_of,
+    Failure, check_len, clear_out, free_handle, guard, hand_out, handle_ref, input, options_or,
+    output, path_arg, rows_of,
 };
 use crate::{SRCLOC_MAX_LEVELS, SrclocStatus};
 
@@ -64,21 +64,38 @@ pub unsafe extern "C" fn srcloc_build_options_default(
     guard(|| {
         // SAFETY: the caller's contract.
         let out = unsafe { output(options, 1, "options") }?;
-        let d = BuildOptions::default();
+        out[0] = BuildOptions::default().into();
+        Ok(())
+    })
+}
+
+impl From<BuildOptions> for SrclocBuildOptions {
+    /// Keeps at most [`SRCLOC_MAX_LEVELS`] levels: used for the defaults, which have two.
+    fn from(d: BuildOptions) -> Self {
         let mut branching = [0; SRCLOC_MAX_LEVELS];
-        branching[..d.branching.len()].copy_from_slice(&d.branching);
-        out[0] = SrclocBuildOptions {
+        let n_levels = d.branching.len().min(SRCLOC_MAX_LEVELS);
+        branching[..n_levels].copy_from_slice(&d.branching[..n_levels]);
+        Self {
             branching,
-            n_levels: d.branching.len(),
+            n_levels,
             leaf_centers: d.leaf_centers,
             seed: d.seed,
             voxel_m: d.voxel_m.unwrap_or(0.0),
             max_iter: d.max_iter,
             tol: d.tol,
             num_threads: d.num_threads.unwrap_or(0),
-        };
-        Ok(())
-    })
+        }
+    }
+}
+
+/// `points_len / 3` world points at `points`.
+///
+/// # Safety
+/// `points` must be null or point to `points_len` readable doubles.
+unsafe fn points_arg(points: *const f64, points_len: usize) -> Result<Vec<[f64; 3]>, Failure> {
+    // SAFETY: the caller's contract.
+    let flat = unsafe { input(points, points_len, "points") }?;
+    rows_of::<3>(flat, "points_len", "points are P x 3")
 }
 
 /// The core options of `o` (`n_levels` bounds the branching array).
@@ -119,18 +136,11 @@ pub unsafe extern "C" fn srcloc_partition_build(
     guard(|| {
         // SAFETY: the caller's contract.
         unsafe { clear_out(out_tree, "out_tree") }?;
-        let options = if options.is_null() {
-            BuildOptions::default()
-        } else {
-            // SAFETY: the caller's contract.
-            build_options(unsafe { input(options, 1, "options") }?[0])?
-        };
+        let default = BuildOptions::default().into();
         // SAFETY: the caller's contract.
-        let points = rows_of::<3>(
-            unsafe { input(points, points_len, "points") }?,
-            "points_len",
-            "points are P x 3",
-        )?;
+        let options = build_options(unsafe { options_or(options, default) }?)?;
+        // SAFETY: the caller's contract.
+        let points = unsafe { points_arg(points, points_len) }?;
         let weights = if weights.is_null() {
             None
         } else {
@@ -244,11 +254,7 @@ pub unsafe extern "C" fn srcloc_partition_leaf_of(
     guard(|| {
         // SAFETY: the caller's contract (all three).
         let tree = unsafe { tree_ref(tree) }?;
-        let points = rows_of::<3>(
-            unsafe { input(points, points_len, "points") }?,
-            "points_len",
-            "points are P x 3",
-        )?;
+        let points = unsafe { points_arg(points, points_len) }?;
         let out = unsafe { output(leaf_ids, leaf_ids_len, "leaf_ids") }?;
         check_len("leaf_ids_len", leaf_ids_len, points.len(), "one per point")?;
         for (o, id) in out.iter_mut().zip(tree.leaf_of(&points, exact != 0)?) {
@@ -274,11 +280,7 @@ pub unsafe extern "C" fn srcloc_partition_path_of(
     guard(|| {
         // SAFETY: the caller's contract (all three).
         let tree = unsafe { tree_ref(tree) }?;
-        let points = rows_of::<3>(
-            unsafe { input(points, points_len, "points") }?,
-            "points_len",
-            "points are P x 3",
-        )?;
+        let points = unsafe { points_arg(points, points_len) }?;
         let out = unsafe { output(path, path_len, "path") }?;
         check_len(
             "path_len",

@@ -6,7 +6,8 @@ use ransac_core::{Correspondences, Estimate, Intrinsics, RansacOptions, RefineOp
 
 use crate::SrclocStatus;
 use crate::ffi::{
-    Failure, check_len, clear_out, free_handle, guard, hand_out, handle_ref, input, output, rows_of,
+    Failure, check_len, clear_out, free_handle, guard, hand_out, handle_ref, input, options_or,
+    output, rows_of,
 };
 
 /// Options of [`srcloc_ransac`]; fill with [`srcloc_ransac_options_default`]. The fields
@@ -122,17 +123,18 @@ pub struct SrclocEstimateSummary {
     pub score: f64,
     /// Pixel rows given (the length of [`srcloc_estimate_inliers`]' output).
     pub n_rows: usize,
-    /// Hypotheses that passed the 4-point check and were scored.
+    /// The counters of `ransac_core::Stats` (crates/ransac_core/src/estimate.rs), where
+    /// each is defined, and its `time_ms` (milliseconds).
     pub hypotheses_scored: usize,
-    /// Hypotheses given up after `max_sample_tries` failing minimal sets.
+    /// See `hypotheses_scored`.
     pub hypotheses_failed: usize,
-    /// Minimal sets drawn in all.
+    /// See `hypotheses_scored`.
     pub samples_drawn: usize,
-    /// Minimal sets rejected.
+    /// See `hypotheses_scored`.
     pub samples_rejected: usize,
-    /// Refinement rounds run.
+    /// See `hypotheses_scored`.
     pub refine_iterations: usize,
-    /// Wall time of the call in milliseconds.
+    /// See `hypotheses_scored`.
     pub time_ms: f64,
 }
 
@@ -141,15 +143,16 @@ pub struct SrclocEstimateSummary {
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct SrclocStageTimes {
-    /// Wall time of the call in milliseconds (the summary's `time_ms`).
+    /// The wall times in milliseconds of `ransac_core::Stats`, where each is defined
+    /// (the stages other than `refine_ms` are 0 for [`srcloc_refine`]).
     pub time_ms: f64,
-    /// Of which: drawing minimal sets and solving P3P (0 for [`srcloc_refine`]).
+    /// See `time_ms`.
     pub sample_ms: f64,
-    /// Scoring the hypotheses (0 for [`srcloc_refine`]).
+    /// See `time_ms`.
     pub score_ms: f64,
-    /// Polishing the leading hypotheses (0 for [`srcloc_refine`]).
+    /// See `time_ms`.
     pub polish_ms: f64,
-    /// Refining the winner.
+    /// See `time_ms`.
     pub refine_ms: f64,
 }
 
@@ -246,12 +249,9 @@ pub unsafe extern "C" fn srcloc_ransac(
     guard(|| {
         // SAFETY: the caller's contract.
         unsafe { clear_out(out_estimate, "out_estimate") }?;
-        let options = if options.is_null() {
-            RansacOptions::default()
-        } else {
-            // SAFETY: the caller's contract.
-            RansacOptions::from(unsafe { input(options, 1, "options") }?[0])
-        };
+        let default = RansacOptions::default().into();
+        // SAFETY: the caller's contract.
+        let options = RansacOptions::from(unsafe { options_or(options, default) }?);
         // SAFETY: the caller's contract.
         let (corr, k) =
             unsafe { problem(pixels, pixels_len, candidates, candidates_len, q, k_33) }?;
@@ -307,12 +307,9 @@ pub unsafe extern "C" fn srcloc_refine(
     guard(|| {
         // SAFETY: the caller's contract.
         unsafe { clear_out(out_estimate, "out_estimate") }?;
-        let (refine_options, num_threads) = if options.is_null() {
-            (RefineOptions::default(), None)
-        } else {
-            // SAFETY: the caller's contract.
-            unsafe { input(options, 1, "options") }?[0].to_core()
-        };
+        let default = SrclocRefineOptions::new(RefineOptions::default());
+        // SAFETY: the caller's contract.
+        let (refine_options, num_threads) = unsafe { options_or(options, default) }?.to_core();
         // SAFETY: the caller's contract.
         let pose = pose_from_rows(unsafe { input(cam_from_world_44, 16, "cam_from_world_44") }?)?;
         // SAFETY: the caller's contract.

@@ -62,6 +62,29 @@ fn c_ransac(
     (status, out)
 }
 
+fn c_refine(
+    f: &Flat,
+    cam_from_world_44: &[f64; 16],
+    options: Option<&SrclocRefineOptions>,
+) -> (SrclocStatus, *mut SrclocEstimate) {
+    let mut out = ptr::null_mut();
+    // SAFETY: every buffer holds the length passed with it.
+    let status = unsafe {
+        srcloc_refine(
+            f.pixels.as_ptr(),
+            f.pixels.len(),
+            f.candidates.as_ptr(),
+            f.candidates.len(),
+            f.q,
+            f.k.as_ptr(),
+            cam_from_world_44.as_ptr(),
+            options.map_or(ptr::null(), |o| o as *const _),
+            &mut out,
+        )
+    };
+    (status, out)
+}
+
 fn summary(e: *const SrclocEstimate) -> SrclocEstimateSummary {
     let mut s = std::mem::MaybeUninit::<SrclocEstimateSummary>::uninit();
     // SAFETY: a live handle and a writable summary.
@@ -231,21 +254,7 @@ fn refine_is_bit_identical_to_the_rust_api() {
     let mut o = unsafe { o.assume_init() };
     o.num_threads = 1;
     let pose = pose_rows(&init);
-    let mut e = ptr::null_mut();
-    // SAFETY: buffers of the lengths passed.
-    let status = unsafe {
-        srcloc_refine(
-            f.pixels.as_ptr(),
-            f.pixels.len(),
-            f.candidates.as_ptr(),
-            f.candidates.len(),
-            f.q,
-            f.k.as_ptr(),
-            pose.as_ptr(),
-            &o,
-            &mut e,
-        )
-    };
+    let (status, e) = c_refine(&f, &pose, Some(&o));
     assert_eq!(status, SRCLOC_OK, "{}", last_error());
     let s = summary(e);
     assert_eq!(
@@ -482,21 +491,7 @@ fn refine_refuses_a_non_rigid_or_nan_pose() {
     }
     pose[0] = 2.0;
     for bad in [pose, [f64::NAN; 16]] {
-        let mut e = ptr::null_mut();
-        // SAFETY: buffers of the lengths passed.
-        let status = unsafe {
-            srcloc_refine(
-                f.pixels.as_ptr(),
-                f.pixels.len(),
-                f.candidates.as_ptr(),
-                f.candidates.len(),
-                f.q,
-                f.k.as_ptr(),
-                bad.as_ptr(),
-                ptr::null(),
-                &mut e,
-            )
-        };
+        let (status, e) = c_refine(&f, &bad, None);
         assert_eq!(status, SRCLOC_ERR_INVALID_INPUT);
         assert!(last_error().starts_with("cam_from_world_44: "));
         assert!(e.is_null());
