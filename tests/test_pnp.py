@@ -293,3 +293,40 @@ def test_pose_errors_and_oracle_candidates_on_known_cases(problem):
         axis=-1,
     )
     np.testing.assert_allclose(err, np.nanmin(every, axis=1))
+
+
+def test_defaults_come_from_the_rust_options():
+    import inspect
+
+    from srcloc.localize import LocalizeConfig
+
+    d = pnp.RANSAC_DEFAULTS
+    assert dict(d) == srcloc._core.ransac_defaults()
+    assert (d["hypotheses"], d["threshold_px"], d["refine_iters"]) == (256, 10.0, 20)
+    for fn in (pnp.ransac, pnp.refine):
+        for name, param in inspect.signature(fn).parameters.items():
+            if param.default is not inspect.Parameter.empty:
+                assert param.default == d[name], (fn.__name__, name)
+    cfg = LocalizeConfig()
+    assert (cfg.hypotheses, cfg.threshold_px, cfg.refine_iters, cfg.seed) == (
+        d["hypotheses"],
+        d["threshold_px"],
+        d["refine_iters"],
+        d["seed"],
+    )
+
+
+def test_stats_keys_are_the_rust_stats_fields(problem):
+    est = pnp.ransac(problem["pixels_N2"], problem["candidates_NQ3"], problem["K_33"])
+    assert list(est.stats) == [
+        "hypotheses_scored",
+        "hypotheses_failed",
+        "samples_drawn",
+        "samples_rejected",
+        "refine_iterations",
+        "time_ms",
+        "sample_ms",
+        "score_ms",
+        "polish_ms",
+        "refine_ms",
+    ]
