@@ -1,5 +1,5 @@
 //! Levenberg–Marquardt on the reprojection error over SE(3): residuals, their Jacobian,
-//! and the damped Gauss–Newton loop that [`crate::refine`] runs on each round's targets.
+//! and the damped Gauss–Newton loop that [`mod@crate::refine`] runs on each round's targets.
 
 use nalgebra::{Isometry3, Matrix2x6, Matrix3, Matrix6, Vector2, Vector3, Vector6};
 

@@ -190,12 +190,13 @@ SrclocStatus srcloc_partition_build(const double *points,
                                     SrclocPartitionTree **out_tree);
 
 // Loads a tree file written by [`srcloc_partition_save`] (or by Python's
-// `PartitionTree.save`): [`SRCLOC_ERR_BAD_FILE`] for a corrupt or newer file,
-// [`SRCLOC_ERR_IO`] when it cannot be read.
+// `PartitionTree.save`): [`SRCLOC_ERR_BAD_FILE`](crate::SRCLOC_ERR_BAD_FILE) for a corrupt or newer file,
+// [`SRCLOC_ERR_IO`](crate::SRCLOC_ERR_IO) when it cannot be read.
 //
 // # Safety
 // `path` must be a NUL-terminated UTF-8 string, `out_tree` writable.
-SrclocStatus srcloc_partition_load(const char *path, SrclocPartitionTree **out_tree);
+SrclocStatus srcloc_partition_load(const char *path,
+                                   SrclocPartitionTree **out_tree);
 
 // Writes the tree to `path` atomically (a temporary file, then a rename).
 //
@@ -233,7 +234,7 @@ SrclocStatus srcloc_partition_path_of(const SrclocPartitionTree *tree,
                                       size_t path_len);
 
 // The candidate table: `n_leaves × q × 3` doubles, NaN-padded where a leaf has fewer
-// than `q` centres — directly usable as [`srcloc_ransac`]'s rows once gathered per pixel.
+// than `q` centres — directly usable as [`srcloc_ransac`](crate::srcloc_ransac)'s rows once gathered per pixel.
 // `candidates_len` must be `3 · n_leaves · q`.
 //
 // # Safety

@@ -155,8 +155,8 @@ pub unsafe extern "C" fn srcloc_partition_build(
 }
 
 /// Loads a tree file written by [`srcloc_partition_save`] (or by Python's
-/// `PartitionTree.save`): [`SRCLOC_ERR_BAD_FILE`] for a corrupt or newer file,
-/// [`SRCLOC_ERR_IO`] when it cannot be read.
+/// `PartitionTree.save`): [`SRCLOC_ERR_BAD_FILE`](crate::SRCLOC_ERR_BAD_FILE) for a corrupt or newer file,
+/// [`SRCLOC_ERR_IO`](crate::SRCLOC_ERR_IO) when it cannot be read.
 ///
 /// # Safety
 /// `path` must be a NUL-terminated UTF-8 string, `out_tree` writable.
@@ -296,7 +296,7 @@ pub unsafe extern "C" fn srcloc_partition_path_of(
 }
 
 /// The candidate table: `n_leaves × q × 3` doubles, NaN-padded where a leaf has fewer
-/// than `q` centres — directly usable as [`srcloc_ransac`]'s rows once gathered per pixel.
+/// than `q` centres — directly usable as [`srcloc_ransac`](crate::srcloc_ransac)'s rows once gathered per pixel.
 /// `candidates_len` must be `3 · n_leaves · q`.
 ///
 /// # Safety
