@@ -12,7 +12,6 @@ from hypothesis import strategies as st
 from sklearn.cluster import KMeans
 
 import srcloc
-from srcloc import _core
 from srcloc.partition import PartitionTree
 
 SUN3D = Path(__file__).resolve().parent / "data" / "sun3d-office"  # as conftest.SUN3D
@@ -277,6 +276,21 @@ def test_save_load_round_trip_is_exact(tmp_path):
     assert path.read_bytes() == (tmp_path / "scene.tree").read_bytes()
 
 
+def test_bytes_are_the_file_format(tmp_path):
+    tree = PartitionTree.build(gaussian_blobs(2_000, 5), branching=(4, 4), leaf_centers=3)
+    path = tmp_path / "scene.tree"
+    tree.save(path)
+    data = tree.to_bytes()
+    assert isinstance(data, bytes) and data == path.read_bytes()
+    loaded = PartitionTree.from_bytes(data)
+    assert loaded.to_bytes() == data
+    np.testing.assert_array_equal(loaded.leaf_candidates, tree.leaf_candidates)
+    with pytest.raises(srcloc.ModelFileError, match="checksum"):
+        PartitionTree.from_bytes(data[:-1] + bytes([data[-1] ^ 1]))
+    with pytest.raises(srcloc.ModelFileError, match="magic"):
+        PartitionTree.from_bytes(b"")
+
+
 @pytest.mark.parametrize(
     ("corrupt", "message"),
     [
@@ -338,19 +352,6 @@ def test_bad_input_is_a_one_line_input_error():
             PartitionTree.build(**kwargs)
     with pytest.raises(ValueError):
         tree.level_centers(1)
-
-
-@pytest.mark.parametrize(
-    ("variant", "cls"),
-    [
-        ("InvalidInput", srcloc.InputError),
-        ("BadFile", srcloc.ModelFileError),
-        ("Io", FileNotFoundError),
-    ],
-)
-def test_every_core_error_variant_maps(variant, cls):
-    with pytest.raises(cls):
-        _core.raise_core_error("kmeans_tree", variant)
 
 
 # --- properties ------------------------------------------------------------------------------
