@@ -192,9 +192,7 @@ class SceneModel:
                 f"{n_leaves} leaves"
             )
         if self.bank is not None:
-            problem = self.bank.check(n_leaves, self.classifier_config.in_channels)
-            if problem is not None:
-                raise ModelFileError(f"{where}: {problem}")
+            self.bank.check(n_leaves, self.classifier_config.in_channels, where)
         try:
             HierarchicalClassifier(self.classifier_config).load_state_dict(
                 self.classifier_state, strict=True

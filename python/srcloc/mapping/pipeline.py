@@ -2,10 +2,8 @@
 
 from __future__ import annotations
 
-import os
 import time
 from collections.abc import Sequence
-from pathlib import Path
 
 import numpy as np
 
@@ -50,7 +48,7 @@ def map_scene(
         extractor_digest=pool.extractor_digest,
         classifier_config=net.cfg,
         classifier_state={k: v.detach().clone() for k, v in net.state_dict().items()},
-        tree_bytes=_tree_bytes(pool.tree),
+        tree_bytes=pool.tree.to_bytes(),
         leaf_id_table=pool.leaf_id_table,
         leaf_candidates=np.asarray(pool.tree.leaf_candidates, dtype=np.float64),
         leaf_centers=np.asarray(pool.tree.leaf_centers, dtype=np.float64),
@@ -68,19 +66,6 @@ def map_scene(
             "timings": timings,
         },
     )
-
-
-def _tree_bytes(tree) -> bytes:
-    """The PartitionTree's own file format as bytes (through a temp file, removed after)."""
-    import tempfile
-
-    fd, tmp = tempfile.mkstemp(suffix=".tree")
-    os.close(fd)
-    try:
-        tree.save(tmp)
-        return Path(tmp).read_bytes()
-    finally:
-        os.unlink(tmp)
 
 
 __all__ = ["map_scene"]
