@@ -8,6 +8,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from srcloc.confidence import DEFAULT_MIN_CONFIDENCE, confidence_of, evidence
 from srcloc.errors import InputError
 from srcloc.pnp import RANSAC_DEFAULTS
 
@@ -31,6 +32,10 @@ class LocalizeConfig:
     the 8 px grid pay. ``seed`` makes the RANSAC deterministic; ``num_threads`` (None: torch's
     and rayon's defaults) applies to this query only. The measurements behind ``max_pixels``
     and ``match_threshold_px`` are in ``docs/measurements.md`` ("Localization").
+
+    ``min_confidence``: a pose whose :attr:`Localization.confidence` (the calibrated
+    probability that it is within 5 cm / 5°, :mod:`srcloc.confidence`) is below this is
+    rejected: ``cam_to_world`` is None and ``rejected`` is True. 0 returns every pose found.
     """
 
     hypotheses: int = RANSAC_DEFAULTS["hypotheses"]
@@ -40,6 +45,7 @@ class LocalizeConfig:
     match_refine: bool = True
     match_threshold_px: float = 4.0
     match_subcell: bool = True
+    min_confidence: float = DEFAULT_MIN_CONFIDENCE
     seed: int = RANSAC_DEFAULTS["seed"]
     num_threads: int | None = None
 
@@ -68,6 +74,11 @@ class LocalizeConfig:
         )
         for name in ("match_refine", "match_subcell"):
             need(isinstance(getattr(self, name), bool), name, "True or False")
+        need(
+            number(self.min_confidence) and 0.0 <= self.min_confidence <= 1.0,
+            "min_confidence",
+            "a number in [0, 1]",
+        )
         need(integer(self.seed) and self.seed >= 0, "seed", "an int >= 0")
         need(
             self.num_threads is None or (integer(self.num_threads) and self.num_threads >= 1),
@@ -79,17 +90,32 @@ class LocalizeConfig:
 
 @dataclass
 class Localization:
-    """The pose of one query, or `cam_to_world is None` when none was found."""
+    """The pose of one query, or `cam_to_world is None` when none was found or accepted.
+
+    `confidence`: probability in [0, 1] that the estimated pose is within 5 cm / 5° (0 when
+    no pose was found); `estimated_cam_to_world`: the pose found, whether accepted or not
+    (for debugging a rejection); `evidence`: what the confidence was computed from;
+    `scene`: the name of the scene it was localized in, set by :class:`srcloc.SceneSet`.
+    """
 
     cam_to_world: np.ndarray | None
     inliers: np.ndarray  # (H/8 · W/8,) bool over the grid pixels, row-major
     n_inliers: int
     score: float
     timings_ms: dict[str, float] = field(default_factory=dict)
+    confidence: float = 0.0
+    estimated_cam_to_world: np.ndarray | None = None
+    evidence: dict[str, float] = field(default_factory=dict)
+    scene: str | None = None
 
     @property
     def found(self) -> bool:
         return self.cam_to_world is not None
+
+    @property
+    def rejected(self) -> bool:
+        """A pose was found but its confidence was below `LocalizeConfig.min_confidence`."""
+        return self.estimated_cam_to_world is not None and self.cam_to_world is None
 
 
 def grid_pixels(height: int, width: int) -> np.ndarray:
@@ -139,6 +165,8 @@ class Localizer:
 
     def __init__(self, model) -> None:
         self.extractor = model.extractor()
+        # Scenes whose models share this key share the query's features (srcloc.SceneSet).
+        self.extractor_key = (model.extractor_name, model.extractor_digest)
         self.classifier = model.classifier()
         self.leaf_id_table = model.leaf_id_table
         self.leaf_candidates = model.leaf_candidates
@@ -149,10 +177,6 @@ class Localizer:
         self, image_HW3: np.ndarray, K_33: np.ndarray, config: LocalizeConfig | None = None
     ) -> Localization:
         """Pose of one query image (see docs/design.md §1 "Localization")."""
-        import torch
-
-        from srcloc import pnp
-        from srcloc.matching import subcell_shift_cells
         from srcloc.threads import torch_threads
 
         cfg = (config or LocalizeConfig()).validate()
@@ -160,12 +184,25 @@ class Localizer:
         image, K = to_working_size(image_HW3, K_33, self.image_size)
         with torch_threads(cfg.num_threads):
             features = self.extractor.extract(image)
-            t1 = time.perf_counter()
-            leaf_BHW, prob_BHW, _ = self.classifier.predict(features[None], self.leaf_id_table)
+            return self.localize_features(features, K, cfg, 1e3 * (time.perf_counter() - t0))
+
+    def localize_features(
+        self, features, K: np.ndarray, cfg: LocalizeConfig, extractor_ms: float
+    ) -> Localization:
+        """:meth:`localize` from the query's (C, H/8, W/8) features at the working size, K
+        scaled to it; torch runs on the threads the caller set."""
+        import torch
+
+        from srcloc import pnp
+        from srcloc.matching import subcell_shift_cells
+
+        t1 = time.perf_counter()
+        leaf_BHW, prob_BHW, _ = self.classifier.predict(features[None], self.leaf_id_table)
         leaf = leaf_BHW[0].numpy().ravel()
         prob = prob_BHW[0].numpy().ravel()
         t2 = time.perf_counter()
-        pixels = grid_pixels(*image.shape[:2])
+        grid_hw = tuple(features.shape[1:])
+        pixels = grid_pixels(GRID_STRIDE * grid_hw[0], GRID_STRIDE * grid_hw[1])
         valid = np.flatnonzero(leaf >= 0)
         keep = valid
         if cfg.max_pixels is not None and keep.size > cfg.max_pixels:
@@ -184,6 +221,8 @@ class Localizer:
         cam_from_world = estimate.cam_from_world
         inliers = np.zeros(len(pixels), dtype=bool)
         inliers[keep] = estimate.inliers
+        match_inliers = match_pixels = 0
+        match_similarity = 0.0
         if cfg.match_refine and self.bank is not None and cam_from_world is not None:
             # Every pixel with a leaf: a wrong leaf gives a far match, which the gate drops.
             query_CN = features.reshape(features.shape[0], -1)[:, torch.from_numpy(valid)]
@@ -192,8 +231,9 @@ class Localizer:
             if have.sum() >= 4:
                 cells, rows = valid[have], best[have]
                 matched_pixels = pixels[cells]
+                bank_NC = self.bank.descriptors_of(rows)
                 if cfg.match_subcell:
-                    shift = subcell_shift_cells(features, cells, self.bank.descriptors_of(rows))
+                    shift = subcell_shift_cells(features, cells, bank_NC)
                     matched_pixels = matched_pixels + GRID_STRIDE * shift
                 refined = pnp.refine(
                     matched_pixels,
@@ -208,15 +248,48 @@ class Localizer:
                     cam_from_world = refined.cam_from_world
                     inliers[:] = False
                     inliers[cells] = refined.inliers
+                    match_pixels, match_inliers = len(cells), int(refined.inliers.sum())
+                    match_similarity = _mean_similarity(
+                        query_CN[:, torch.from_numpy(np.flatnonzero(have)[refined.inliers])],
+                        bank_NC[refined.inliers],
+                    )
         t4 = time.perf_counter()
-        cam_to_world = None if cam_from_world is None else np.linalg.inv(cam_from_world)
+        estimated = None if cam_from_world is None else np.linalg.inv(cam_from_world)
+        ev = evidence(
+            ransac_inliers=estimate.n_inliers if estimated is not None else 0,
+            ransac_pixels=len(keep),
+            match_inliers=match_inliers,
+            match_pixels=match_pixels,
+            match_similarity=match_similarity,
+            inliers_HW=inliers.reshape(grid_hw),
+        )
+        confidence = confidence_of(ev) if estimated is not None else 0.0
+        accepted = estimated is not None and confidence >= cfg.min_confidence
+        t5 = time.perf_counter()
         timings = {
-            "extractor": 1e3 * (t1 - t0),
+            "extractor": extractor_ms,
             "classifier": 1e3 * (t2 - t1),
             "ransac": 1e3 * (t3 - t2),
             "match": 1e3 * (t4 - t3),
-            "total": 1e3 * (time.perf_counter() - t0),
+            "confidence": 1e3 * (t5 - t4),
+            "total": extractor_ms + 1e3 * (time.perf_counter() - t1),
         }
         return Localization(
-            cam_to_world, inliers, int(inliers.sum()), float(estimate.score), timings
+            estimated if accepted else None,
+            inliers,
+            int(inliers.sum()),
+            float(estimate.score),
+            timings,
+            confidence=confidence,
+            estimated_cam_to_world=estimated,
+            evidence=ev,
         )
+
+
+def _mean_similarity(query_CN, bank_NC: np.ndarray) -> float:
+    """Mean cosine similarity of query descriptors (columns, any scale) to unit bank rows."""
+    if bank_NC.shape[0] == 0:
+        return 0.0
+    query_NC = query_CN.float().T.numpy()
+    norms = np.maximum(np.linalg.norm(query_NC, axis=1), 1e-12)
+    return float(np.mean(np.einsum("nc,nc->n", query_NC, bank_NC) / norms))

@@ -1,0 +1,114 @@
+"""How likely a localization is right: a calibrated probability from the pipeline's evidence.
+
+A pose is "right" when it lies within 5 cm / 5° of the truth. The evidence is what the
+pipeline computes anyway — how many pixels agree with the pose after the RANSAC and after
+the descriptor-match refinement, how alike the matched descriptors are, and how widely the
+agreeing pixels cover the image — and a logistic model turns it into a probability. An image
+of another place can still give a pose with many RANSAC inliers (a blank frame predicts the
+same leaves everywhere); what it cannot give is many pixels that match their mapping cells
+closely, spread over the image, under one pose.
+
+The coefficients are fitted by ``benches/fit_confidence.py`` on scenes that the checks in
+``tests/test_confidence.py`` never see; docs/design.md §1 "Confidence" says how.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+# Image blocks (rows, columns) whose coverage by inliers is the spread: 6 x 8 of the grid.
+SPREAD_BLOCKS = (6, 8)
+
+FEATURES = (
+    "log_match_inliers",
+    "match_inlier_fraction",
+    "match_similarity",
+    "inlier_spread",
+    "log_ransac_inliers",
+    "ransac_inlier_fraction",
+)
+# Fitted by benches/fit_confidence.py (a logistic regression over FEATURES).
+COEFFICIENTS = {
+    "log_match_inliers": 0.2137,
+    "match_inlier_fraction": 2.0346,
+    "match_similarity": 0.9912,
+    "inlier_spread": 1.6226,
+    "log_ransac_inliers": 0.3811,
+    "ransac_inlier_fraction": 1.4431,
+    "intercept": -6.6587,
+}
+# LocalizeConfig.min_confidence's default, chosen on the fit scenes (benches/fit_confidence.py).
+DEFAULT_MIN_CONFIDENCE = 0.5
+
+
+def evidence(
+    *,
+    ransac_inliers: int,
+    ransac_pixels: int,
+    match_inliers: int,
+    match_pixels: int,
+    match_similarity: float,
+    inliers_HW: np.ndarray,
+) -> dict[str, float]:
+    """The evidence of one localization, as plain numbers (kept in ``Localization.evidence``).
+
+    ``match_similarity``: mean cosine similarity of the match-refinement inliers to their
+    bank cells (0 without a refinement); ``inliers_HW``: the final inliers on the 1/8 grid.
+    """
+    return {
+        "ransac_inliers": int(ransac_inliers),
+        "ransac_pixels": int(ransac_pixels),
+        "match_inliers": int(match_inliers),
+        "match_pixels": int(match_pixels),
+        "match_similarity": float(match_similarity),
+        "inlier_spread": spread(inliers_HW),
+    }
+
+
+def spread(inliers_HW: np.ndarray) -> float:
+    """Fraction of the SPREAD_BLOCKS image blocks that hold at least one inlier."""
+    h, w = inliers_HW.shape
+    rows = np.minimum(np.arange(h) * SPREAD_BLOCKS[0] // max(h, 1), SPREAD_BLOCKS[0] - 1)
+    cols = np.minimum(np.arange(w) * SPREAD_BLOCKS[1] // max(w, 1), SPREAD_BLOCKS[1] - 1)
+    ii, jj = np.nonzero(inliers_HW)
+    occupied = np.zeros(SPREAD_BLOCKS, dtype=bool)
+    occupied[rows[ii], cols[jj]] = True
+    return float(occupied.mean())
+
+
+def feature_vector(ev: dict) -> np.ndarray:
+    """FEATURES of an evidence dict, in order."""
+    return np.array(
+        [
+            math.log1p(ev["match_inliers"]),
+            ev["match_inliers"] / max(ev["match_pixels"], 1),
+            ev["match_similarity"],
+            ev["inlier_spread"],
+            math.log1p(ev["ransac_inliers"]),
+            ev["ransac_inliers"] / max(ev["ransac_pixels"], 1),
+        ]
+    )
+
+
+def confidence_of(ev: dict) -> float:
+    """Probability in [0, 1] that the pose behind evidence ``ev`` is within 5 cm / 5°."""
+    weights = np.array([COEFFICIENTS[name] for name in FEATURES])
+    z = float(feature_vector(ev) @ weights) + COEFFICIENTS["intercept"]
+    return 1.0 / (1.0 + math.exp(-z)) if z > -700 else 0.0
+
+
+def unrelated_images(height: int = 480, width: int = 640, seed: int = 0) -> list[np.ndarray]:
+    """Eight (H, W, 3) uint8 images of no scene — black, grey, white, one random colour,
+    three of uniform noise, one of Gaussian noise — that a localizer must reject; the
+    calibration's negatives besides images of other places."""
+    rng = np.random.default_rng(seed)
+    shape = (height, width, 3)
+    colour = rng.integers(0, 256, 3).astype(np.uint8)
+    return [
+        *(np.full(shape, v, np.uint8) for v in (0, 128, 255)),
+        np.broadcast_to(colour, shape).copy(),
+        *(rng.integers(0, 256, shape).astype(np.uint8) for _ in range(3)),
+        np.clip(rng.normal(128, 40, shape), 0, 255).astype(np.uint8),
+    ]
