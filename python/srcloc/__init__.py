@@ -35,6 +35,7 @@ _LAZY = {
     "evaluate": "srcloc.evaluation",
     "Localization": "srcloc.localize",
     "LocalizeConfig": "srcloc.localize",
+    "SceneSet": "srcloc.scene_set",
 }
 _LAZY_MODULES = {"data", "localize", "mapping", "models", "evaluation", "baselines"}
 
