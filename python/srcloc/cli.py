@@ -35,8 +35,20 @@ def _common_args(p: argparse.ArgumentParser) -> None:
 
 
 def _localize_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("model", help="scene model file (.srcloc)")
-    p.add_argument("images", nargs="+", help="query images")
+    p.add_argument(
+        "paths",
+        nargs="+",
+        metavar="PATH",
+        help="a scene model file (.srcloc) then query images; with --images: model files",
+    )
+    p.add_argument(
+        "--images", nargs="+", help="query images, localized in whichever model accepts them"
+    )
+    p.add_argument(
+        "--min-confidence",
+        type=float,
+        help="reject poses below this confidence (default: LocalizeConfig's)",
+    )
     p.add_argument(
         "--intrinsics",
         required=True,
@@ -48,7 +60,9 @@ def _localize_args(p: argparse.ArgumentParser) -> None:
 def _eval_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("model", help="scene model file (.srcloc)")
     p.add_argument("dataset", help="dataset spec of the query frames (its test split)")
-    p.add_argument("-o", "--output", help="folder for report.json, report.csv and cameras.png")
+    p.add_argument(
+        "-o", "--output", help="folder for report.json, report.csv, cameras.png, coverage.png"
+    )
     _common_args(p)
 
 
@@ -205,34 +219,60 @@ def _cmd_localize(args: argparse.Namespace) -> int:
     from srcloc.scene_model import SceneModel
 
     _threads(args)
-    images = [_read_image(p) for p in args.images]  # all checked before any work
-    model = SceneModel.load(args.model)
-    config = LocalizeConfig(seed=args.seed, num_threads=args.threads)
+    model_paths, image_paths = (
+        (args.paths, args.images) if args.images else (args.paths[:1], args.paths[1:])
+    )
+    if not image_paths:
+        raise InputError("images: give query images after the model, or --images")
+    images = [_read_image(p) for p in image_paths]  # all checked before any work
+    overrides = {} if args.min_confidence is None else {"min_confidence": args.min_confidence}
+    config = LocalizeConfig(seed=args.seed, num_threads=args.threads, **overrides).validate()
+    if len(model_paths) == 1:
+        scene = Path(model_paths[0]).stem
+        localize = _single_scene(SceneModel.load(model_paths[0]), scene)
+    else:
+        from srcloc.scene_set import SceneSet
+
+        localize = SceneSet.load(model_paths).localize
     results = []
-    for path, image in zip(args.images, images, strict=True):
+    for path, image in zip(image_paths, images, strict=True):
         K = load_intrinsics_file(args.intrinsics, size=image.shape[:2])
-        loc = model.localize(image, K, config)
+        loc = localize(image, K, config)
         results.append(
             {
                 "image": path,
+                "scene": loc.scene,
                 "cam_to_world": None if loc.cam_to_world is None else loc.cam_to_world.tolist(),
+                "confidence": loc.confidence,
+                "rejected": loc.rejected,
                 "n_inliers": loc.n_inliers,
                 "timings_ms": loc.timings_ms,
             }
         )
-    text = "\n".join(
-        f"{r['image']}: "
-        + (
-            "no pose"
-            if r["cam_to_world"] is None
-            else f"{r['n_inliers']} inliers, camera at "
-            + " ".join(f"{row[3]:.3f}" for row in r["cam_to_world"][:3])
-            + " m"
-        )
-        for r in results
-    )
-    _emit(args, {"results": results}, text)
+    _emit(args, {"results": results}, "\n".join(_localized_line(r) for r in results))
     return 0
+
+
+def _single_scene(model, name: str):
+    """`model.localize` that names the scene of an accepted pose, as SceneSet does."""
+
+    def localize(image, K, config):
+        loc = model.localize(image, K, config)
+        loc.scene = name if loc.found else None
+        return loc
+
+    return localize
+
+
+def _localized_line(r: dict) -> str:
+    if r["cam_to_world"] is None:
+        why = "rejected" if r["rejected"] else "no pose found"
+        return f"{r['image']}: no pose ({why}, confidence {r['confidence']:.2f})"
+    centre = " ".join(f"{row[3]:.3f}" for row in r["cam_to_world"][:3])
+    return (
+        f"{r['image']}: scene {r['scene']}, camera at {centre} m, "
+        f"confidence {r['confidence']:.2f}, {r['n_inliers']} inliers"
+    )
 
 
 def _cmd_eval(args: argparse.Namespace) -> int:
@@ -256,6 +296,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         report.to_json(out / "report.json")
         report.to_csv(out / "report.csv")
         report.plot_cameras(out / "cameras.png", dataset.test, title=args.dataset)
+        report.plot_coverage(out / "coverage.png", title=args.dataset)
     _emit(args, report.summary(), report.table())
     return 0
 

@@ -39,7 +39,9 @@ def pose_errors_cm_deg(
 
 @dataclass
 class FrameResult:
-    """One query: its errors (inf when no pose was found) and per-stage times (ms)."""
+    """One query: the errors of the pose returned (inf when none was found or it was
+    rejected), per-stage times (ms), its confidence and the errors of the pose estimated
+    before the accept decision (inf when none was found)."""
 
     name: str
     t_err_cm: float
@@ -47,6 +49,9 @@ class FrameResult:
     n_inliers: int
     timings_ms: dict[str, float] = field(default_factory=dict)
     cam_to_world: list[list[float]] | None = None  # the estimate, None when no pose
+    confidence: float = math.nan  # NaN for estimators that give none (the baselines)
+    estimated_t_err_cm: float = math.inf
+    estimated_r_err_deg: float = math.inf
 
     @property
     def found(self) -> bool:
@@ -83,6 +88,40 @@ class Report:
     def failures(self) -> int:
         return sum(not r.found for r in self.rows)
 
+    @property
+    def accepted_fraction(self) -> float:
+        """Fraction of the queries whose pose was returned (found and accepted)."""
+        return float(np.mean([r.found for r in self.rows])) if self.rows else math.nan
+
+    def accepted_accuracy(self, t_cm: float = 5.0, r_deg: float = 5.0) -> float:
+        """Fraction of the returned poses within both thresholds (NaN if none returned)."""
+        accepted = [r for r in self.rows if r.found]
+        if not accepted:
+            return math.nan
+        return float(np.mean([r.t_err_cm <= t_cm and r.r_err_deg <= r_deg for r in accepted]))
+
+    def coverage_curve(self, t_cm: float = 5.0, r_deg: float = 5.0) -> list[dict]:
+        """Accuracy against coverage as the confidence threshold rises: one point per
+        distinct confidence of an estimated pose, from the most permissive threshold."""
+        scored = [r for r in self.rows if math.isfinite(r.confidence)]
+        if not scored:
+            return []
+        conf = np.array([r.confidence for r in scored])
+        good = np.array(
+            [r.estimated_t_err_cm <= t_cm and r.estimated_r_err_deg <= r_deg for r in scored]
+        )
+        points = []
+        for threshold in np.unique(conf):
+            kept = conf >= threshold
+            points.append(
+                {
+                    "min_confidence": float(threshold),
+                    "coverage": float(kept.sum() / len(self.rows)),
+                    "accuracy": float(good[kept].mean()),
+                }
+            )
+        return points
+
     def median_timings_ms(self) -> dict[str, float]:
         stages = sorted({s for r in self.rows for s in r.timings_ms})
         return {
@@ -97,19 +136,37 @@ class Report:
             "median_r_deg": self.median_r_deg,
             **{f"recall_{t:g}cm_{r:g}deg": self.recall(t, r) for t, r in RECALL_THRESHOLDS},
             "failures": self.failures,
+            "accepted_fraction": self.accepted_fraction,
+            "accepted_accuracy_5cm_5deg": self.accepted_accuracy(5.0, 5.0),
             "median_timings_ms": self.median_timings_ms(),
         }
 
+    def to_dict(self) -> dict:
+        """Summary, the accuracy-coverage curve and every frame, JSON-ready."""
+        return _finite_or_none(
+            {
+                "summary": self.summary(),
+                "coverage_curve_5cm_5deg": self.coverage_curve(5.0, 5.0),
+                "frames": [asdict(r) for r in self.rows],
+            }
+        )
+
     def to_json(self, path: str | os.PathLike) -> None:
-        payload = {"summary": self.summary(), "frames": [asdict(r) for r in self.rows]}
-        _write_atomic(path, json.dumps(_finite_or_none(payload), indent=2))
+        _write_atomic(path, json.dumps(self.to_dict(), indent=2))
 
     def to_csv(self, path: str | os.PathLike) -> None:
         stages = sorted({s for r in self.rows for s in r.timings_ms})
         with atomic_write(path, "w", newline="") as out:
             writer = csv.writer(out)
             writer.writerow(
-                ["name", "t_err_cm", "r_err_deg", "n_inliers", *[f"{s}_ms" for s in stages]]
+                [
+                    "name",
+                    "t_err_cm",
+                    "r_err_deg",
+                    "n_inliers",
+                    "confidence",
+                    *[f"{s}_ms" for s in stages],
+                ]
             )
             for r in self.rows:
                 writer.writerow(
@@ -118,6 +175,7 @@ class Report:
                         r.t_err_cm,
                         r.r_err_deg,
                         r.n_inliers,
+                        r.confidence,
                         *[r.timings_ms.get(s, "") for s in stages],
                     ]
                 )
@@ -139,6 +197,28 @@ class Report:
             title=title,
         )
 
+    def plot_coverage(self, path: str | os.PathLike, title: str = "") -> None:
+        """Accuracy (within 5 cm / 5°) against coverage as min_confidence rises, PNG."""
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        curve = self.coverage_curve(5.0, 5.0)
+        fig, ax = plt.subplots(figsize=(5, 4))
+        ax.plot([p["coverage"] for p in curve], [p["accuracy"] for p in curve], "-o", ms=2)
+        ax.set_xlabel("coverage (fraction of queries given a pose)")
+        ax.set_ylabel("accuracy (fraction within 5 cm / 5 deg)")
+        ax.set_xlim(0, 1.02)
+        ax.set_ylim(0, 1.02)
+        ax.grid(True, alpha=0.3)
+        ax.set_title(title)
+        try:
+            with atomic_write(path, "wb") as out:
+                fig.savefig(out, format="png", dpi=100, bbox_inches="tight")
+        finally:
+            plt.close(fig)
+
     def table(self) -> str:
         """The summary as a fixed-width text table for terminals."""
         s = self.summary()
@@ -151,6 +231,7 @@ class Report:
             for t, r in RECALL_THRESHOLDS
         ]
         lines.append(f"no pose             {s['failures']}")
+        lines.append(f"accepted            {100 * s['accepted_fraction']:.1f} %")
         lines += [
             f"{stage} ms".ljust(20) + f"{ms:.1f} (median)"
             for stage, ms in s["median_timings_ms"].items()
@@ -256,12 +337,16 @@ def evaluate(
         model.localize(frame.image, frame.K, config)
         for frame in tqdm(queries, desc="localize", unit="query", disable=not progress)
     ]
-    return Report(
-        rows_from_estimates(
-            [f.name for f in queries],
-            [loc.cam_to_world for loc in locs],
-            [f.cam_to_world for f in queries],
-            [loc.n_inliers for loc in locs],
-            [loc.timings_ms for loc in locs],
-        )
+    rows = rows_from_estimates(
+        [f.name for f in queries],
+        [loc.cam_to_world for loc in locs],
+        [f.cam_to_world for f in queries],
+        [loc.n_inliers for loc in locs],
+        [loc.timings_ms for loc in locs],
     )
+    for row, loc, frame in zip(rows, locs, queries, strict=True):
+        row.confidence = loc.confidence
+        row.estimated_t_err_cm, row.estimated_r_err_deg = pose_errors_cm_deg(
+            loc.estimated_cam_to_world, frame.cam_to_world
+        )
+    return Report(rows)
