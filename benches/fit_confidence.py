@@ -1,0 +1,178 @@
+"""Fit the confidence of `srcloc.confidence` and check it on scenes the fit never saw.
+
+    python benches/fit_confidence.py --out out/confidence [--threads 2] [--no-held-out]
+
+Maps four scenes with the default MapConfig (cached in OUT as <scene>.srcloc): two to fit
+on (the synthetic room of seed 1, SUN3D fragment 2) and two held out (the synthetic room of
+seed 0, SUN3D fragment 1), each with the demo's split. For every model it localizes, with
+``min_confidence=0``, its own queries (positive where the pose is within 5 cm / 5°) and
+images of other places, which must be rejected: the other real or synthetic scene's
+queries, the synthetic room of seed 2, constant frames, noise and the model's own queries
+mirrored left-right. It fits a logistic model of the correctness on the fit scenes'
+evidence (:data:`srcloc.confidence.FEATURES`), prints its coefficients for
+``srcloc.confidence.COEFFICIENTS`` and the accept rates at a few thresholds on both sets,
+and writes every row to OUT/evidence.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+from pathlib import Path
+
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+import numpy as np  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[1]
+SUN3D = REPO / "tests" / "data" / "sun3d-office"
+FIT_SCENES = {"synthetic-1": ("synthetic", 1), "sun3d-2": ("real", "fragment-2-rgbd-frames")}
+TEST_SCENES = {"synthetic-0": ("synthetic", 0), "sun3d-1": ("real", "fragment-1-rgbd-frames")}
+THRESHOLDS = (0.1, 0.2, 0.3, 0.5, 0.7, 0.9)
+
+
+def scene_frames(kind: str, what) -> tuple[list, list]:
+    from srcloc.demo import demo_frames
+
+    if kind == "synthetic":
+        return demo_frames(None, seed=what)
+    return demo_frames(str(SUN3D / what))
+
+
+def model_of(name: str, kind: str, what, out: Path, threads: int):
+    from srcloc.mapping import MapConfig, map_scene
+    from srcloc.scene_model import SceneModel
+
+    path = out / f"{name}.srcloc"
+    if path.exists():
+        return SceneModel.load(path)
+    mapping, _ = scene_frames(kind, what)
+    t0 = time.perf_counter()
+    model = map_scene(mapping, MapConfig(num_threads=threads, progress=False))
+    print(f"mapped {name} in {time.perf_counter() - t0:.0f} s", flush=True)
+    model.save(path)
+    return model
+
+
+def evidence_rows(model, scene: str, own, others: dict, threads: int) -> list[dict]:
+    """One row per query: the model's evidence, its pose error and whether it is of `scene`."""
+    from srcloc.confidence import unrelated_images
+    from srcloc.evaluation import pose_errors
+    from srcloc.localize import LocalizeConfig
+
+    config = LocalizeConfig(min_confidence=0.0, num_threads=threads)
+    rows = []
+
+    def add(kind: str, image, K, truth=None) -> None:
+        loc = model.localize(image, K, config)
+        t_cm = r_deg = float("inf")
+        if truth is not None and loc.estimated_cam_to_world is not None:
+            t_cm, r_deg = pose_errors(loc.estimated_cam_to_world, truth)
+        rows.append(
+            {
+                "model": scene,
+                "kind": kind,
+                "correct": bool(t_cm <= 5.0 and r_deg <= 5.0),
+                "t_err_cm": t_cm,
+                "confidence": loc.confidence,
+                **loc.evidence,
+            }
+        )
+
+    K = own[0].K
+    for f in own:
+        add("own", f.image, f.K, f.cam_to_world)
+    for f in own[::3]:
+        add("mirrored", np.ascontiguousarray(f.image[:, ::-1]), f.K)
+    for kind, frames in others.items():
+        for f in frames:
+            add(kind, f.image, f.K)
+    for i, image in enumerate(unrelated_images()):
+        add("constant" if i < 4 else "noise", image, K)
+    return rows
+
+
+def collect(scenes: dict, other_synthetic: int, out: Path, threads: int) -> list[dict]:
+    """Evidence of every scene's model on its own queries and on images of other places."""
+    queries = {name: scene_frames(*spec)[1] for name, spec in scenes.items()}
+    extra = scene_frames("synthetic", other_synthetic)[1][::3]
+    rows = []
+    for name, spec in scenes.items():
+        model = model_of(name, *spec, out, threads)
+        others = {f"other:{o}": q[::3] for o, q in queries.items() if o != name}
+        others[f"other:synthetic-{other_synthetic}"] = extra
+        rows += evidence_rows(model, name, queries[name], others, threads)
+        print(f"collected {name}", flush=True)
+    return rows
+
+
+def features(rows: list[dict]) -> np.ndarray:
+    from srcloc.confidence import feature_vector
+
+    return np.array([feature_vector(r) for r in rows])
+
+
+def rates(rows: list[dict], probability: np.ndarray) -> str:
+    """Accept rate of the correct own queries and of every kind of foreign image."""
+    lines = []
+    for threshold in THRESHOLDS:
+        accepted = probability >= threshold
+        parts = []
+        good = np.array([r["kind"] == "own" and r["correct"] for r in rows])
+        parts.append(f"own correct {100 * accepted[good].mean():.1f} % of {good.sum()}")
+        for kind in sorted({r["kind"] for r in rows} - {"own"}):
+            sel = np.array([r["kind"] == kind for r in rows])
+            parts.append(f"{kind} {100 * accepted[sel].mean():.1f} % of {sel.sum()}")
+        lines.append(f"  >= {threshold:.1f}: " + ", ".join(parts))
+    return "\n".join(lines)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", default="out/confidence", help="model cache and evidence")
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--c", type=float, default=0.1, help="inverse regularisation strength")
+    parser.add_argument(
+        "--no-held-out", action="store_true", help="fit only (skip mapping the held-out scenes)"
+    )
+    args = parser.parse_args()
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    from sklearn.linear_model import LogisticRegression
+
+    from srcloc.confidence import FEATURES, confidence_of
+
+    fit_rows = collect(FIT_SCENES, 2, out, args.threads)
+    test_rows = [] if args.no_held_out else collect(TEST_SCENES, 3, out, args.threads)
+    (out / "evidence.json").write_text(
+        json.dumps({"fit": fit_rows, "test": test_rows}, indent=1, default=float)
+    )
+    labels = np.array([r["kind"] == "own" and r["correct"] for r in fit_rows])
+    # Standardised features, so that the (strong) regularisation treats them alike and puts
+    # the boundary mid-way between the classes where they separate; then folded back.
+    x = features(fit_rows)
+    mean, std = x.mean(0), np.maximum(x.std(0), 1e-9)
+    fit = LogisticRegression(C=args.c, max_iter=10_000).fit((x - mean) / std, labels)
+    weights = fit.coef_[0] / std
+    intercept = fit.intercept_[0] - float(weights @ mean)
+    print("COEFFICIENTS = {")
+    for name, w in zip(FEATURES, weights, strict=True):
+        print(f'    "{name}": {w:.4f},')
+    print(f'    "intercept": {intercept:.4f},\n}}')
+
+    def fitted(rows: list[dict]) -> np.ndarray:
+        return 1.0 / (1.0 + np.exp(-(features(rows) @ weights + intercept)))
+
+    for title, rows in (("fit scenes", fit_rows), ("held-out scenes", test_rows)):
+        if not rows:
+            continue
+        print(f"{title}, fitted model:")
+        print(rates(rows, fitted(rows)))
+        print(f"{title}, srcloc.confidence as shipped:")
+        print(rates(rows, np.array([confidence_of(r) for r in rows])))
+
+
+if __name__ == "__main__":
+    main()
