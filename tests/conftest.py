@@ -28,6 +28,37 @@ def sun3d_fragment1() -> Path:
     return sun3d_folder()
 
 
+# The two mapped scenes that several test files localize in (each is mapped once a session).
+SUN3D_MAP_CONFIG = {"steps": 600, "aug_views": 2, "num_threads": 2, "progress": False}
+
+
+@pytest.fixture(scope="session")
+def sun3d_mapped():
+    """(frames, model) of SUN3D fragment 1 mapped from every 5th of its 50 frames."""
+    import srcloc  # noqa: F401  (sets OMP_WAIT_POLICY before torch loads)
+    from srcloc.data import read_frames
+    from srcloc.mapping import MapConfig, map_scene
+
+    frames = read_frames(sun3d_folder())
+    return frames, map_scene(frames[::5], MapConfig(**SUN3D_MAP_CONFIG))
+
+
+@pytest.fixture(scope="session")
+def synthetic_mapped():
+    """(mapping views, 20 unseen query views, model) of the demo's synthetic room (seed 0),
+    mapped with the default MapConfig as `srcloc demo` does."""
+    import srcloc  # noqa: F401
+    from srcloc.data import synthetic
+    from srcloc.demo import SYNTHETIC_MAPPING_FRAMES, SYNTHETIC_QUERY_OFFSET
+    from srcloc.mapping import MapConfig, map_scene
+
+    mapping = synthetic.make_frames(SYNTHETIC_MAPPING_FRAMES, seed=0)
+    queries = synthetic.make_frames(20, seed=0, offset=SYNTHETIC_QUERY_OFFSET)
+    for q in queries:
+        q.name = f"query-{q.name}"
+    return mapping, queries, map_scene(mapping, MapConfig(num_threads=2, progress=False))
+
+
 @pytest.fixture(scope="session")
 def synthetic_scene():
     """The shared synthetic room of seed 0."""

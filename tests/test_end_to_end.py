@@ -14,21 +14,17 @@ import numpy as np
 import pytest
 
 import srcloc  # noqa: F401  (sets OMP_WAIT_POLICY before torch loads)
-from conftest import SUN3D, sun3d_folder
-from srcloc.data import read_frames
+from conftest import SUN3D
 from srcloc.evaluation import evaluate, pose_errors_cm_deg
 from srcloc.localize import LocalizeConfig
-from srcloc.mapping import MapConfig, map_scene
 from srcloc.scene_model import SceneModel
 
 FRAGMENT = SUN3D / "fragment-1-rgbd-frames"
-CONFIG = MapConfig(steps=600, aug_views=2, num_threads=2, progress=False)
 
 
 @pytest.fixture(scope="module")
-def mapped(tmp_path_factory):
-    frames = read_frames(sun3d_folder())
-    model = map_scene(frames[::5], CONFIG)
+def mapped(sun3d_mapped, tmp_path_factory):
+    frames, model = sun3d_mapped
     path = tmp_path_factory.mktemp("e2e") / "fragment-1.srcloc"
     model.save(path)
     return frames, SceneModel.load(path), path
@@ -81,6 +77,7 @@ def test_cli_eval_matches_the_library(mapped, tmp_path):
         "report.json",
         "report.csv",
         "cameras.png",
+        "coverage.png",
     }
 
 

@@ -9,20 +9,13 @@ import numpy as np
 import pytest
 
 import srcloc  # noqa: F401  (sets OMP_WAIT_POLICY before torch loads)
-from srcloc.data import synthetic
-from srcloc.demo import SYNTHETIC_MAPPING_FRAMES, SYNTHETIC_QUERY_OFFSET
 from srcloc.errors import InputError
 from srcloc.evaluation import evaluate
 from srcloc.localize import LocalizeConfig
-from srcloc.mapping import MapConfig, map_scene
 
 
-def test_synthetic_room_meets_the_demo_targets():
-    mapping = synthetic.make_frames(SYNTHETIC_MAPPING_FRAMES, seed=0)
-    queries = synthetic.make_frames(20, seed=0, offset=SYNTHETIC_QUERY_OFFSET)
-    for q in queries:
-        q.name = f"query-{q.name}"
-    model = map_scene(mapping, MapConfig(num_threads=2, progress=False))
+def test_synthetic_room_meets_the_demo_targets(synthetic_mapped):
+    _, queries, model = synthetic_mapped
     report = evaluate(model, queries, LocalizeConfig(num_threads=2), progress=False)
     assert len(report.rows) == 20
     assert report.failures == 0

@@ -1,0 +1,166 @@
+"""Confidence, rejection and SceneSet on scenes the calibration never saw.
+
+`benches/fit_confidence.py` fits `srcloc.confidence` on the synthetic room of seed 1 and
+SUN3D fragment 2 (with the room of seed 2 and unrelated images of seed 0 as negatives);
+here the models are the synthetic room of seed 0 and SUN3D fragment 1, the other rooms'
+images are of seed 3 and the unrelated images of seed 1. The rates asked for are the
+issue's: at the default `min_confidence`, at least 98 % of the right poses accepted, at
+most 2 % of the images of other places.
+"""
+
+import json
+import math
+import subprocess
+import sys
+
+import cv2
+import numpy as np
+import pytest
+
+import srcloc
+from srcloc.confidence import DEFAULT_MIN_CONFIDENCE, unrelated_images
+from srcloc.data import synthetic
+from srcloc.demo import SYNTHETIC_QUERY_OFFSET
+from srcloc.evaluation import FrameResult, Report, pose_errors_cm_deg
+from srcloc.localize import LocalizeConfig
+
+ALL = LocalizeConfig(min_confidence=0.0, num_threads=2)
+
+
+def _correct(loc, cam_to_world_gt, t_cm: float = 5.0, r_deg: float = 5.0) -> bool:
+    if loc.estimated_cam_to_world is None:
+        return False
+    t, r = pose_errors_cm_deg(loc.estimated_cam_to_world, cam_to_world_gt)
+    return t <= t_cm and r <= r_deg
+
+
+@pytest.fixture(scope="module")
+def scenes(synthetic_mapped, sun3d_mapped):
+    """{name: (model, its query frames)} of the two held-out scenes."""
+    _, room_queries, room = synthetic_mapped
+    frames, office = sun3d_mapped
+    mapped = {f.name for f in frames[::5]}
+    return {
+        "room": (room, list(room_queries)),
+        "office": (office, [f for f in frames if f.name not in mapped]),
+    }
+
+
+def test_right_poses_are_accepted(scenes):
+    confident, right = 0, 0
+    for model, queries in scenes.values():
+        for q in queries:
+            loc = model.localize(q.image, q.K, ALL)
+            assert 0.0 <= loc.confidence <= 1.0
+            if _correct(loc, q.cam_to_world):
+                right += 1
+                confident += loc.confidence >= DEFAULT_MIN_CONFIDENCE
+    assert right >= 55  # of 60: the pipeline itself is tested in the end-to-end files
+    assert confident >= 0.98 * right, f"{confident} of {right} right poses accepted"
+
+
+def test_images_of_other_places_are_rejected(scenes):
+    room, room_queries = scenes["room"]
+    office, office_queries = scenes["office"]
+    other_room = synthetic.make_frames(10, seed=3, offset=SYNTHETIC_QUERY_OFFSET)
+    negatives = {
+        "office in the room": [(room, f.image, f.K) for f in office_queries[::4]],
+        "room in the office": [(office, f.image, f.K) for f in room_queries[::2]],
+        "another room": [(room, f.image, f.K) for f in other_room],
+        "mirrored room": [(room, f.image[:, ::-1].copy(), f.K) for f in room_queries[::2]],
+        "mirrored office": [(office, f.image[:, ::-1].copy(), f.K) for f in office_queries[::4]],
+        "unrelated in the room": [(room, im, room_queries[0].K) for im in unrelated_images(seed=1)],
+        "unrelated in the office": [
+            (office, im, office_queries[0].K) for im in unrelated_images(seed=1)
+        ],
+    }
+    accepted, total, which = 0, 0, []
+    for kind, cases in negatives.items():
+        for model, image, K in cases:
+            loc = model.localize(image, K, LocalizeConfig(num_threads=2))
+            total += 1
+            if loc.found:
+                accepted += 1
+                which.append(f"{kind} ({loc.confidence:.2f})")
+    assert total == 68
+    assert accepted <= 0.02 * total, f"accepted {accepted} of {total}: {which}"
+
+
+def test_a_rejected_pose_is_kept_for_debugging(scenes):
+    room, queries = scenes["room"]
+    black = np.zeros((480, 640, 3), np.uint8)
+    rejected = room.localize(black, queries[0].K, LocalizeConfig(num_threads=2))
+    assert rejected.cam_to_world is None and rejected.rejected
+    assert rejected.estimated_cam_to_world is not None
+    assert rejected.confidence < DEFAULT_MIN_CONFIDENCE
+    everything = room.localize(black, queries[0].K, ALL)
+    np.testing.assert_array_equal(everything.cam_to_world, rejected.estimated_cam_to_world)
+    assert not everything.rejected and everything.confidence == rejected.confidence
+    with pytest.raises(srcloc.InputError, match="min_confidence"):
+        room.localize(black, queries[0].K, LocalizeConfig(min_confidence=1.5))
+
+
+def test_scene_set_routes_each_query_to_its_scene(scenes):
+    names = list(scenes)
+    scene_set = srcloc.SceneSet([scenes[n][0] for n in names], names)
+    routed, total = 0, 0
+    for name, (_, queries) in scenes.items():
+        for q in queries[:: 2 if name == "office" else 1]:
+            loc = scene_set.localize(q.image, q.K, LocalizeConfig(num_threads=2))
+            total += 1
+            routed += loc.scene == name and loc.found and _correct(loc, q.cam_to_world, 10, 10)
+    assert total == 40
+    assert routed >= 0.98 * total, f"{routed} of {total} routed to their scene"
+    blank = scene_set.localize(np.full((480, 640, 3), 128, np.uint8), scenes["room"][1][0].K)
+    assert blank.scene is None and blank.cam_to_world is None
+
+
+def test_cli_localizes_in_whichever_scene_accepts(scenes, tmp_path):
+    paths = []
+    for name, (model, _) in scenes.items():
+        paths.append(str(tmp_path / f"{name}.srcloc"))
+        model.save(paths[-1])
+    office_query = scenes["office"][1][7]
+    cv2.imwrite(str(tmp_path / "q.png"), office_query.image[..., ::-1])
+    cv2.imwrite(str(tmp_path / "blank.png"), np.zeros((480, 640, 3), np.uint8))
+    np.savetxt(tmp_path / "K.txt", office_query.K)
+    result = subprocess.run(
+        [sys.executable, "-m", "srcloc", "--json", "localize", *paths, "--images",
+         str(tmp_path / "q.png"), str(tmp_path / "blank.png"),
+         "--intrinsics", str(tmp_path / "K.txt"), "--threads", "2"],
+        capture_output=True, text=True, timeout=600,
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    q, blank = json.loads(result.stdout)["results"]
+    assert q["scene"] == "office" and q["confidence"] >= DEFAULT_MIN_CONFIDENCE
+    t_cm, _ = pose_errors_cm_deg(np.array(q["cam_to_world"]), office_query.cam_to_world)
+    assert t_cm < 5.0
+    assert blank["scene"] is None and blank["cam_to_world"] is None
+
+
+def test_coverage_curve_against_brute_force():
+    rng = np.random.default_rng(0)
+    rows = []
+    for i in range(50):
+        conf = float(rng.choice([0.1, 0.4, 0.4, 0.8, 0.95]))
+        err = float(rng.choice([1.0, 3.0, 20.0])) if i % 7 else math.inf
+        found = err < math.inf and conf >= 0.5
+        rows.append(
+            FrameResult(f"q{i}", err if found else math.inf, 1.0 if found else math.inf, 0,
+                        confidence=conf if err < math.inf else 0.0,
+                        estimated_t_err_cm=err, estimated_r_err_deg=1.0)
+        )  # fmt: skip
+    report = Report(rows)
+    curve = report.coverage_curve(5.0, 5.0)
+    assert [p["min_confidence"] for p in curve] == sorted({r.confidence for r in rows})
+    for p in curve:
+        kept = [r for r in rows if r.confidence >= p["min_confidence"]]
+        assert p["coverage"] == pytest.approx(len(kept) / 50)
+        good = [r.estimated_t_err_cm <= 5.0 for r in kept]
+        assert p["accuracy"] == pytest.approx(sum(good) / len(kept))
+    accepted = [r for r in rows if r.found]
+    assert report.accepted_fraction == pytest.approx(len(accepted) / 50)
+    assert report.accepted_accuracy() == pytest.approx(
+        np.mean([r.t_err_cm <= 5.0 for r in accepted])
+    )
+    assert report.to_dict()["coverage_curve_5cm_5deg"] == curve
