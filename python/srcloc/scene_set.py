@@ -21,8 +21,8 @@ from srcloc.errors import InputError
 from srcloc.localize import Localization, LocalizeConfig, Localizer, to_working_size
 
 # Bank rows per scene and query cells per image that the ranking compares.
-RANKING_BANK_ROWS = 2048
-RANKING_QUERY_CELLS = 512
+RANKING_BANK_ROWS = 1024
+RANKING_QUERY_CELLS = 256
 
 
 class SceneSet:
@@ -103,22 +103,26 @@ class SceneSet:
         return best
 
 
-def _codebook(bank, seed: int) -> np.ndarray | None:
-    """A fixed random subset of a scene's unit bank descriptors, (≤ RANKING_BANK_ROWS, C)."""
+def _codebook(bank, seed: int):
+    """A fixed random subset of a scene's unit bank descriptors, a (≤ RANKING_BANK_ROWS, C)
+    float32 tensor; None for a model without a bank."""
+    import torch
+
     if bank is None or len(bank) == 0:
         return None
     rng = np.random.default_rng(seed)
     rows = np.sort(rng.permutation(len(bank))[:RANKING_BANK_ROWS])
-    return np.ascontiguousarray(bank.descriptors_of(rows))
+    return torch.from_numpy(np.ascontiguousarray(bank.descriptors_of(rows)))
 
 
-def _ranking_score(features_CHW, codebook: np.ndarray | None) -> float:
+def _ranking_score(features_CHW, codebook) -> float:
     """Mean over a fixed spread of query cells of their best cosine similarity in the
-    codebook; -inf for a scene without a bank (it is tried last)."""
+    codebook; -inf for a scene without a bank (it is tried last). In torch: its matrix
+    product measured several times faster here than numpy's for these shapes."""
+    import torch.nn.functional as F
+
     if codebook is None:
         return -np.inf
-    cells_NC = features_CHW.float().reshape(features_CHW.shape[0], -1).T.numpy()
-    step = max(1, len(cells_NC) // RANKING_QUERY_CELLS)
-    cells_NC = cells_NC[::step]
-    cells_NC = cells_NC / np.maximum(np.linalg.norm(cells_NC, axis=1, keepdims=True), 1e-12)
-    return float((cells_NC @ codebook.T).max(axis=1).mean())
+    cells_CN = features_CHW.float().reshape(features_CHW.shape[0], -1)
+    cells_CN = cells_CN[:, :: max(1, cells_CN.shape[1] // RANKING_QUERY_CELLS)]
+    return float((codebook @ F.normalize(cells_CN, dim=0)).amax(dim=0).mean())
