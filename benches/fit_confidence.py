@@ -59,7 +59,7 @@ def model_of(name: str, kind: str, what, out: Path, threads: int):
 def evidence_rows(model, scene: str, own, others: dict, threads: int) -> list[dict]:
     """One row per query: the model's evidence, its pose error and whether it is of `scene`."""
     from srcloc.confidence import unrelated_images
-    from srcloc.evaluation import pose_errors
+    from srcloc.evaluation import pose_errors_cm_deg
     from srcloc.localize import LocalizeConfig
 
     config = LocalizeConfig(min_confidence=0.0, num_threads=threads)
@@ -68,8 +68,8 @@ def evidence_rows(model, scene: str, own, others: dict, threads: int) -> list[di
     def add(kind: str, image, K, truth=None) -> None:
         loc = model.localize(image, K, config)
         t_cm = r_deg = float("inf")
-        if truth is not None and loc.estimated_cam_to_world is not None:
-            t_cm, r_deg = pose_errors(loc.estimated_cam_to_world, truth)
+        if truth is not None:
+            t_cm, r_deg = pose_errors_cm_deg(loc.estimated_cam_to_world, truth)
         rows.append(
             {
                 "model": scene,

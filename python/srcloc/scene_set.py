@@ -66,38 +66,38 @@ class SceneSet:
     ) -> Localization:
         """The pose in the first scene, in ranking order, that accepts the query, with
         ``.scene`` set; else the most confident rejected (or empty) result, ``.scene`` None."""
-        import torch
+        from srcloc.threads import torch_threads
 
         cfg = (config or LocalizeConfig()).validate()
         t0 = time.perf_counter()
-        if cfg.num_threads:
-            torch.set_num_threads(cfg.num_threads)
-        shared, extractor_ms = {}, 0.0
-        inputs = []
-        for localizer in self._localizers:
-            key = (localizer.extractor_key, localizer.image_size)
-            if key not in shared:
-                t = time.perf_counter()
-                image, K = to_working_size(image_HW3, K_33, localizer.image_size)
-                shared[key] = (localizer.extractor.extract(image), K)
-                extractor_ms += 1e3 * (time.perf_counter() - t)
-            inputs.append(shared[key])
-        t1 = time.perf_counter()
-        scores = [
-            _ranking_score(f, book) for (f, _), book in zip(inputs, self._codebooks, strict=True)
-        ]
-        order = np.argsort(-np.array(scores), kind="stable")[: self.max_tried]
-        ranking_ms = 1e3 * (time.perf_counter() - t1)
-        best = None
-        for i in order:
-            feats, K = inputs[i]
-            loc = self._localizers[i].localize_features(feats, K, cfg, extractor_ms)
-            if loc.found:
-                loc.scene = self.names[i]
-                best = loc
-                break
-            if best is None or loc.confidence > best.confidence:
-                best = loc
+        with torch_threads(cfg.num_threads):
+            shared, extractor_ms = {}, 0.0
+            inputs = []
+            for localizer in self._localizers:
+                key = (localizer.extractor_key, localizer.image_size)
+                if key not in shared:
+                    t = time.perf_counter()
+                    image, K = to_working_size(image_HW3, K_33, localizer.image_size)
+                    shared[key] = (localizer.extractor.extract(image), K)
+                    extractor_ms += 1e3 * (time.perf_counter() - t)
+                inputs.append(shared[key])
+            t1 = time.perf_counter()
+            scores = [
+                _ranking_score(f, book)
+                for (f, _), book in zip(inputs, self._codebooks, strict=True)
+            ]
+            order = np.argsort(-np.array(scores), kind="stable")[: self.max_tried]
+            ranking_ms = 1e3 * (time.perf_counter() - t1)
+            best = None
+            for i in order:
+                feats, K = inputs[i]
+                loc = self._localizers[i].localize_features(feats, K, cfg, extractor_ms)
+                if loc.found:
+                    loc.scene = self.names[i]
+                    best = loc
+                    break
+                if best is None or loc.confidence > best.confidence:
+                    best = loc
         best.timings_ms["scene_ranking"] = ranking_ms
         best.timings_ms["total"] = 1e3 * (time.perf_counter() - t0)
         return best
