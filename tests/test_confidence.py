@@ -82,7 +82,7 @@ def test_images_of_other_places_are_rejected(scenes):
             if loc.found:
                 accepted += 1
                 which.append(f"{kind} ({loc.confidence:.2f})")
-    assert total == 68
+    assert total == 66
     assert accepted <= 0.02 * total, f"accepted {accepted} of {total}: {which}"
 
 

@@ -25,6 +25,7 @@ from srcloc.data import few_shot
 from srcloc.data.synthetic import DEFAULT_K, make_frames
 from srcloc.distributed import map_scenes
 from srcloc.errors import InputError
+from srcloc.localize import LocalizeConfig
 from srcloc.mapping import MapConfig, map_scene
 from srcloc.scene_model import SceneModel
 from srcloc.specs import expand_specs, open_dataset
@@ -116,8 +117,10 @@ def test_ray_gives_the_in_process_model(mapped, rooms):
         assert torch.equal(v, remote.classifier_state[k]), k
     assert local.tree_bytes == remote.tree_bytes
     query = open_dataset(rooms[0]).test[-1]  # not a mapping frame
-    a = local.localize(query.image, query.K)
-    b = remote.localize(query.image, query.K)
+    # Every pose found, however confident: these tiny test models are not meant to be trusted.
+    every = LocalizeConfig(min_confidence=0.0)
+    a = local.localize(query.image, query.K, every)
+    b = remote.localize(query.image, query.K, every)
     assert a.cam_to_world is not None and np.array_equal(a.cam_to_world, b.cam_to_world)
 
 
