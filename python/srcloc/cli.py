@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 
 import srcloc
+from srcloc.cli_many import cmd_eval_many, cmd_map_many, eval_many_args, map_many_args
 from srcloc.errors import DataError, InputError, SrclocError
 
 EXIT_ERROR = 1
@@ -111,40 +112,6 @@ def _extractor_study_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--threads", type=int, help="CPU threads (default: all)")
 
 
-def _cluster_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument(
-        "--address",
-        help="Ray cluster to join: auto, HOST:PORT or ray://HOST:PORT "
-        "(default: start a local Ray on this machine)",
-    )
-    p.add_argument(
-        "--cpus-per-scene", type=int, default=2, help="CPUs (threads) of each scene's task (2)"
-    )
-
-
-def _map_many_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument(
-        "datasets",
-        nargs="+",
-        metavar="SPEC",
-        help="dataset specs, one scene each; 7scenes:ROOT and 12scenes:ROOT mean every scene",
-    )
-    p.add_argument("-o", "--output", required=True, help="folder of <scene>.srcloc and summary")
-    p.add_argument("--shots", type=int, help="mapping frames per scene (default: paper's, 20)")
-    p.add_argument("--steps", type=int, help="classifier training steps (default: MapConfig)")
-    p.add_argument("--force", action="store_true", help="map again scenes that have a model")
-    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    _cluster_args(p)
-
-
-def _eval_many_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("models", help="folder of <scene>.srcloc files from `srcloc map-many`")
-    p.add_argument("datasets", nargs="+", metavar="SPEC", help="dataset specs, as for map-many")
-    p.add_argument("-o", "--output", required=True, help="folder for reports and summary")
-    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    _cluster_args(p)
-
-
 SUBCOMMANDS: dict[str, tuple[str, Builder]] = {
     "map": ("build a scene model from a few posed RGB-D frames", _map_args),
     "localize": ("estimate the pose of query images in a mapped scene", _localize_args),
@@ -156,8 +123,8 @@ SUBCOMMANDS: dict[str, tuple[str, Builder]] = {
         "nearest-neighbour precision of grid descriptors between frames (docs/design.md §5)",
         _extractor_study_args,
     ),
-    "map-many": ("map many scenes, one Ray task each (local or on a cluster)", _map_many_args),
-    "eval-many": ("evaluate the models of `map-many`, one Ray task per scene", _eval_many_args),
+    "map-many": ("map many scenes, one Ray task each (local or on a cluster)", map_many_args),
+    "eval-many": ("evaluate the models of `map-many`, one Ray task per scene", eval_many_args),
 }
 
 
@@ -400,54 +367,6 @@ def _cmd_extractor_study(args: argparse.Namespace) -> int:
     return 0
 
 
-def _many_result(args: argparse.Namespace, rows: list) -> int:
-    from dataclasses import asdict
-
-    from srcloc.distributed import table
-
-    _emit(args, {"scenes": [asdict(r) for r in rows]}, table(rows))
-    failed = [r.scene for r in rows if r.status == "failed"]
-    if failed:
-        print(
-            f"srcloc {args.command}: {len(failed)} scene(s) failed: {', '.join(failed)}",
-            file=sys.stderr,
-        )
-    return EXIT_ERROR if failed else 0
-
-
-def _cmd_map_many(args: argparse.Namespace) -> int:
-    from srcloc.distributed import map_scenes
-    from srcloc.mapping import MapConfig
-
-    overrides = {"steps": args.steps} if args.steps is not None else {}
-    rows = map_scenes(
-        args.datasets,
-        MapConfig(seed=args.seed, **overrides),
-        args.output,
-        address=args.address,
-        cpus_per_scene=args.cpus_per_scene,
-        shots=args.shots,
-        force=args.force,
-        progress=not args.json,
-    )
-    return _many_result(args, rows)
-
-
-def _cmd_eval_many(args: argparse.Namespace) -> int:
-    from srcloc.distributed import evaluate_scenes
-
-    rows = evaluate_scenes(
-        args.models,
-        args.datasets,
-        args.output,
-        address=args.address,
-        cpus_per_scene=args.cpus_per_scene,
-        seed=args.seed,
-        progress=not args.json,
-    )
-    return _many_result(args, rows)
-
-
 def _commands() -> dict[str, Callable[[argparse.Namespace], int]]:
     return {
         "map": _cmd_map,
@@ -457,8 +376,8 @@ def _commands() -> dict[str, Callable[[argparse.Namespace], int]]:
         "demo": _cmd_demo,
         "bench": _cmd_bench,
         "extractor-study": _cmd_extractor_study,
-        "map-many": _cmd_map_many,
-        "eval-many": _cmd_eval_many,
+        "map-many": cmd_map_many,
+        "eval-many": cmd_eval_many,
     }
 
 
