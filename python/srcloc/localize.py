@@ -222,7 +222,7 @@ class Localizer:
         inliers = np.zeros(len(pixels), dtype=bool)
         inliers[keep] = estimate.inliers
         match_inliers = match_pixels = 0
-        match_similarity = 0.0
+        inlier_pairs = None  # (query_CN, bank_NC) of the match inliers, for the confidence
         if cfg.match_refine and self.bank is not None and cam_from_world is not None:
             # Every pixel with a leaf: a wrong leaf gives a far match, which the gate drops.
             query_CN = features.reshape(features.shape[0], -1)[:, torch.from_numpy(valid)]
@@ -249,10 +249,8 @@ class Localizer:
                     inliers[:] = False
                     inliers[cells] = refined.inliers
                     match_pixels, match_inliers = len(cells), int(refined.inliers.sum())
-                    match_similarity = _mean_similarity(
-                        query_CN[:, torch.from_numpy(np.flatnonzero(have)[refined.inliers])],
-                        bank_NC[refined.inliers],
-                    )
+                    columns = torch.from_numpy(np.flatnonzero(have)[refined.inliers])
+                    inlier_pairs = (query_CN[:, columns], bank_NC[refined.inliers])
         t4 = time.perf_counter()
         estimated = None if cam_from_world is None else np.linalg.inv(cam_from_world)
         ev = evidence(
@@ -260,7 +258,7 @@ class Localizer:
             ransac_pixels=len(keep),
             match_inliers=match_inliers,
             match_pixels=match_pixels,
-            match_similarity=match_similarity,
+            match_similarity=0.0 if inlier_pairs is None else _mean_similarity(*inlier_pairs),
             inliers_HW=inliers.reshape(grid_hw),
         )
         confidence = confidence_of(ev) if estimated is not None else 0.0
