@@ -213,11 +213,7 @@ class Report:
         ax.set_ylim(0, 1.02)
         ax.grid(True, alpha=0.3)
         ax.set_title(title)
-        try:
-            with atomic_write(path, "wb") as out:
-                fig.savefig(out, format="png", dpi=100, bbox_inches="tight")
-        finally:
-            plt.close(fig)
+        _save_png(fig, path)
 
     def table(self) -> str:
         """The summary as a fixed-width text table for terminals."""
@@ -278,6 +274,13 @@ def camera_centres_plot(
     ax.set_aspect("equal", adjustable="datalim")
     ax.legend(loc="best")
     ax.set_title(title)
+    _save_png(fig, path)
+
+
+def _save_png(fig, path: str | os.PathLike) -> None:
+    """Write a matplotlib figure as PNG atomically, and free it whatever happens."""
+    import matplotlib.pyplot as plt
+
     try:
         with atomic_write(path, "wb") as out:
             fig.savefig(out, format="png", dpi=100, bbox_inches="tight")
