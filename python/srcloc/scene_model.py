@@ -209,17 +209,19 @@ class SceneModel:
 
     # -- localization --------------------------------------------------------------------------
 
-    def localize(self, image_HW3: np.ndarray, K_33: np.ndarray, config=None):
-        """Pose of one query image: a :class:`srcloc.localize.Localization`.
-
-        The extractor and classifier are built on the first call and kept for the next ones.
-        """
+    def localizer(self):
+        """The :class:`srcloc.localize.Localizer` of this model: its extractor and classifier,
+        built on the first call and kept for the next ones (also by :class:`srcloc.SceneSet`)."""
         from srcloc.localize import Localizer
 
         localizer = self.__dict__.get("_localizer")
         if localizer is None:
             localizer = self.__dict__["_localizer"] = Localizer(self)
-        return localizer.localize(image_HW3, K_33, config)
+        return localizer
+
+    def localize(self, image_HW3: np.ndarray, K_33: np.ndarray, config=None):
+        """Pose of one query image: a :class:`srcloc.localize.Localization`."""
+        return self.localizer().localize(image_HW3, K_33, config)
 
     def localize_many(self, images, K_33: np.ndarray, config=None) -> list:
         """:meth:`localize` for each image of a sequence (one K for all)."""

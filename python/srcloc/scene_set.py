@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from srcloc.errors import InputError
-from srcloc.localize import Localization, LocalizeConfig, Localizer, to_working_size
+from srcloc.localize import Localization, LocalizeConfig, to_working_size
 
 # Bank rows per scene and query cells per image that the ranking compares.
 RANKING_BANK_ROWS = 1024
@@ -46,7 +46,7 @@ class SceneSet:
             raise InputError(f"max_tried: must be >= 1 or None, got {max_tried}")
         self.names = names
         self.max_tried = max_tried
-        self._localizers = [Localizer(m) for m in models]
+        self._localizers = [m.localizer() for m in models]
         self._codebooks = [_codebook(m.bank, seed=i) for i, m in enumerate(models)]
 
     @classmethod
