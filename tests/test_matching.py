@@ -5,7 +5,13 @@ import pytest
 import torch
 
 from srcloc.errors import InputError, ModelFileError
-from srcloc.matching import DescriptorBank, subcell_shift_cells
+from srcloc.matching import (
+    BANK_DIMENSIONS,
+    CODE_MAX,
+    DescriptorBank,
+    quantize_rows,
+    subcell_shift_cells,
+)
 from srcloc.partition import PartitionTree
 
 
@@ -36,8 +42,8 @@ def test_bank_groups_cells_by_leaf_and_drops_cells_without_depth():
     for leaf in range(5):
         a, b = bank.leaf_starts[leaf], bank.leaf_starts[leaf + 1]
         assert np.all(leaves[a:b] == leaf)
-    norms = bank.descriptors_MC.float().norm(dim=1)
-    torch.testing.assert_close(norms, torch.ones_like(norms), atol=1e-2, rtol=0)
+    norms = np.linalg.norm(bank.descriptors_of(np.arange(len(bank))), axis=1)
+    np.testing.assert_allclose(norms, 1.0, atol=1e-6)
     bank.check(5, 16)  # consistent: no error
     with pytest.raises(ModelFileError, match="bank points .* 17 channels"):
         bank.check(5, 17)
@@ -52,7 +58,7 @@ def test_match_equals_a_brute_force_loop():
     query = torch.randn(16, 200, generator=torch.Generator().manual_seed(9))
     leaf = rng.integers(0, 5, size=200)
     got = bank.match(query, leaf)
-    descs = bank.descriptors_MC.float()
+    descs = torch.from_numpy(bank.descriptors_of(np.arange(len(bank))))
     q = torch.nn.functional.normalize(query.T, dim=1)
     for j in range(200):
         a, b = bank.leaf_starts[leaf[j]], bank.leaf_starts[leaf[j] + 1]
@@ -137,3 +143,33 @@ def test_subcell_shift_is_zero_on_flat_maps_and_clamped_at_borders():
 def test_subcell_shift_names_a_bad_descriptor_shape():
     with pytest.raises(InputError, match="descriptors_NC"):
         subcell_shift_cells(torch.zeros(4, 3, 3), np.array([0, 1]), np.zeros((2, 5), np.float32))
+
+
+def test_codes_keep_each_rows_direction():
+    rows = torch.randn(500, 64) * 3.0  # any scale
+    codes = quantize_rows(rows)
+    assert codes.dtype == torch.int8 and int(codes.abs().max()) == CODE_MAX
+    cosine = torch.nn.functional.cosine_similarity(codes.float(), rows, dim=1)
+    assert float(cosine.min()) > 0.999
+    assert torch.equal(quantize_rows(torch.zeros(2, 8)), torch.zeros(2, 8, dtype=torch.int8))
+
+
+def test_a_bank_of_real_descriptors_decodes_to_their_directions():
+    from conftest import sun3d_folder
+    from srcloc.data import read_frames
+    from srcloc.models.extractors import get_extractor
+
+    frames = read_frames(sun3d_folder())
+    feats = get_extractor("aliked-n16").extract(np.stack([f.image for f in frames[:30:10]]))
+    rows_MC = torch.nn.functional.normalize(feats.permute(0, 2, 3, 1).reshape(-1, 128), dim=1)
+    points = np.zeros((len(rows_MC), 3), np.float32)
+    bank = DescriptorBank.from_descriptors(rows_MC, points, np.array([0, len(rows_MC)]))
+    assert tuple(bank.codes_MK.shape) == (len(rows_MC), BANK_DIMENSIONS)
+    assert bank.codes_MK.element_size() * bank.codes_MK.numel() == len(rows_MC) * 64
+    decoded = bank.descriptors_of(np.arange(len(bank)))
+    cosine = (decoded * rows_MC.numpy()).sum(1)
+    # ALIKED's 128 channels lie close to a 64-dimensional subspace of each scene.
+    assert np.median(cosine) > 0.995 and np.percentile(cosine, 5) > 0.99
+    # Each decoded row is still nearest to its own descriptor among its neighbours'.
+    near = rows_MC[:2000].numpy() @ decoded[:2000].T
+    assert np.mean(near.argmax(0) == np.arange(2000)) > 0.99

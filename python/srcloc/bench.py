@@ -103,7 +103,7 @@ def run_bench(
         f"held-out leaf accuracy {model.info['holdout_leaf_accuracy']:.2f} |"
     )
     state_bytes = sum(v.numel() * v.element_size() for v in model.classifier_state.values())
-    bank = model.bank.descriptors_MC if model.bank is not None else torch.zeros(0)
+    bank = model.bank.codes_MK if model.bank is not None else torch.zeros(0)
     file_bytes = io.BytesIO()
     torch.save(model.to_dict(), file_bytes)
     lines.append(

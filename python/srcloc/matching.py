@@ -23,15 +23,55 @@ import torch.nn.functional as F
 from srcloc import _core
 from srcloc.errors import InputError, ModelFileError
 
+# The bank stores each descriptor as int8 codes of its coordinates in a basis of
+# BANK_DIMENSIONS directions, the scene's principal ones: ALIKED's 128 channels are nearly
+# that low-rank, so a row decodes to within a cosine of ~0.998 of the descriptor at a
+# quarter of the bf16 size, and poses do not change (docs/measurements.md, "Model size").
+# A row's direction, all the cosine search reads, comes back as basis @ codes, normalised.
+BANK_DIMENSIONS = 64
+CODE_MAX = 127
+
+
+def quantize_rows(rows_MK: np.ndarray | torch.Tensor) -> torch.Tensor:
+    """(M, K) int8 codes of rows of any scale: each row scaled so that its largest entry is
+    ``CODE_MAX``, then rounded (rows of zeros stay zero)."""
+    x = torch.as_tensor(rows_MK).float()
+    peak = x.abs().amax(dim=1, keepdim=True).clamp(min=1e-12)
+    return torch.round(x * (CODE_MAX / peak)).clamp(-CODE_MAX, CODE_MAX).to(torch.int8)
+
+
+def principal_basis(descriptors_MC: torch.Tensor, dimensions: int) -> torch.Tensor:
+    """(C, K) float32 orthonormal columns spanning the ``K = min(dimensions, C)`` directions
+    that best approximate the rows (the top eigenvectors of their uncentred Gram matrix;
+    uncentred, so that decoding needs no per-row scale)."""
+    x = descriptors_MC.double()
+    channels = x.shape[1]
+    k = min(dimensions, channels)
+    if len(x) == 0:
+        return torch.eye(channels, k)
+    _, vectors = torch.linalg.eigh(x.T @ x)  # ascending eigenvalues
+    return vectors[:, -k:].flip(1).float().contiguous()
+
 
 @dataclass
 class DescriptorBank:
     """Mapping-frame grid cells sorted by leaf: cells ``leaf_starts[l]:leaf_starts[l + 1]``
-    lie in leaf ``l``. Descriptors are unit length."""
+    lie in leaf ``l``. Row ``i``'s unit descriptor is ``basis_CK @ codes_MK[i]`` normalised
+    (:meth:`from_descriptors`)."""
 
-    descriptors_MC: torch.Tensor  # bf16
+    codes_MK: torch.Tensor  # int8
+    basis_CK: torch.Tensor  # float32, orthonormal columns
     points_M3: np.ndarray  # float32 world points
     leaf_starts: np.ndarray  # (n_leaves + 1,) int64
+
+    @classmethod
+    def from_descriptors(
+        cls, descriptors_MC: torch.Tensor, points_M3: np.ndarray, leaf_starts: np.ndarray
+    ) -> DescriptorBank:
+        """The bank of descriptors (any scale) already sorted by leaf."""
+        descriptors = F.normalize(torch.as_tensor(descriptors_MC).float(), dim=1)
+        basis = principal_basis(descriptors, BANK_DIMENSIONS)
+        return cls(quantize_rows(descriptors @ basis), basis, points_M3, leaf_starts)
 
     @classmethod
     def build(
@@ -48,15 +88,14 @@ class DescriptorBank:
             descs.append(f.reshape(f.shape[0], -1).T[torch.from_numpy(ok)].float())
             pts.append(p[ok])
         points_M3 = np.concatenate(pts) if pts else np.zeros((0, 3))
-        descriptors = torch.cat(descs) if descs else torch.zeros(0, 0)
+        channels = feats[0].shape[0] if len(feats) else 0
+        descriptors = torch.cat(descs) if descs else torch.zeros(0, channels)
         leaf = np.asarray(tree.leaf_of(points_M3), dtype=np.int64) if len(points_M3) else []
         order = np.argsort(leaf, kind="stable")
-        return cls(
-            descriptors_MC=F.normalize(descriptors[torch.from_numpy(order)], dim=1).to(
-                torch.bfloat16
-            ),
-            points_M3=points_M3[order].astype(np.float32),
-            leaf_starts=np.searchsorted(np.asarray(leaf)[order], np.arange(n_leaves + 1)),
+        return cls.from_descriptors(
+            descriptors[torch.from_numpy(order)],
+            points_M3[order].astype(np.float32),
+            np.searchsorted(np.asarray(leaf)[order], np.arange(n_leaves + 1)),
         )
 
     def __len__(self) -> int:
@@ -64,23 +103,39 @@ class DescriptorBank:
 
     def to_dict(self) -> dict:
         return {
-            "descriptors": self.descriptors_MC.contiguous(),
+            "codes": self.codes_MK.contiguous(),
+            "basis": self.basis_CK.contiguous(),
             "points": torch.from_numpy(np.ascontiguousarray(self.points_M3)),
             "leaf_starts": torch.from_numpy(np.ascontiguousarray(self.leaf_starts, np.int64)),
         }
 
     @classmethod
     def from_dict(cls, d: dict) -> DescriptorBank:
-        return cls(d["descriptors"], d["points"].numpy(), d["leaf_starts"].numpy())
+        """A bank from :meth:`to_dict`; a format-2 file's bf16 ``descriptors`` are coded on
+        load, as a format-3 file would store them."""
+        points, starts = d["points"].numpy(), d["leaf_starts"].numpy()
+        if "codes" not in d:
+            return cls.from_descriptors(d["descriptors"], points, starts)
+        return cls(d["codes"], d["basis"], points, starts)
 
     def check(self, n_leaves: int, channels: int, where: str = "descriptor bank") -> None:
         """Raise :class:`ModelFileError` (prefixed with ``where``, e.g. the model file) unless
         the bank holds ``channels``-channel descriptors sorted over ``n_leaves`` leaves."""
-        m = len(self.points_M3)
-        if self.points_M3.shape != (m, 3) or tuple(self.descriptors_MC.shape) != (m, channels):
+        m, k = len(self.points_M3), self.basis_CK.shape[-1]
+        if (
+            self.points_M3.shape != (m, 3)
+            or tuple(self.basis_CK.shape) != (channels, k)
+            or tuple(self.codes_MK.shape) != (m, k)
+        ):
             raise ModelFileError(
-                f"{where}: bank points {self.points_M3.shape} / descriptors "
-                f"{tuple(self.descriptors_MC.shape)} do not match {channels} channels"
+                f"{where}: bank points {self.points_M3.shape} / basis "
+                f"{tuple(self.basis_CK.shape)} / codes {tuple(self.codes_MK.shape)} do not "
+                f"match {channels} channels"
+            )
+        if self.codes_MK.dtype != torch.int8 or not self.basis_CK.is_floating_point():
+            raise ModelFileError(
+                f"{where}: bank codes {self.codes_MK.dtype} / basis {self.basis_CK.dtype} "
+                "are not int8 / float"
             )
         starts = self.leaf_starts
         if starts.shape != (n_leaves + 1,) or starts[0] != 0 or starts[-1] != m:
@@ -93,8 +148,9 @@ class DescriptorBank:
 
     @cached_property
     def _rows_MC(self) -> np.ndarray:
-        """The descriptors as float32, converted once: the Rust search reads them in place."""
-        return self.descriptors_MC.float().numpy()
+        """The unit descriptors as float32, decoded once: the Rust search reads them in
+        place."""
+        return F.normalize(self.codes_MK.float() @ self.basis_CK.float().T, dim=1).numpy()
 
     def descriptors_of(self, rows_N: np.ndarray) -> np.ndarray:
         """(N, C) float32 unit descriptors of bank rows ``rows_N``."""

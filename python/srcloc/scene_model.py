@@ -8,6 +8,12 @@ table, leaf candidates and centres as arrays, the mapping config, the per-step t
 the format version and the srcloc version that wrote it. Since format 2 it also holds the
 descriptor bank of the mapping frames (:mod:`srcloc.matching`); format-1 files load without
 one and localize without the matching refinement.
+
+Format 3 makes the file small (issue #17): the classifier's weights are stored as float16,
+the bank's descriptors as 8-bit codes with a scale per row, and the leaf candidates and
+centres are not stored twice (they are read back from the tree). A model holds its weights
+at float16 precision in memory too (:func:`stored_precision`), so a mapped model and the
+file it writes localize alike.
 """
 
 from __future__ import annotations
@@ -27,8 +33,17 @@ from srcloc.fileio import atomic_write
 from srcloc.matching import DescriptorBank
 from srcloc.models.classifier import ClassifierConfig, HierarchicalClassifier
 
-FORMAT_VERSION = 2
+FORMAT_VERSION = 3
 MAGIC = "srcloc-scene-model"
+
+
+def stored_precision(state: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """``state`` with every floating tensor rounded to float16 and back to float32: the
+    values a format-3 file stores (integer tensors are kept as they are)."""
+    return {
+        k: v.detach().half().float() if v.is_floating_point() else v.detach()
+        for k, v in state.items()
+    }
 
 
 def _srcloc_version() -> str:
@@ -60,6 +75,11 @@ class SceneModel:
     srcloc_version: str = field(default_factory=_srcloc_version)
     format_version: int = FORMAT_VERSION
 
+    def __post_init__(self) -> None:
+        # What the file will hold, so that this model and the one loaded from its file
+        # localize alike.
+        self.classifier_state = stored_precision(self.classifier_state)
+
     # -- derived objects -------------------------------------------------------------------
 
     def classifier(self) -> HierarchicalClassifier:
@@ -90,20 +110,21 @@ class SceneModel:
     # -- file I/O ----------------------------------------------------------------------------
 
     def to_dict(self) -> dict[str, Any]:
+        """The file's contents, always in the current format, by this srcloc (a model loaded
+        from an older file keeps the version it was read from in its fields)."""
         return {
             "magic": MAGIC,
-            "format_version": int(self.format_version),
-            "srcloc_version": str(self.srcloc_version),
+            "format_version": FORMAT_VERSION,
+            "srcloc_version": _srcloc_version(),
             "extractor_name": self.extractor_name,
             "extractor_digest": self.extractor_digest,
             "classifier_config": self.classifier_config.to_dict(),
-            "classifier_state": {k: v.detach().cpu() for k, v in self.classifier_state.items()},
+            "classifier_state": {
+                k: v.detach().cpu().half() if v.is_floating_point() else v.detach().cpu()
+                for k, v in self.classifier_state.items()
+            },
             "tree_bytes": bytes(self.tree_bytes),
             "leaf_id_table": torch.from_numpy(np.ascontiguousarray(self.leaf_id_table, np.int64)),
-            "leaf_candidates": torch.from_numpy(
-                np.ascontiguousarray(self.leaf_candidates, np.float64)
-            ),
-            "leaf_centers": torch.from_numpy(np.ascontiguousarray(self.leaf_centers, np.float64)),
             "map_config": dict(self.map_config),
             "training_log": {k: list(v) for k, v in self.training_log.items()},
             "info": dict(self.info),
@@ -157,15 +178,29 @@ class SceneModel:
             raise ModelFileError(f"{where}: invalid format version {version}")
         try:
             cfg = ClassifierConfig.from_dict(d["classifier_config"])
+            tree_bytes = bytes(d["tree_bytes"])
+            if version >= 3:
+                from srcloc.partition import PartitionTree
+
+                try:
+                    tree = PartitionTree.from_bytes(tree_bytes)
+                except ModelFileError as exc:
+                    raise ModelFileError(f"{where}: partition tree: {exc}") from exc
+                candidates, centres = tree.leaf_candidates, tree.leaf_centers
+            else:
+                candidates, centres = d["leaf_candidates"].numpy(), d["leaf_centers"].numpy()
             model = cls(
                 extractor_name=str(d["extractor_name"]),
                 extractor_digest=str(d["extractor_digest"]),
                 classifier_config=cfg,
-                classifier_state=dict(d["classifier_state"]),
-                tree_bytes=bytes(d["tree_bytes"]),
+                classifier_state={
+                    k: v.float() if v.is_floating_point() else v
+                    for k, v in d["classifier_state"].items()
+                },
+                tree_bytes=tree_bytes,
                 leaf_id_table=d["leaf_id_table"].numpy(),
-                leaf_candidates=d["leaf_candidates"].numpy(),
-                leaf_centers=d["leaf_centers"].numpy(),
+                leaf_candidates=np.asarray(candidates, dtype=np.float64),
+                leaf_centers=np.asarray(centres, dtype=np.float64),
                 map_config=dict(d["map_config"]),
                 training_log=dict(d["training_log"]),
                 info=dict(d.get("info", {})),
@@ -228,4 +263,4 @@ class SceneModel:
         return [self.localize(image, K_33, config) for image in images]
 
 
-__all__ = ["FORMAT_VERSION", "SceneModel"]
+__all__ = ["FORMAT_VERSION", "SceneModel", "stored_precision"]
