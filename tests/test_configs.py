@@ -136,6 +136,6 @@ def test_localize_runs_torch_on_num_threads_and_restores_the_callers_count():
     K = np.array([[40.0, 0, 24], [0, 40.0, 16], [0, 0, 1]])
     before = torch.get_num_threads()
     want = 1 if before > 1 else 2
-    loc.localize(np.zeros((32, 48, 3), np.uint8), K, LocalizeConfig(num_threads=want))
+    loc.localize(np.zeros((32, 48, 3), np.uint8), K, LocalizeConfig(num_threads=want, bf16=False))
     assert probe.seen == [want, want]
     assert torch.get_num_threads() == before

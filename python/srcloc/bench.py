@@ -50,6 +50,60 @@ def _spread(frames: Sequence, n: int) -> list:
     return list(frames[:: max(1, len(frames) // n)][:n])
 
 
+def _format_2_bytes(model) -> int:
+    """Size of ``model`` as srcloc wrote it before format 3 (float32 weights, bf16 bank
+    descriptors in all channels, leaf candidates and centres beside the tree)."""
+    import torch
+
+    d = model.to_dict()
+    d["format_version"] = 2
+    d["classifier_state"] = {k: v.float() for k, v in d["classifier_state"].items()}
+    d["leaf_candidates"] = torch.from_numpy(np.asarray(model.leaf_candidates, np.float64))
+    d["leaf_centers"] = torch.from_numpy(np.asarray(model.leaf_centers, np.float64))
+    if model.bank is not None:
+        rows = model.bank.descriptors_of(np.arange(len(model.bank)))
+        d["bank"] = {
+            "descriptors": torch.from_numpy(rows).bfloat16(),
+            "points": d["bank"]["points"],
+            "leaf_starts": d["bank"]["leaf_starts"],
+        }
+    buf = io.BytesIO()
+    torch.save(d, buf)
+    return buf.tell()
+
+
+def _model_size_row(model) -> str:
+    """Table row: the model file now (format 3) and as format 2 wrote it, with the split."""
+    import torch
+
+    d = model.to_dict()
+    file_bytes = io.BytesIO()
+    torch.save(d, file_bytes)
+    state = sum(v.numel() * v.element_size() for v in d["classifier_state"].values())
+    bank = d["bank"] or {}
+    bank_bytes = sum(v.numel() * v.element_size() for v in bank.values())
+    return (
+        f"| model file | - | {file_bytes.tell() / 1e6:.1f} MB (format 2, before #17: "
+        f"{_format_2_bytes(model) / 1e6:.1f} MB): classifier {state / 1e6:.1f} MB, tree "
+        f"{len(model.tree_bytes) / 1e6:.1f} MB, descriptor bank {bank_bytes / 1e6:.1f} MB "
+        f"({len(model.bank) if model.bank is not None else 0} cells); {model.n_leaves} leaves |"
+    )
+
+
+def _ransac_q10_ms(trials: int, threads: int) -> float:
+    """Median ms of the one-to-many RANSAC with its refinement, q = 10 candidates, on
+    srcloc.pnp.synthetic_problem's N = 4800 pixels and the default 256 hypotheses."""
+    from srcloc import pnp
+
+    times = []
+    for seed in range(trials):
+        p = pnp.synthetic_problem(seed=seed, q=10)
+        t0 = time.perf_counter()
+        pnp.ransac(p["pixels_N2"], p["candidates_NQ3"], p["K_33"], seed=seed, num_threads=threads)
+        times.append(time.perf_counter() - t0)
+    return 1e3 * float(np.median(times))
+
+
 def _ransac_vs_poselib(trials: int, threads: int) -> tuple[float, float]:
     """Median ms of srcloc.pnp.ransac and of PoseLib on the same one-to-one problems."""
     from srcloc import pnp
@@ -102,26 +156,25 @@ def run_bench(
         f"| mapping | {torch.get_num_threads()} | {time.perf_counter() - t0:.1f} s, "
         f"held-out leaf accuracy {model.info['holdout_leaf_accuracy']:.2f} |"
     )
-    state_bytes = sum(v.numel() * v.element_size() for v in model.classifier_state.values())
-    bank = model.bank.codes_MK if model.bank is not None else torch.zeros(0)
-    file_bytes = io.BytesIO()
-    torch.save(model.to_dict(), file_bytes)
-    lines.append(
-        f"| model | - | file {file_bytes.tell() / 1e6:.1f} MB: classifier "
-        f"{state_bytes / 1e6:.1f} MB, tree {len(model.tree_bytes) / 1e6:.1f} MB, "
-        f"descriptor bank {bank.numel() * bank.element_size() / 1e6:.1f} MB "
-        f"({len(bank)} cells); {model.n_leaves} leaves |"
-    )
+    lines.append(_model_size_row(model))
     truths = [q.cam_to_world for q in query_frames]
     names = [q.name for q in query_frames]
     for n in threads:
-        cfg = LocalizeConfig(num_threads=n)
-        report = _report(names, truths, [model.localize(q.image, q.K, cfg) for q in query_frames])
-        stages = report.median_timings_ms()
+        # The float32 classifier is the path before issue #17; both run on the same model.
+        for label, bf16 in (("float32 classifier, before #17", False), ("bf16 classifier", True)):
+            cfg = LocalizeConfig(num_threads=n, bf16=bf16)
+            report = _report(
+                names, truths, [model.localize(q.image, q.K, cfg) for q in query_frames]
+            )
+            stages = report.median_timings_ms()
+            lines.append(
+                f"| srcloc localize ({label}) | {n} | "
+                + ", ".join(f"{s} {ms:.0f} ms" for s, ms in stages.items())
+                + f"; {_accuracy(report)} |"
+            )
         lines.append(
-            f"| srcloc localize | {n} | "
-            + ", ".join(f"{s} {ms:.0f} ms" for s, ms in stages.items())
-            + f"; {_accuracy(report)} |"
+            f"| RANSAC q=10, N=4800, 256 hypotheses, with refinement | {n} | "
+            f"{_ransac_q10_ms(ransac_trials, n):.1f} ms |"
         )
         ours, theirs = _ransac_vs_poselib(ransac_trials, n)
         lines.append(
@@ -142,41 +195,50 @@ def run_mapping_bench(
     datas: Sequence[str | None] = (None,),
     n_frames: int = 20,
     queries: int = 20,
-    threads: int = 2,
+    threads: Sequence[int] = (2,),
     map_config=None,
     progress: bool = True,
 ) -> list[str]:
     """`srcloc bench mapping`: wall time of map_scene on ``n_frames`` frames of each scene
-    (None = the synthetic room) and the accuracy the model then reaches on other frames."""
+    (None = the synthetic room) at each thread count, the model file's size and the
+    accuracy the model then reaches on other frames."""
+    import torch
+
     from srcloc.demo import demo_frames
     from srcloc.evaluation import evaluate
     from srcloc.localize import LocalizeConfig
     from srcloc.mapping import MapConfig, map_scene
 
     lines = [
-        f"srcloc bench mapping: {n_frames} mapping frames per scene, {threads} threads, "
-        f"{os.cpu_count()} CPUs, load {os.getloadavg()[0]:.1f}",
-        "| scene | mapping frames | wall time | held-out leaf accuracy | localization |",
-        "|---|---|---|---|---|",
+        f"srcloc bench mapping: {n_frames} mapping frames per scene, {os.cpu_count()} CPUs, "
+        f"load {os.getloadavg()[0]:.1f}",
+        "| scene | threads | mapping frames | wall time | held-out leaf accuracy | model file | "
+        "localization |",
+        "|---|---|---|---|---|---|---|",
     ]
     # Real folders are read first, so a bad one fails before any rendering or mapping.
     order = sorted(datas, key=lambda d: d is None)
     splits = {data: demo_frames(data, n_mapping=n_frames) for data in order}
-    # map_config may leave num_threads unset: torch then runs on `threads` all the same.
-    with torch_threads(threads):
-        for data in datas:
-            mapping, query_frames = splits[data]
-            query_frames = _spread(query_frames, queries)
-            config = map_config or MapConfig(num_threads=threads, progress=progress)
-            t0 = time.perf_counter()
-            model = map_scene(mapping, config)
-            wall_s = time.perf_counter() - t0
-            report = evaluate(
-                model, query_frames, LocalizeConfig(num_threads=threads), progress=False
-            )
-            lines.append(
-                f"| {data or 'synthetic room'} | {len(mapping)} | {wall_s:.0f} s | "
-                f"{model.info['holdout_leaf_accuracy']:.2f} | {len(query_frames)} queries: "
-                f"{_accuracy(report)} |"
-            )
+    for n in threads:
+        # map_config may leave num_threads unset: torch then runs on `n` all the same.
+        with torch_threads(n):
+            for data in datas:
+                mapping, query_frames = splits[data]
+                query_frames = _spread(query_frames, queries)
+                config = map_config or MapConfig(num_threads=n, progress=progress)
+                t0 = time.perf_counter()
+                model = map_scene(mapping, config)
+                wall_s = time.perf_counter() - t0
+                report = evaluate(
+                    model, query_frames, LocalizeConfig(num_threads=n), progress=False
+                )
+                file_bytes = io.BytesIO()
+                torch.save(model.to_dict(), file_bytes)
+                lines.append(
+                    f"| {data or 'synthetic room'} | {n} | {len(mapping)} | {wall_s:.0f} s | "
+                    f"{model.info['holdout_leaf_accuracy']:.2f} | "
+                    f"{file_bytes.tell() / 1e6:.1f} MB (format 2: "
+                    f"{_format_2_bytes(model) / 1e6:.1f} MB) | {len(query_frames)} queries: "
+                    f"{_accuracy(report)} |"
+                )
     return lines

@@ -90,7 +90,12 @@ def _bench_args(p: argparse.ArgumentParser) -> None:
         help="all: every stage beside the baselines (default); mapping: map_scene wall time "
         "on --frames frames of the synthetic room and of --data, with the accuracy reached",
     )
-    p.add_argument("--data", help='a real "frames" folder instead of the synthetic scene')
+    p.add_argument(
+        "--data",
+        nargs="+",
+        help='a real "frames" folder instead of the synthetic scene (`bench mapping`: '
+        "one or more, mapped beside the synthetic room)",
+    )
     p.add_argument("--frames", type=int, default=20, help="mapping frames of `bench mapping`")
     p.add_argument("--queries", type=int, default=20, help="query frames to time (default 20)")
     p.add_argument(
@@ -326,16 +331,18 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         if args.frames < 2:
             raise InputError(f"--frames: must be >= 2, got {args.frames}")
         lines = run_mapping_bench(
-            [None] + ([args.data] if args.data else []),
+            [None, *(args.data or [])],
             args.frames,
             args.queries,
-            max(args.threads),
+            args.threads,
             progress=not args.json,
         )
         _emit(args, {"table": lines}, "\n".join(lines))
         return 0
+    if args.data and len(args.data) > 1:
+        raise InputError(f"--data: `bench` takes one folder, got {len(args.data)}")
     lines = run_bench(
-        args.data,
+        args.data[0] if args.data else None,
         args.threads,
         args.queries,
         MapConfig(progress=not args.json, time_budget_s=DEMO_TIME_BUDGET_S),

@@ -33,6 +33,11 @@ class LocalizeConfig:
     and rayon's defaults) applies to this query only. The measurements behind ``max_pixels``
     and ``match_threshold_px`` are in ``docs/measurements.md`` ("Localization").
 
+    ``bf16``: run the classifier with bf16 weights, channels-last
+    (:meth:`srcloc.models.classifier.HierarchicalClassifier.fast_copy`), the precision it was
+    trained in; False runs it in float32 as srcloc did before (docs/measurements.md,
+    "Localization", has what each costs and gives).
+
     ``min_confidence``: a pose whose :attr:`Localization.confidence` (the calibrated
     probability that it is within 5 cm / 5°, :mod:`srcloc.confidence`) is below this is
     rejected: ``cam_to_world`` is None and ``rejected`` is True. 0 returns every pose found.
@@ -45,6 +50,7 @@ class LocalizeConfig:
     match_refine: bool = True
     match_threshold_px: float = 4.0
     match_subcell: bool = True
+    bf16: bool = True
     min_confidence: float = DEFAULT_MIN_CONFIDENCE
     seed: int = RANSAC_DEFAULTS["seed"]
     num_threads: int | None = None
@@ -72,7 +78,7 @@ class LocalizeConfig:
             "max_pixels",
             "an int >= 4 or None",
         )
-        for name in ("match_refine", "match_subcell"):
+        for name in ("match_refine", "match_subcell", "bf16"):
             need(isinstance(getattr(self, name), bool), name, "True or False")
         need(
             number(self.min_confidence) and 0.0 <= self.min_confidence <= 1.0,
@@ -168,6 +174,7 @@ class Localizer:
         # Scenes whose models share this key share the query's features (srcloc.SceneSet).
         self.extractor_key = (model.extractor_name, model.extractor_digest)
         self.classifier = model.classifier()
+        self._fast_classifier = None
         self.leaf_id_table = model.leaf_id_table
         self.leaf_candidates = model.leaf_candidates
         self.bank = model.bank
@@ -197,7 +204,12 @@ class Localizer:
         from srcloc.matching import subcell_shift_cells
 
         t1 = time.perf_counter()
-        leaf_BHW, prob_BHW, _ = self.classifier.predict(features[None], self.leaf_id_table)
+        classifier = self.classifier
+        if cfg.bf16:
+            if self._fast_classifier is None:
+                self._fast_classifier = classifier.fast_copy(bf16=True)
+            classifier = self._fast_classifier
+        leaf_BHW, prob_BHW, _ = classifier.predict(features[None], self.leaf_id_table)
         leaf = leaf_BHW[0].numpy().ravel()
         prob = prob_BHW[0].numpy().ravel()
         t2 = time.perf_counter()

@@ -41,7 +41,7 @@ def stored_precision(state: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
     """``state`` with every floating tensor rounded to float16 and back to float32: the
     values a format-3 file stores (integer tensors are kept as they are)."""
     return {
-        k: v.detach().half().float() if v.is_floating_point() else v.detach()
+        k: (v.detach().half().float() if v.is_floating_point() else v.detach()).contiguous()
         for k, v in state.items()
     }
 

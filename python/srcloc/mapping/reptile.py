@@ -52,8 +52,8 @@ def reptile(
         torch.manual_seed(seed)
         rng = np.random.default_rng(seed)
         ccfg = cfg.classifier_config(pools[0].in_channels, pools[0].leaf_id_table.shape)
-        meta = HierarchicalClassifier(ccfg).train()
-        fast = HierarchicalClassifier(ccfg).train()
+        meta = HierarchicalClassifier(ccfg).train().to(memory_format=torch.channels_last)
+        fast = HierarchicalClassifier(ccfg).train().to(memory_format=torch.channels_last)
         outer = torch.optim.Adam(meta.parameters(), lr=epsilon)
         for _ in range(outer_steps):
             pool = pools[int(rng.integers(len(pools)))]

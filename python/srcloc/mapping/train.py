@@ -27,7 +27,7 @@ def sample_batch(
     pool: ScenePool, rng: np.random.Generator, batch: int, crop: tuple[int, int]
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """``batch`` random ``crop`` (rows, cols) windows of random training views: float32
-    features (B, C, h, w) and int64 paths (B, L, h, w)."""
+    features (B, C, h, w), channels-last, and int64 paths (B, L, h, w)."""
     n_views, _, h, w = pool.feats_VCHW.shape
     ch, cw = min(crop[0], h), min(crop[1], w)
     xs, ys = [], []
@@ -36,7 +36,7 @@ def sample_batch(
         r, c = int(rng.integers(h - ch + 1)), int(rng.integers(w - cw + 1))
         xs.append(pool.feats_VCHW[v, :, r : r + ch, c : c + cw])
         ys.append(pool.paths_VLHW[v, :, r : r + ch, c : c + cw])
-    return torch.stack(xs).float(), torch.stack(ys)
+    return torch.stack(xs).float().contiguous(memory_format=torch.channels_last), torch.stack(ys)
 
 
 def training_step(
@@ -94,7 +94,9 @@ def train_classifier(
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed + 1)
     ccfg = cfg.classifier_config(pool.in_channels, pool.leaf_id_table.shape)
-    net = HierarchicalClassifier(ccfg)
+    # Channels-last: oneDNN's bf16 convolutions and the FiLM products run faster in it
+    # (docs/measurements.md, "Mapping").
+    net = HierarchicalClassifier(ccfg).to(memory_format=torch.channels_last)
     if init_state is not None:
         try:
             net.load_state_dict(init_state, strict=True)

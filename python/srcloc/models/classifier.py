@@ -102,16 +102,22 @@ class LevelNet(nn.Module):
             self.hyper = None
 
     def _film(self, parents_BLHW: torch.Tensor) -> list[tuple[torch.Tensor, torch.Tensor]]:
-        params = sum(
-            emb(parents_BLHW[:, i].clamp(min=0)) for i, emb in enumerate(self.hyper)
-        )  # (B, H, W, 2 Σw)
-        params = params.permute(0, 3, 1, 2)
+        labels = [parents_BLHW[:, i].clamp(min=0) for i in range(len(self.hyper))]
+
+        def gathered(start: int, stop: int) -> torch.Tensor:
+            # Columns start:stop of the summed embeddings, (B, stop - start, H, W). Slicing
+            # the (m, 2 Σw) weights, not the (B, H, W, 2 Σw) output, keeps the backward
+            # from zero-filling an output-sized gradient per slice.
+            parts = [
+                F.embedding(y, emb.weight[:, start:stop])
+                for y, emb in zip(labels, self.hyper, strict=True)
+            ]
+            return sum(parts[1:], parts[0]).permute(0, 3, 1, 2)
+
         out, start = [], 0
         for w in self.film_widths:
             # gamma = 1 + delta: at initialisation FiLM is the identity.
-            gamma = 1.0 + params[:, start : start + w]
-            beta = params[:, start + w : start + 2 * w]
-            out.append((gamma, beta))
+            out.append((1.0 + gathered(start, start + w), gathered(start + w, start + 2 * w)))
             start += 2 * w
         return out
 
@@ -157,6 +163,16 @@ class HierarchicalClassifier(nn.Module):
             for lv, net in enumerate(self.levels)
         ]
 
+    def fast_copy(self, bf16: bool = True) -> HierarchicalClassifier:
+        """A copy in eval mode for CPU inference: channels-last (oneDNN's fast convolution
+        layout, which also makes the FiLM products contiguous) and, with ``bf16``, bf16
+        weights (this CPU's AMX/AVX-512 BF16 convolutions; training already runs them under
+        bf16 autocast). :meth:`predict` feeds it its own dtype and layout."""
+        import copy
+
+        net = copy.deepcopy(self).eval().to(memory_format=torch.channels_last)
+        return net.to(torch.bfloat16) if bf16 else net
+
     def _check(self, feats_BCHW: torch.Tensor) -> None:
         if feats_BCHW.ndim != 4 or feats_BCHW.shape[1] != self.cfg.in_channels:
             raise InputError(
@@ -175,6 +191,13 @@ class HierarchicalClassifier(nn.Module):
         product of the per-level softmax probabilities along the decoded path.
         """
         self._check(feats_BCHW)
+        weight = self.levels[0].convs[0].weight
+        layout = (
+            torch.channels_last
+            if weight.is_contiguous(memory_format=torch.channels_last)
+            else torch.contiguous_format
+        )
+        feats_BCHW = feats_BCHW.to(dtype=weight.dtype).contiguous(memory_format=layout)
         table = torch.as_tensor(np.asarray(leaf_id_table), dtype=torch.int64)
         if tuple(table.shape) != tuple(self.cfg.branching):
             raise InputError(
