@@ -108,7 +108,6 @@ def train_classifier(
     net.train()
     # foreach: one kernel per operation over all tensors instead of a loop over them.
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr, foreach=True)
-
     # A few steps at a high learning rate make the weights swing from batch to batch
     # (docs/measurements.md, "Mapping"); an exponential moving average of the weights is
     # what gets evaluated and returned.
