@@ -1,5 +1,5 @@
-"""srcloc.distributed on a real Ray: a local Ray on this machine, and a two-node cluster
-started with `ray start` (loopback). Small scenes and a small MapConfig keep it to minutes."""
+"""srcloc.distributed on a real Ray: a local Ray on this machine, and a cluster started with
+`ray start` (loopback only). Small scenes and a small MapConfig keep it to minutes."""
 
 from __future__ import annotations
 
@@ -226,30 +226,41 @@ def test_ctrl_c_cancels_the_tasks_and_leaves_no_files(rooms, tmp_path):
 
 def _free_port() -> int:
     with socket.socket() as s:
-        s.bind(("127.0.0.2", 0))
+        s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
 
 
+def _listening_addresses(port: int) -> list[str]:
+    """Local addresses of the TCP sockets listening on ``port`` (``ss``, iproute2)."""
+    out = subprocess.run(
+        ["ss", "-Hltn", f"sport = :{port}"], capture_output=True, text=True, check=True
+    ).stdout
+    return [line.split()[3].rsplit(":", 1)[0] for line in out.splitlines() if line.strip()]
+
+
 def test_map_many_joins_a_cluster_started_with_ray_start(rooms, tmp_path):
-    # Two nodes on this machine, both on a loopback address (127.0.0.1 itself Ray replaces
-    # by the primary interface's address when it starts a cluster).
+    # A cluster started with `ray start` and joined with --address. Ray 2.61 binds a
+    # cluster's servers to every interface unless the loopback flag is set, and with that
+    # flag it refuses a second node: so the cluster is one head, on loopback only.
     ray = str(Path(sys.executable).with_name("ray"))
     port = _free_port()
-    head = ["--head", f"--port={port}", "--include-dashboard=false", "--disable-usage-stats"]
-    nodes = []
+    cmd = [ray, "start", "--head", f"--port={port}", "--num-cpus=2", "--block"]
+    cmd += ["--include-dashboard=false", "--disable-usage-stats"]
+    env = {**os.environ, "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0", "RAY_USAGE_STATS_ENABLED": "0"}
+    log = tmp_path / "head.log"
+    with open(log, "w") as out:  # the child keeps its own copy of the descriptor
+        # Its own process group: stopped by that group's id, whatever it started.
+        head = subprocess.Popen(cmd, stdout=out, stderr=out, start_new_session=True, env=env)
     try:
-        for extra in (head, [f"--address=127.0.0.2:{port}"]):
-            cmd = [ray, "start", "--node-ip-address=127.0.0.2", "--num-cpus=1", "--block", *extra]
-            log = tmp_path / f"node{len(nodes)}.log"
-            with open(log, "w") as out:  # the child keeps its own copy of the descriptor
-                # Its own process group: stopped by that group's id, whatever it started.
-                node = subprocess.Popen(cmd, stdout=out, stderr=out, start_new_session=True)
-            nodes.append(node)
-            time.sleep(8)
-            assert node.poll() is None, log.read_text()
+        deadline = time.monotonic() + 60
+        while not _listening_addresses(port):
+            assert head.poll() is None and time.monotonic() < deadline, log.read_text()
+            time.sleep(1)
+        listening = _listening_addresses(port)
+        assert all("127.0.0.1" in a for a in listening), listening  # loopback only
         out = tmp_path / "models"
         proc = _cli(
-            "map-many", *rooms, "-o", str(out), "--address", f"127.0.0.2:{port}",
+            "map-many", *rooms, "-o", str(out), "--address", f"127.0.0.1:{port}",
             "--cpus-per-scene", "1", "--steps", "10", "--shots", str(SHOTS),
         )  # fmt: skip
         _, err = proc.communicate(timeout=300)
@@ -259,11 +270,9 @@ def test_map_many_joins_a_cluster_started_with_ray_start(rooms, tmp_path):
         for s in summary:
             SceneModel.load(out / f"{s['scene']}.srcloc")
     finally:
-        for node in reversed(nodes):
-            os.killpg(node.pid, signal.SIGTERM)
-        for node in reversed(nodes):
-            try:
-                node.wait(timeout=20)
-            except subprocess.TimeoutExpired:
-                os.killpg(node.pid, signal.SIGKILL)
-                node.wait()
+        os.killpg(head.pid, signal.SIGTERM)
+        try:
+            head.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            os.killpg(head.pid, signal.SIGKILL)
+            head.wait()

@@ -18,6 +18,8 @@ import json
 import math
 import os
 import re
+import signal
+import threading
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
@@ -205,7 +207,7 @@ def _connect(address: str | None, cpus_per_scene: int):
     # (read when ray is first imported) makes a one-machine Ray use loopback instead. The Ray
     # processes keep the values they start with; later child processes do not see them.
     local = {"RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0", "RAY_USAGE_STATS_ENABLED": "0"}
-    with _environ(**(local if address is None else {})):
+    with _environ(**(local if address is None or _is_loopback(address) else {})):
         try:
             import ray
         except ImportError:
@@ -263,10 +265,18 @@ def _run(
             ray.remote(fn).options(**options).remote(*args): scene
             for scene, (fn, args) in jobs.items()
         }
-        with tqdm(total=len(pending), desc="scenes", unit="scene", disable=not progress) as bar:
+        with (
+            tqdm(total=len(pending), desc="scenes", unit="scene", disable=not progress) as bar,
+            _interrupt_flag() as interrupted,
+        ):
             try:
                 while pending:
-                    (ref,), _ = ray.wait(list(pending), num_returns=1)
+                    if interrupted.is_set():
+                        raise KeyboardInterrupt
+                    ready, _ = ray.wait(list(pending), num_returns=1, timeout=WAIT_POLL_S)
+                    if not ready:
+                        continue
+                    ref = ready[0]
                     scene = pending.pop(ref)
                     try:
                         result = ray.get(ref)
@@ -287,6 +297,35 @@ def _run(
     finally:
         if owned:
             ray.shutdown()
+
+
+# How often the loop over running tasks looks for a Ctrl-C (seconds).
+WAIT_POLL_S = 0.5
+
+
+@contextlib.contextmanager
+def _interrupt_flag():
+    """A flag that Ctrl-C sets, in place of raising KeyboardInterrupt wherever the main
+    thread happens to be: a KeyboardInterrupt raised inside Ray's waiting could be lost,
+    and map-many then ran to the end (the issue #19 note has the runs). Off the main
+    thread, where no handler can be set, Ctrl-C keeps its default."""
+    flag = threading.Event()
+    if threading.current_thread() is not threading.main_thread():
+        yield flag
+        return
+    previous = signal.signal(signal.SIGINT, lambda *_: flag.set())
+    try:
+        yield flag
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
+def _is_loopback(address: str) -> bool:
+    """Whether a cluster address names this machine's loopback (``127.x.y.z:port``,
+    ``localhost:port``): joining one takes the same flag as a local Ray, or the driver's
+    node IP (the primary interface) does not match the cluster's."""
+    host = address.removeprefix("ray://").rsplit(":", 1)[0]
+    return host == "localhost" or host.startswith("127.")
 
 
 def _finite(value):
