@@ -10,7 +10,8 @@ descriptor bank of the mapping frames (:mod:`srcloc.matching`); format-1 files l
 one and localize without the matching refinement.
 
 Format 3 makes the file small (issue #17): the classifier's weights are stored as float16,
-the bank's descriptors as 8-bit codes with a scale per row, and the leaf candidates and
+the bank's descriptors as int8 codes in the scene's 64 principal directions
+(:class:`srcloc.matching.DescriptorBank`), and the leaf candidates and
 centres are not stored twice (they are read back from the tree). A model holds its weights
 at float16 precision in memory too (:func:`stored_precision`), so a mapped model and the
 file it writes localize alike.
