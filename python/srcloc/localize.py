@@ -36,7 +36,8 @@ class LocalizeConfig:
     ``bf16``: run the classifier with bf16 weights, channels-last
     (:meth:`srcloc.models.classifier.HierarchicalClassifier.fast_copy`), the precision it was
     trained in; False runs it in float32 as srcloc did before (docs/measurements.md,
-    "Localization", has what each costs and gives).
+    "Localization", has what each costs and gives). On a CPU without native bf16 (AVX-512
+    BF16 or AMX) float32 may be the faster of the two.
 
     ``min_confidence``: a pose whose :attr:`Localization.confidence` (the calibrated
     probability that it is within 5 cm / 5°, :mod:`srcloc.confidence`) is below this is

@@ -166,8 +166,9 @@ class HierarchicalClassifier(nn.Module):
     def fast_copy(self, bf16: bool = True) -> HierarchicalClassifier:
         """A copy in eval mode for CPU inference: channels-last (oneDNN's fast convolution
         layout, which also makes the FiLM products contiguous) and, with ``bf16``, bf16
-        weights (this CPU's AMX/AVX-512 BF16 convolutions; training already runs them under
-        bf16 autocast). :meth:`predict` feeds it its own dtype and layout."""
+        weights (training already runs its convolutions under bf16 autocast). The bf16 gain
+        needs a CPU with native bf16 (AVX-512 BF16 or AMX); elsewhere oneDNN emulates it.
+        :meth:`predict` feeds the copy its own dtype and layout."""
         import copy
 
         net = copy.deepcopy(self).eval().to(memory_format=torch.channels_last)
