@@ -12,7 +12,7 @@ from srcloc.data.synthetic import DEFAULT_K, make_frames
 from srcloc.errors import InputError, ModelFileError
 from srcloc.mapping import MapConfig, evaluate_pool, map_scene, reptile, save_init
 from srcloc.models.classifier import HierarchicalClassifier
-from srcloc.scene_model import SceneModel
+from srcloc.scene_model import SceneModel, stored_precision
 
 SIZE = (240, 320)
 K_HALF = np.diag([0.5, 0.5, 1.0]) @ DEFAULT_K  # the default camera at half resolution
@@ -100,11 +100,12 @@ def test_reptile_init_file_feeds_map_scene(tmp_path):
     fresh = HierarchicalClassifier(cfg.classifier_config(128, cfg.branching)).state_dict()
     assert state.keys() == fresh.keys()
     assert any(not torch.equal(state[k], fresh[k]) for k in state)
-    # steps=0: the mapped classifier is exactly the initialisation.
+    # steps=0: the mapped classifier is exactly the initialisation, at the model file's
+    # float16 precision.
     model = map_scene(
         scenes[0], MapConfig(**{**CFG, "steps": 0, "init_path": str(tmp_path / "init.pt")})
     )
-    for k, v in state.items():
+    for k, v in stored_precision(state).items():
         assert torch.equal(model.classifier_state[k], v), k
     save_init(state, tmp_path / "wrong.pt")
     with pytest.raises(ModelFileError, match="does not fit"):
