@@ -1,9 +1,12 @@
 //! What [`crate::ransac()`] and [`crate::refine()`] return: the pose, its inliers and the
 //! counters of the run.
 
+use std::collections::HashMap;
+use std::sync::{Arc, Mutex, OnceLock};
 use std::time::Instant;
 
 use nalgebra::Isometry3;
+use rayon::ThreadPool;
 
 use crate::score::{best_candidates, exact_score};
 use crate::{Correspondences, Intrinsics, RansacError};
@@ -117,21 +120,40 @@ impl Estimate {
     }
 }
 
-/// Runs `f` on a local pool of `num_threads`, or on the global pool.
+/// Runs `f` on the pool of `num_threads` threads, or on the global pool. A pool is built
+/// on the first call for its thread count and kept: building one per call (thread start
+/// and join) cost about as much as a query's refinement step.
 pub(crate) fn in_pool<T: Send>(
     num_threads: Option<usize>,
     f: impl FnOnce() -> T + Send,
 ) -> Result<T, RansacError> {
-    match num_threads {
-        None => Ok(f()),
-        Some(n) => rayon::ThreadPoolBuilder::new()
-            .num_threads(n)
-            .build()
-            .map(|pool| pool.install(f))
-            .map_err(|e| {
-                RansacError::invalid("num_threads", format!("cannot start a thread pool: {e}"))
-            }),
-    }
+    let Some(n) = num_threads else {
+        return Ok(f());
+    };
+    static POOLS: OnceLock<Mutex<HashMap<usize, Arc<ThreadPool>>>> = OnceLock::new();
+    let pool = {
+        // A panic elsewhere while the lock was held leaves the map itself intact.
+        let mut pools = POOLS
+            .get_or_init(Default::default)
+            .lock()
+            .unwrap_or_else(|poisoned| poisoned.into_inner());
+        match pools.get(&n) {
+            Some(pool) => Arc::clone(pool),
+            None => {
+                let pool = rayon::ThreadPoolBuilder::new()
+                    .num_threads(n)
+                    .build()
+                    .map_err(|e| {
+                        RansacError::invalid(
+                            "num_threads",
+                            format!("cannot start a thread pool: {e}"),
+                        )
+                    })?;
+                Arc::clone(pools.entry(n).or_insert(Arc::new(pool)))
+            }
+        }
+    };
+    Ok(pool.install(f))
 }
 
 /// `pose` with its rotation quaternion renormalised (LM and P3P leave it off by rounding).
