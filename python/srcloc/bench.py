@@ -50,6 +50,15 @@ def _spread(frames: Sequence, n: int) -> list:
     return list(frames[:: max(1, len(frames) // n)][:n])
 
 
+def _saved_bytes(d: dict) -> int:
+    """Size in bytes of the model file holding ``d`` (a SceneModel's to_dict())."""
+    import torch
+
+    buf = io.BytesIO()
+    torch.save(d, buf)
+    return buf.tell()
+
+
 def _format_2_bytes(model) -> int:
     """Size of ``model`` as srcloc wrote it before format 3 (float32 weights, bf16 bank
     descriptors in all channels, leaf candidates and centres beside the tree)."""
@@ -67,23 +76,17 @@ def _format_2_bytes(model) -> int:
             "points": d["bank"]["points"],
             "leaf_starts": d["bank"]["leaf_starts"],
         }
-    buf = io.BytesIO()
-    torch.save(d, buf)
-    return buf.tell()
+    return _saved_bytes(d)
 
 
 def _model_size_row(model) -> str:
     """Table row: the model file now (format 3) and as format 2 wrote it, with the split."""
-    import torch
-
     d = model.to_dict()
-    file_bytes = io.BytesIO()
-    torch.save(d, file_bytes)
     state = sum(v.numel() * v.element_size() for v in d["classifier_state"].values())
     bank = d["bank"] or {}
     bank_bytes = sum(v.numel() * v.element_size() for v in bank.values())
     return (
-        f"| model file | - | {file_bytes.tell() / 1e6:.1f} MB (format 2, before #17: "
+        f"| model file | - | {_saved_bytes(d) / 1e6:.1f} MB (format 2, before #17: "
         f"{_format_2_bytes(model) / 1e6:.1f} MB): classifier {state / 1e6:.1f} MB, tree "
         f"{len(model.tree_bytes) / 1e6:.1f} MB, descriptor bank {bank_bytes / 1e6:.1f} MB "
         f"({len(model.bank) if model.bank is not None else 0} cells); {model.n_leaves} leaves |"
@@ -202,8 +205,6 @@ def run_mapping_bench(
     """`srcloc bench mapping`: wall time of map_scene on ``n_frames`` frames of each scene
     (None = the synthetic room) at each thread count, the model file's size and the
     accuracy the model then reaches on other frames."""
-    import torch
-
     from srcloc.demo import demo_frames
     from srcloc.evaluation import evaluate
     from srcloc.localize import LocalizeConfig
@@ -232,12 +233,10 @@ def run_mapping_bench(
                 report = evaluate(
                     model, query_frames, LocalizeConfig(num_threads=n), progress=False
                 )
-                file_bytes = io.BytesIO()
-                torch.save(model.to_dict(), file_bytes)
                 lines.append(
                     f"| {data or 'synthetic room'} | {n} | {len(mapping)} | {wall_s:.0f} s | "
                     f"{model.info['holdout_leaf_accuracy']:.2f} | "
-                    f"{file_bytes.tell() / 1e6:.1f} MB (format 2: "
+                    f"{_saved_bytes(model.to_dict()) / 1e6:.1f} MB (format 2: "
                     f"{_format_2_bytes(model) / 1e6:.1f} MB) | {len(query_frames)} queries: "
                     f"{_accuracy(report)} |"
                 )

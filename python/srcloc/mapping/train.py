@@ -36,7 +36,8 @@ def sample_batch(
         r, c = int(rng.integers(h - ch + 1)), int(rng.integers(w - cw + 1))
         xs.append(pool.feats_VCHW[v, :, r : r + ch, c : c + cw])
         ys.append(pool.paths_VLHW[v, :, r : r + ch, c : c + cw])
-    return torch.stack(xs).float().contiguous(memory_format=torch.channels_last), torch.stack(ys)
+    feats = torch.stack(xs).to(dtype=torch.float32, memory_format=torch.channels_last)
+    return feats, torch.stack(ys)
 
 
 def training_step(

@@ -198,7 +198,7 @@ class HierarchicalClassifier(nn.Module):
             if weight.is_contiguous(memory_format=torch.channels_last)
             else torch.contiguous_format
         )
-        feats_BCHW = feats_BCHW.to(dtype=weight.dtype).contiguous(memory_format=layout)
+        feats_BCHW = feats_BCHW.to(dtype=weight.dtype, memory_format=layout)
         table = torch.as_tensor(np.asarray(leaf_id_table), dtype=torch.int64)
         if tuple(table.shape) != tuple(self.cfg.branching):
             raise InputError(
