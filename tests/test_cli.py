@@ -115,3 +115,11 @@ def test_extractor_study_ranks_the_shipped_weights_above_random_ones():
 
 def test_extractor_study_with_too_large_a_gap():
     _one_line_error(_cli("extractor-study", SUN3D, "--gaps", "99"), 1, "gaps", "99 apart")
+
+
+def test_bench_viewpoints_and_temporal_say_which_data_they_take(tmp_path):
+    _one_line_error(_cli("bench", "viewpoints", "--data", SUN3D), 1, "--data", "--seeds")
+    _one_line_error(_cli("bench", "temporal"), 1, "--data", "frames")
+    result = _cli("bench", "temporal", "--data", str(tmp_path / "nowhere"))
+    _one_line_error(result, 1, "nowhere", "not a folder")
+    _one_line_error(_cli("bench", "viewpoints", "--queries", "0"), 1, "--queries")

@@ -7,10 +7,13 @@ same correspondences; and the HLoc-style and nearest-frame baselines on the same
 
 from __future__ import annotations
 
+import dataclasses
 import io
+import math
 import os
 import time
 from collections.abc import Sequence
+from pathlib import Path
 
 import numpy as np
 
@@ -240,4 +243,124 @@ def run_mapping_bench(
                     f"{_format_2_bytes(model) / 1e6:.1f} MB) | {len(query_frames)} queries: "
                     f"{_accuracy(report)} |"
                 )
+    return lines
+
+
+VIEWPOINT_SHIFTS_M = (0.0, 0.25, 0.5)
+VIEWPOINT_YAWS_DEG = (0.0, 15.0, 30.0)
+
+
+def _accuracy_cells(report: Report) -> str:
+    """Median, recalls at 2 cm/2° and 5 cm/5°, no-pose count: the viewpoint tables' cells.
+
+    No pose counts the poses the confidence rejected too; how many, and how many of those
+    were within 5 cm / 5°, follow in brackets."""
+    rejected = [r for r in report.rows if not r.found and math.isfinite(r.estimated_t_err_cm)]
+    right = sum(r.estimated_t_err_cm <= 5 and r.estimated_r_err_deg <= 5 for r in rejected)
+    why = f" ({len(rejected)} rejected, {right} of them right)" if rejected else ""
+    return (
+        f"{report.median_t_cm:.2f} cm / {report.median_r_deg:.2f} deg | "
+        f"{100 * report.recall(2, 2):.0f} % | {100 * report.recall(5, 5):.0f} % | "
+        f"{report.failures}/{len(report.rows)}{why}"
+    )
+
+
+def run_viewpoints_bench(
+    seeds: Sequence[int] = (0, 3),
+    queries: int = 12,
+    shifts_m: Sequence[float] = VIEWPOINT_SHIFTS_M,
+    yaws_deg: Sequence[float] = VIEWPOINT_YAWS_DEG,
+    map_config=None,
+    localize_config=None,
+    progress: bool = True,
+) -> list[str]:
+    """`srcloc bench viewpoints`: each synthetic room mapped from its demo's 20 views on the
+    walk, then localizing ``queries`` views per (shift, yaw) displaced from the walk
+    (:func:`srcloc.data.synthetic.off_path_frames`). Per displacement: median error, recalls
+    at 2 cm/2° and 5 cm/5°, no-pose count and the classifier's leaf accuracy.
+    ``map_config`` (default: the defaults) maps every room with the room's seed."""
+    from srcloc.data import synthetic
+    from srcloc.demo import demo_frames
+    from srcloc.evaluation import evaluate, query_leaf_accuracy
+    from srcloc.mapping import MapConfig, map_scene
+
+    lines = [
+        f"srcloc bench viewpoints: rooms {list(seeds)}, {queries} queries per displacement, "
+        f"{os.cpu_count()} CPUs, load {os.getloadavg()[0]:.1f}",
+        "| room | shift | yaw | median | recall 2cm2deg | recall 5cm5deg | no pose | "
+        "leaf accuracy |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for seed in seeds:
+        mapping, _ = demo_frames(None, seed)
+        t0 = time.perf_counter()
+        config = dataclasses.replace(map_config or MapConfig(progress=progress), seed=seed)
+        model = map_scene(mapping, config)
+        lines.append(
+            f"| {seed} | mapping | | {time.perf_counter() - t0:.0f} s, "
+            f"{len(model.info['frame_names'])} views | | | | "
+            f"held-out {model.info['holdout_leaf_accuracy']:.2f} |"
+        )
+        for shift in shifts_m:
+            for yaw in yaws_deg:
+                frames = synthetic.off_path_frames(queries, seed, shift_m=shift, yaw_deg=yaw)
+                report = evaluate(model, frames, localize_config, progress=False)
+                lines.append(
+                    f"| {seed} | {shift:g} m | {yaw:g} deg | {_accuracy_cells(report)} | "
+                    f"{query_leaf_accuracy(model, frames, localize_config):.2f} |"
+                )
+    return lines
+
+
+def temporal_split(frames: Sequence, stride: int = 3) -> tuple[list, list]:
+    """(mapping, queries) of a sequence split in time: every ``stride``-th frame of its first
+    half maps, its whole second half queries (views from further along the walk)."""
+    half = len(frames) // 2
+    return list(frames[:half:stride]), list(frames[half:])
+
+
+def run_temporal_bench(
+    datas: Sequence[str],
+    stride: int = 3,
+    threads: int = 2,
+    map_config=None,
+    progress: bool = True,
+) -> list[str]:
+    """`srcloc bench temporal`: srcloc beside the HLoc-style and nearest-frame baselines on
+    :func:`temporal_split` of each real frames folder, all at ``threads`` threads."""
+    from srcloc.baselines import hloc_baseline, nearest_frame_baseline
+    from srcloc.data import read_frames
+    from srcloc.evaluation import evaluate, query_leaf_accuracy
+    from srcloc.localize import LocalizeConfig
+    from srcloc.mapping import MapConfig, map_scene
+
+    lines = [
+        f"srcloc bench temporal: first half (every {stride}th frame) maps, second half "
+        f"queries; {threads} threads, {os.cpu_count()} CPUs, load {os.getloadavg()[0]:.1f}",
+        "| scene | method | median | recall 2cm2deg | recall 5cm5deg | no pose | ms/query | "
+        "leaf accuracy |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    splits = {data: temporal_split(read_frames(data), stride) for data in datas}
+    with torch_threads(threads):
+        for data, (mapping, query_frames) in splits.items():
+            scene = f"{Path(data).name} ({len(mapping)} maps, {len(query_frames)} queries)"
+            config = map_config or MapConfig(num_threads=threads, progress=progress)
+            model = map_scene(mapping, config)
+            cfg = LocalizeConfig(num_threads=threads)
+            report = evaluate(model, query_frames, cfg, progress=False)
+            lines.append(
+                f"| {scene} | srcloc | {_accuracy_cells(report)} | "
+                f"{report.median_timings_ms()['total']:.0f} | "
+                f"{query_leaf_accuracy(model, query_frames, cfg):.2f} |"
+            )
+            truths = [q.cam_to_world for q in query_frames]
+            names = [q.name for q in query_frames]
+            for name, run in (
+                ("HLoc-style", hloc_baseline),
+                ("nearest frame", nearest_frame_baseline),
+            ):
+                base = _report(names, truths, run(mapping, query_frames, num_threads=threads))
+                total = base.median_timings_ms().get("total", float("nan"))
+                lines.append(f"| {scene} | {name} | {_accuracy_cells(base)} | {total:.0f} | |")
     return lines

@@ -85,10 +85,13 @@ def _bench_args(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "what",
         nargs="?",
-        choices=["all", "mapping"],
+        choices=["all", "mapping", "viewpoints", "temporal"],
         default="all",
         help="all: every stage beside the baselines (default); mapping: map_scene wall time "
-        "on --frames frames of the synthetic room and of --data, with the accuracy reached",
+        "on --frames frames of the synthetic room and of --data, with the accuracy reached; "
+        "viewpoints: synthetic rooms (--seeds) queried from views displaced off the mapping "
+        "walk; temporal: each --data folder mapped from its first half, queried on its "
+        "second, beside the baselines",
     )
     p.add_argument(
         "--data",
@@ -97,7 +100,14 @@ def _bench_args(p: argparse.ArgumentParser) -> None:
         "one or more, mapped beside the synthetic room)",
     )
     p.add_argument("--frames", type=int, default=20, help="mapping frames of `bench mapping`")
-    p.add_argument("--queries", type=int, default=20, help="query frames to time (default 20)")
+    p.add_argument(
+        "--queries",
+        type=int,
+        help="query frames to time (default 20; `bench viewpoints`: per displacement, 12)",
+    )
+    p.add_argument(
+        "--seeds", type=int, nargs="+", default=[0, 3], help="rooms of `bench viewpoints` (0 3)"
+    )
     p.add_argument(
         "--threads", type=int, nargs="+", default=[1, 2], help="thread counts to time (default 1 2)"
     )
@@ -321,19 +331,44 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 
 
 def _cmd_bench(args: argparse.Namespace) -> int:
-    from srcloc.bench import run_bench, run_mapping_bench
+    from srcloc.bench import (
+        run_bench,
+        run_mapping_bench,
+        run_temporal_bench,
+        run_viewpoints_bench,
+    )
     from srcloc.demo import DEMO_TIME_BUDGET_S
+    from srcloc.localize import LocalizeConfig
     from srcloc.mapping import MapConfig
 
     if min(args.threads) < 1:
         raise InputError(f"--threads: must be >= 1, got {min(args.threads)}")
+    if args.queries is not None and args.queries < 1:
+        raise InputError(f"--queries: must be >= 1, got {args.queries}")
+    if args.what == "viewpoints":
+        if args.data:
+            raise InputError("--data: `bench viewpoints` renders synthetic rooms; use --seeds")
+        lines = run_viewpoints_bench(
+            args.seeds,
+            args.queries or 12,
+            localize_config=LocalizeConfig(num_threads=max(args.threads)),
+            progress=not args.json,
+        )
+        _emit(args, {"table": lines}, "\n".join(lines))
+        return 0
+    if args.what == "temporal":
+        if not args.data:
+            raise InputError('--data: `bench temporal` needs one or more real "frames" folders')
+        lines = run_temporal_bench(args.data, threads=max(args.threads), progress=not args.json)
+        _emit(args, {"table": lines}, "\n".join(lines))
+        return 0
     if args.what == "mapping":
         if args.frames < 2:
             raise InputError(f"--frames: must be >= 2, got {args.frames}")
         lines = run_mapping_bench(
             [None, *(args.data or [])],
             args.frames,
-            args.queries,
+            args.queries or 20,
             args.threads,
             progress=not args.json,
         )
@@ -344,7 +379,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     lines = run_bench(
         args.data[0] if args.data else None,
         args.threads,
-        args.queries,
+        args.queries or 20,
         MapConfig(progress=not args.json, time_budget_s=DEMO_TIME_BUDGET_S),
         progress=not args.json,
     )

@@ -353,3 +353,32 @@ def evaluate(
             loc.estimated_cam_to_world, frame.cam_to_world
         )
     return Report(rows)
+
+
+def query_leaf_accuracy(model, frames: Sequence, config=None) -> float:
+    """Fraction of the frames' grid pixels with depth whose leaf, as the query path predicts
+    it (`config`'s classifier precision), is the leaf the partition tree gives their 3D
+    point: the classifier's accuracy on views it was not trained on."""
+    from srcloc.data.labels import label_frames, leaf_labels
+    from srcloc.localize import LocalizeConfig, to_working_size
+    from srcloc.threads import torch_threads
+
+    cfg = (config or LocalizeConfig()).validate()
+    localizer = model.localizer()
+    tree = model.tree()
+    for frame in frames:
+        if tuple(frame.size) != localizer.image_size:
+            raise InputError(
+                f"frames: {frame.name!r} is {frame.size}, not the model's working size "
+                f"{localizer.image_size}"
+            )
+    truth = leaf_labels(label_frames(frames, tree, use_cache=False), tree)
+    hits = total = 0
+    with torch_threads(cfg.num_threads):
+        for frame, true_HW in zip(frames, truth, strict=True):
+            image, _ = to_working_size(frame.image, frame.K, localizer.image_size)
+            leaf, _ = localizer.leaves(localizer.extractor.extract(image), cfg)
+            labelled = true_HW.ravel() >= 0
+            hits += int(np.sum(leaf[labelled] == true_HW.ravel()[labelled]))
+            total += int(labelled.sum())
+    return hits / total if total else math.nan

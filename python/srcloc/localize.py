@@ -194,6 +194,17 @@ class Localizer:
             features = self.extractor.extract(image)
             return self.localize_features(features, K, cfg, 1e3 * (time.perf_counter() - t0))
 
+    def leaves(self, features, cfg: LocalizeConfig) -> tuple[np.ndarray, np.ndarray]:
+        """The classifier's leaf (int64, -1: none) and its probability (float32) for each
+        cell of the query's (C, H/8, W/8) features, both (H/8 · W/8,) row-major."""
+        classifier = self.classifier
+        if cfg.bf16:
+            if self._fast_classifier is None:
+                self._fast_classifier = classifier.fast_copy(bf16=True)
+            classifier = self._fast_classifier
+        leaf_BHW, prob_BHW, _ = classifier.predict(features[None], self.leaf_id_table)
+        return leaf_BHW[0].numpy().ravel(), prob_BHW[0].numpy().ravel()
+
     def localize_features(
         self, features, K: np.ndarray, cfg: LocalizeConfig, extractor_ms: float
     ) -> Localization:
@@ -205,14 +216,7 @@ class Localizer:
         from srcloc.matching import subcell_shift_cells
 
         t1 = time.perf_counter()
-        classifier = self.classifier
-        if cfg.bf16:
-            if self._fast_classifier is None:
-                self._fast_classifier = classifier.fast_copy(bf16=True)
-            classifier = self._fast_classifier
-        leaf_BHW, prob_BHW, _ = classifier.predict(features[None], self.leaf_id_table)
-        leaf = leaf_BHW[0].numpy().ravel()
-        prob = prob_BHW[0].numpy().ravel()
+        leaf, prob = self.leaves(features, cfg)
         t2 = time.perf_counter()
         grid_hw = tuple(features.shape[1:])
         pixels = grid_pixels(GRID_STRIDE * grid_hw[0], GRID_STRIDE * grid_hw[1])

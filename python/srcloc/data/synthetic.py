@@ -253,6 +253,32 @@ class SyntheticScene:
         T[:3, 3] = centre
         return T
 
+    def off_path_pose(
+        self,
+        s: float,
+        *,
+        side_m: float = 0.0,
+        up_m: float = 0.0,
+        yaw_deg: float = 0.0,
+        seed: int = 0,
+    ) -> np.ndarray:
+        """`pose_at(s, seed)` moved off the walk: `side_m` metres along the camera's
+        horizontal right, `up_m` metres up (world z), then turned `yaw_deg` degrees about the
+        world vertical through its centre (positive turns the view to the left, seen from
+        above). A view from where no camera of the loop stood (`srcloc bench viewpoints`)."""
+        T = self.pose_at(s, seed)
+        right = T[:3, 0].copy()
+        right[2] = 0.0
+        right /= np.linalg.norm(right)
+        a = math.radians(float(yaw_deg))
+        Rz = np.array(
+            [[math.cos(a), -math.sin(a), 0.0], [math.sin(a), math.cos(a), 0.0], [0.0, 0.0, 1.0]]
+        )
+        out = T.copy()
+        out[:3, :3] = Rz @ T[:3, :3]
+        out[:3, 3] = T[:3, 3] + float(side_m) * right + np.array([0.0, 0.0, float(up_m)])
+        return out
+
     def trajectory(self, n: int, seed: int = 0) -> list[np.ndarray]:
         """`n` cam_to_world poses evenly spaced around one loop (see `pose_at`)."""
         if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
@@ -290,6 +316,45 @@ def make_frames(
         )
         for i in range(int(n))
     ]
+
+
+# Direction of query i's displacement in `off_path_frames`: right, left, up, down (x, z).
+_OFF_PATH_DIRECTIONS = ((1.0, 0.0), (-1.0, 0.0), (0.0, 1.0), (0.0, -1.0))
+
+
+def off_path_frames(
+    n: int,
+    seed: int = 0,
+    *,
+    shift_m: float,
+    yaw_deg: float,
+    offset: float = 0.37,
+    size: tuple[int, int] = (480, 640),
+) -> list[Frame]:
+    """`n` views of room `seed` at phases (i + offset) / n, displaced from the walk.
+
+    Query i moves `shift_m` metres right, left, up or down (i mod 4) and turns `yaw_deg`
+    degrees left or right (alternating with i), so any n >= 8 covers each direction and both
+    turns. A displacement that would leave the room's free space goes the opposite way.
+    """
+    sc = scene(int(seed))
+    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
+        raise InputError(f"off_path_frames: n must be a positive integer, got {n!r}")
+    frames = []
+    for i in range(int(n)):
+        s = (i + offset) / n
+        sx, sz = _OFF_PATH_DIRECTIONS[i % 4]
+        yaw = yaw_deg if i % 2 == 0 else -yaw_deg
+        name = f"synthetic-{seed}-{s:.6f}-off{shift_m:g}m{yaw_deg:g}deg"
+        try:
+            T = sc.off_path_pose(s, side_m=sx * shift_m, up_m=sz * shift_m, yaw_deg=yaw, seed=seed)
+            frames.append(sc.render(T, size=size, name=name))
+        except InputError:
+            T = sc.off_path_pose(
+                s, side_m=-sx * shift_m, up_m=-sz * shift_m, yaw_deg=yaw, seed=seed
+            )
+            frames.append(sc.render(T, size=size, name=name))
+    return frames
 
 
 @functools.lru_cache(maxsize=8)
