@@ -47,7 +47,16 @@ def test_localize_config_defaults_and_edges_are_valid():
 
 @pytest.mark.parametrize(
     ("name", "value"),
-    [("rotation_deg", -1.0), ("brightness", -1.0), ("eval_every", 0), ("patience", 0)],
+    [
+        ("rotation_deg", -1.0),
+        ("brightness", -1.0),
+        ("eval_every", 0),
+        ("patience", 0),
+        ("novel_views", -1),
+        ("novel_shift_m", -0.1),
+        ("novel_yaw_deg", 120.0),
+        ("novel_sources", 0),
+    ],
 )
 def test_map_config_names_the_field_it_rejects(name, value):
     with pytest.raises(InputError, match=rf"^MapConfig\.{name}: "):

@@ -1,5 +1,6 @@
 """Views from where no mapping camera stood: the off-path synthetic queries of
-`srcloc bench viewpoints` and the temporal split of `srcloc bench temporal`."""
+`srcloc bench viewpoints`, the temporal split of `srcloc bench temporal`, and the novel
+training views splatted from the mapping frames' depth (srcloc.mapping.novel_views)."""
 
 import math
 
@@ -10,6 +11,9 @@ import torch
 import srcloc  # noqa: F401  (sets OMP_WAIT_POLICY before torch loads)
 from srcloc.bench import temporal_split
 from srcloc.data import synthetic
+from srcloc.data.synthetic import DEFAULT_K
+from srcloc.mapping import MapConfig, prepare_scene
+from srcloc.mapping.novel_views import coloured_points, nearest_frames, novel_view, splat
 
 
 def _yaw_deg(T: np.ndarray) -> float:
@@ -51,6 +55,59 @@ def test_temporal_split_maps_from_the_first_half_only():
     frames = list(range(50))
     mapping, queries = temporal_split(frames, stride=3)
     assert mapping == list(range(0, 25, 3)) and queries == list(range(25, 50))
+
+
+def test_splat_keeps_the_nearest_surface_and_leaves_holes_empty():
+    # Two fronto-parallel squares seen by a camera at the origin: red at 1 m over blue at 2 m.
+    K = np.array([[100.0, 0.0, 31.5], [0.0, 100.0, 31.5], [0.0, 0.0, 1.0]])
+    g = np.linspace(-0.3, 0.3, 241)
+    xy = np.stack(np.meshgrid(g, g), -1).reshape(-1, 2)
+    near = np.column_stack([xy * 0.5, np.ones(len(xy))])  # covers the middle only
+    far = np.column_stack([xy * 2.0, np.full(len(xy), 2.0)])
+    points = np.concatenate([far, near]).astype(np.float32)
+    colours = np.concatenate(
+        [np.tile([0, 0, 255], (len(far), 1)), np.tile([255, 0, 0], (len(near), 1))]
+    )
+    image, depth = splat(points, colours.astype(np.uint8), np.eye(4), K, (64, 64))
+    # Projections: the near square spans 100 * 0.15 / 1 = ±15 px, the far one ±30 px.
+    np.testing.assert_array_equal(image[32, 32], [255, 0, 0])
+    assert depth[32, 32] == pytest.approx(1.0, abs=1e-6)
+    np.testing.assert_array_equal(image[32, 55], [0, 0, 255])
+    assert depth[32, 55] == pytest.approx(2.0, abs=1e-6)
+    assert depth[0, 0] == 0.0 and depth[63, 63] == 0.0
+    np.testing.assert_array_equal(image[0, 0], [0, 0, 0])
+
+
+def test_a_novel_view_is_the_view_the_room_renders_there():
+    frames = synthetic.make_frames(20, seed=0)
+    room = synthetic.scene(0)
+    pose = room.off_path_pose(5 / 20, side_m=0.3, up_m=0.2, yaw_deg=20.0)
+    near = nearest_frames(pose, frames, 3)
+    assert 5 in near
+    view = novel_view(
+        pose, [frames[i] for i in near], [coloured_points(frames[i]) for i in near], DEFAULT_K, "v"
+    )
+    truth = room.render(pose)
+    valid = view.depth > 0
+    assert 0.5 < valid.mean() < 1.0  # the turn shows walls no mapping frame saw
+    depth_err_m = np.abs(view.depth[valid] - truth.depth[valid])
+    assert np.median(depth_err_m) < 0.01 and np.percentile(depth_err_m, 95) < 0.03
+    colour_err = np.abs(view.image.astype(float) - truth.image.astype(float))[valid]
+    assert colour_err.mean() < 15.0  # half-resolution splat: blurred, not wrong
+    assert view.image[~valid].std() > 0  # holes are inpainted, not black
+
+
+def test_prepare_scene_adds_novel_views_without_changing_the_others():
+    size, K = (240, 320), np.diag([0.5, 0.5, 1.0]) @ DEFAULT_K
+    frames = synthetic.make_frames(6, seed=0, size=size, K=K)
+    base = dict(branching=(4, 4), aug_views=1, holdout_frames=1, num_threads=2, progress=False)
+    plain = prepare_scene(frames, MapConfig(**base, novel_views=0))
+    novel = prepare_scene(frames, MapConfig(**base, novel_views=2, novel_shift_m=0.3))
+    n = len(plain.feats_VCHW)
+    assert n == 5 * 2 and len(novel.feats_VCHW) == n + 5 * 2
+    assert torch.equal(novel.feats_VCHW[:n], plain.feats_VCHW)
+    labelled = (novel.paths_VLHW[n:] >= 0).all(1).float().mean().item()
+    assert 0.2 < labelled < 0.95  # holes and their margins carry no label
 
 
 def test_query_leaf_accuracy_is_the_training_evaluations_accuracy(synthetic_mapped):

@@ -18,7 +18,10 @@ class MapConfig:
     Training runs ``steps`` Adam steps of ``batch_size`` random ``crop`` (rows, cols, in grid
     cells) windows of the cached feature maps; ``aug_views`` augmented copies of every mapping
     frame (scale in ``scale_range``, in-plane rotation within ±``rotation_deg`` degrees,
-    brightness within ±``brightness`` grey levels) join the originals. ``holdout_frames``
+    brightness within ±``brightness`` grey levels) join the originals, and so do
+    ``novel_views`` views per frame from virtual cameras moved within ±``novel_shift_m``
+    metres and turned within ±``novel_yaw_deg`` degrees, splatted from the
+    ``novel_sources`` nearest frames' depth (:mod:`srcloc.mapping.novel_views`). ``holdout_frames``
     frames are fused into the map but never trained on; their leaf accuracy, every
     ``eval_every`` steps, picks the returned weights and stops training after ``patience``
     evaluations without progress or once it reaches ``target_accuracy``.
@@ -49,6 +52,10 @@ class MapConfig:
     scale_range: tuple[float, float] = (0.7, 1.5)
     rotation_deg: float = 30.0
     brightness: float = 20.0
+    novel_views: int = 4
+    novel_shift_m: float = 0.5
+    novel_yaw_deg: float = 30.0
+    novel_sources: int = 3
     holdout_frames: int = 1
     eval_every: int = 100
     patience: int = 4
@@ -84,6 +91,10 @@ class MapConfig:
         need(0 < self.scale_range[0] <= self.scale_range[1], "scale_range", "0 < low <= high")
         need(self.rotation_deg >= 0, "rotation_deg", "must be >= 0")
         need(self.brightness >= 0, "brightness", "must be >= 0")
+        need(self.novel_views >= 0, "novel_views", "must be >= 0")
+        need(self.novel_shift_m >= 0, "novel_shift_m", "must be >= 0")
+        need(0 <= self.novel_yaw_deg <= 90, "novel_yaw_deg", "must be in [0, 90]")
+        need(self.novel_sources >= 1, "novel_sources", "must be >= 1")
         need(self.holdout_frames >= 0, "holdout_frames", "must be >= 0")
         need(self.eval_every >= 1, "eval_every", "must be >= 1")
         need(self.patience >= 1, "patience", "must be >= 1")

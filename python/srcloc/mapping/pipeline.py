@@ -33,7 +33,7 @@ def map_scene(
     with torch_threads(cfg.num_threads):
         t0 = time.perf_counter()
         n_held = len(holdout_indices(len(frames), cfg.holdout_frames))
-        n_views = (len(frames) - n_held) * (1 + cfg.aug_views) + n_held
+        n_views = (len(frames) - n_held) * (1 + cfg.aug_views + cfg.novel_views) + n_held
         with tqdm(total=n_views, disable=not cfg.progress, desc="features", unit="view") as bar:
             pool = prepare_scene(frames, cfg, extractor, progress=bar)
         t1 = time.perf_counter()

@@ -13,6 +13,7 @@ import torch
 from srcloc.errors import InputError
 from srcloc.mapping.augment import augment_frame
 from srcloc.mapping.config import MapConfig
+from srcloc.mapping.novel_views import novel_views
 from srcloc.matching import DescriptorBank
 from srcloc.models.extractors import GRID_STRIDE, Extractor, get_extractor
 
@@ -97,6 +98,9 @@ def prepare_scene(
         train_views.append(f)
         for a in range(cfg.aug_views):
             train_views.append(augment_frame(f, rng, cfg, f"{f.name}#aug{a}"))
+    # Its own generator: the augmented views stay those of a run without novel views.
+    novel_rng = np.random.default_rng([cfg.seed, 0x40E1])
+    train_views += novel_views([train_views[i] for i in originals], novel_rng, cfg)
 
     t0 = time.perf_counter()
     store_dtype = torch.bfloat16 if cfg.bf16 else torch.float32
