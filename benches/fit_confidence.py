@@ -11,7 +11,11 @@ queries, the synthetic room of seed 2, constant frames, noise and the model's ow
 mirrored left-right. It fits a logistic model of the correctness on the fit scenes'
 evidence (:data:`srcloc.confidence.FEATURES`), prints its coefficients for
 ``srcloc.confidence.COEFFICIENTS`` and the accept rates at a few thresholds on both sets,
-and writes every row to OUT/evidence.json.
+and writes every row to OUT/evidence.json. A synthetic room's views off its mapping walk
+(``OFF_PATH``: moved and turned as in ``srcloc bench viewpoints``) are localized too and
+their accept rates reported, but kept out of the fit: fitted on, they raised the
+acceptance of the held-out SUN3D fragment's mirrored views (docs/measurements.md,
+"New viewpoints").
 """
 
 from __future__ import annotations
@@ -31,6 +35,10 @@ SUN3D = REPO / "tests" / "data" / "sun3d-office"
 FIT_SCENES = {"synthetic-1": ("synthetic", 1), "sun3d-2": ("real", "fragment-2-rgbd-frames")}
 TEST_SCENES = {"synthetic-0": ("synthetic", 0), "sun3d-1": ("real", "fragment-1-rgbd-frames")}
 THRESHOLDS = (0.1, 0.2, 0.3, 0.5, 0.7, 0.9)
+# (shift m, yaw deg, queries) of the off-path own queries of a synthetic room.
+OFF_PATH = ((0.25, 15.0, 12), (0.5, 0.0, 12), (0.5, 30.0, 12))
+# Row kinds of the model's own scene; only "own" rows are fitted on.
+OWN_KINDS = ("own", "off-path")
 
 
 def scene_frames(kind: str, what) -> tuple[list, list]:
@@ -39,6 +47,19 @@ def scene_frames(kind: str, what) -> tuple[list, list]:
     if kind == "synthetic":
         return demo_frames(None, seed=what)
     return demo_frames(str(SUN3D / what))
+
+
+def off_path_queries(kind: str, what) -> list:
+    """The synthetic room's views off its mapping walk (none for a real sequence)."""
+    from srcloc.data import synthetic
+
+    if kind != "synthetic":
+        return []
+    return [
+        f
+        for shift_m, yaw_deg, n in OFF_PATH
+        for f in synthetic.off_path_frames(n, what, shift_m=shift_m, yaw_deg=yaw_deg)
+    ]
 
 
 def model_of(name: str, kind: str, what, out: Path, threads: int):
@@ -56,7 +77,7 @@ def model_of(name: str, kind: str, what, out: Path, threads: int):
     return model
 
 
-def evidence_rows(model, scene: str, own, others: dict, threads: int) -> list[dict]:
+def evidence_rows(model, scene: str, own, off_path, others: dict, threads: int) -> list[dict]:
     """One row per query: the model's evidence, its pose error and whether it is of `scene`."""
     from srcloc.confidence import unrelated_images
     from srcloc.evaluation import pose_errors_cm_deg
@@ -84,6 +105,8 @@ def evidence_rows(model, scene: str, own, others: dict, threads: int) -> list[di
     K = own[0].K
     for f in own:
         add("own", f.image, f.K, f.cam_to_world)
+    for f in off_path:
+        add("off-path", f.image, f.K, f.cam_to_world)
     for f in own[::3]:
         add("mirrored", np.ascontiguousarray(f.image[:, ::-1]), f.K)
     for kind, frames in others.items():
@@ -103,7 +126,8 @@ def collect(scenes: dict, other_synthetic: int, out: Path, threads: int) -> list
         model = model_of(name, *spec, out, threads)
         others = {f"other:{o}": q[::3] for o, q in queries.items() if o != name}
         others[f"other:synthetic-{other_synthetic}"] = extra
-        rows += evidence_rows(model, name, queries[name], others, threads)
+        off_path = off_path_queries(*spec)
+        rows += evidence_rows(model, name, queries[name], off_path, others, threads)
         print(f"collected {name}", flush=True)
     return rows
 
@@ -120,9 +144,14 @@ def rates(rows: list[dict], probability: np.ndarray) -> str:
     for threshold in THRESHOLDS:
         accepted = probability >= threshold
         parts = []
-        good = np.array([r["kind"] == "own" and r["correct"] for r in rows])
-        parts.append(f"own correct {100 * accepted[good].mean():.1f} % of {good.sum()}")
-        for kind in sorted({r["kind"] for r in rows} - {"own"}):
+        for own in OWN_KINDS:
+            good = np.array([r["kind"] == own and r["correct"] for r in rows])
+            bad = np.array([r["kind"] == own and not r["correct"] for r in rows])
+            if good.any():
+                parts.append(f"{own} correct {100 * accepted[good].mean():.1f} % of {good.sum()}")
+            if bad.any():
+                parts.append(f"{own} wrong {100 * accepted[bad].mean():.1f} % of {bad.sum()}")
+        for kind in sorted({r["kind"] for r in rows} - set(OWN_KINDS)):
             sel = np.array([r["kind"] == kind for r in rows])
             parts.append(f"{kind} {100 * accepted[sel].mean():.1f} % of {sel.sum()}")
         lines.append(f"  >= {threshold:.1f}: " + ", ".join(parts))
@@ -149,10 +178,11 @@ def main() -> None:
     (out / "evidence.json").write_text(
         json.dumps({"fit": fit_rows, "test": test_rows}, indent=1, default=float)
     )
-    labels = np.array([r["kind"] == "own" and r["correct"] for r in fit_rows])
+    fitted_rows = [r for r in fit_rows if r["kind"] != "off-path"]
+    labels = np.array([r["kind"] == "own" and r["correct"] for r in fitted_rows])
     # Standardised features, so that the (strong) regularisation treats them alike and puts
     # the boundary mid-way between the classes where they separate; then folded back.
-    x = features(fit_rows)
+    x = features(fitted_rows)
     mean, std = x.mean(0), np.maximum(x.std(0), 1e-9)
     fit = LogisticRegression(C=args.c, max_iter=10_000).fit((x - mean) / std, labels)
     weights = fit.coef_[0] / std

@@ -31,13 +31,13 @@ FEATURES = (
 )
 # Fitted by benches/fit_confidence.py (a logistic regression over FEATURES).
 COEFFICIENTS = {
-    "log_match_inliers": 0.2137,
-    "match_inlier_fraction": 2.0346,
-    "match_similarity": 0.9912,
-    "inlier_spread": 1.6226,
-    "log_ransac_inliers": 0.3811,
-    "ransac_inlier_fraction": 1.4431,
-    "intercept": -6.6587,
+    "log_match_inliers": 0.2091,
+    "match_inlier_fraction": 2.0332,
+    "match_similarity": 1.0102,
+    "inlier_spread": 1.5996,
+    "log_ransac_inliers": 0.3720,
+    "ransac_inlier_fraction": 1.4486,
+    "intercept": -6.6409,
 }
 # LocalizeConfig.min_confidence's default, chosen on the fit scenes (benches/fit_confidence.py).
 DEFAULT_MIN_CONFIDENCE = 0.5
