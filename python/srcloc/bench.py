@@ -267,7 +267,7 @@ def _accuracy_cells(report: Report) -> str:
 
 def run_viewpoints_bench(
     seeds: Sequence[int] = (0, 3),
-    queries: int = 12,
+    queries: int = 20,
     shifts_m: Sequence[float] = VIEWPOINT_SHIFTS_M,
     yaws_deg: Sequence[float] = VIEWPOINT_YAWS_DEG,
     map_config=None,

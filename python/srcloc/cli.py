@@ -103,7 +103,7 @@ def _bench_args(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--queries",
         type=int,
-        help="query frames to time (default 20; `bench viewpoints`: per displacement, 12)",
+        help="query frames (default 20; `bench viewpoints`: per displacement)",
     )
     p.add_argument(
         "--seeds", type=int, nargs="+", default=[0, 3], help="rooms of `bench viewpoints` (0 3)"
@@ -350,7 +350,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
             raise InputError("--data: `bench viewpoints` renders synthetic rooms; use --seeds")
         lines = run_viewpoints_bench(
             args.seeds,
-            args.queries or 12,
+            args.queries or 20,
             localize_config=LocalizeConfig(num_threads=max(args.threads)),
             progress=not args.json,
         )
