@@ -36,3 +36,20 @@ def test_synthetic_room_meets_the_demo_targets(synthetic_mapped):
         with pytest.raises(InputError, match=rf"image: {h}x{w} px is too small"):
             model.localize(np.zeros((h, w, 3), np.uint8), K)
     assert model.localize(np.zeros((32, 32, 3), np.uint8), K) is not None
+
+
+def test_views_off_the_mapping_walk_are_localized(synthetic_mapped):
+    """Views moved 0.5 m sideways or up/down and turned 30° off the walk, the hardest cell
+    of `srcloc bench viewpoints`; docs/measurements.md ("New viewpoints") has what the
+    room measured there before and after the novel training views."""
+    from srcloc.data import synthetic
+    from srcloc.evaluation import query_leaf_accuracy
+
+    _, _, model = synthetic_mapped
+    views = synthetic.off_path_frames(20, 0, shift_m=0.5, yaw_deg=30.0)
+    cfg = LocalizeConfig(num_threads=2)
+    report = evaluate(model, views, cfg, progress=False)
+    assert report.median_t_cm < 1.0
+    assert report.recall(5, 5) >= 0.8
+    # Without novel views the room's classifier got 0.30 of these cells right (1 thread).
+    assert query_leaf_accuracy(model, views, cfg) >= 0.33
