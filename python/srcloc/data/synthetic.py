@@ -334,8 +334,8 @@ def off_path_frames(
     """`n` views of room `seed` at phases (i + offset) / n, displaced from the walk.
 
     Query i moves `shift_m` metres right, left, up or down (i mod 4) and turns `yaw_deg`
-    degrees left or right (alternating with i), so any n >= 8 covers each direction and both
-    turns. A displacement that would leave the room's free space goes the opposite way.
+    degrees left for even i, right for odd i (so a move right always turns left). A
+    displacement that would leave the room's free space goes the opposite way.
     """
     sc = scene(int(seed))
     if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
