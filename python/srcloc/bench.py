@@ -335,7 +335,7 @@ def run_temporal_bench(
     from srcloc.mapping import MapConfig, map_scene
 
     lines = [
-        f"srcloc bench temporal: first half (every {stride}th frame) maps, second half "
+        f"srcloc bench temporal: one frame in {stride} of the first half maps, the second half "
         f"queries; {threads} threads, {os.cpu_count()} CPUs, load {os.getloadavg()[0]:.1f}",
         "| scene | method | median | recall 2cm2deg | recall 5cm5deg | no pose | ms/query | "
         "leaf accuracy |",
