@@ -100,7 +100,9 @@ def prepare_scene(
             train_views.append(augment_frame(f, rng, cfg, f"{f.name}#aug{a}"))
     # Its own generator: the augmented views stay those of a run without novel views.
     novel_rng = np.random.default_rng([cfg.seed, 0x40E1])
+    t0 = time.perf_counter()
     train_views += novel_views([train_views[i] for i in originals], novel_rng, cfg)
+    timings["novel_views_s"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
     store_dtype = torch.bfloat16 if cfg.bf16 else torch.float32
