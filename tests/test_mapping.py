@@ -29,6 +29,9 @@ CFG = dict(
     eval_every=50,
     patience=10,
     aug_views=0,
+    # Novel views are for the defaults' budget: at 400 steps they cut this test's between-view
+    # accuracy from >= 0.8 to 0.72 (docs/measurements.md, "New viewpoints").
+    novel_views=0,
     num_threads=2,
     progress=False,
 )
