@@ -103,6 +103,11 @@ def _bench_args(p: argparse.ArgumentParser) -> None:
     )
 
 
+def _export_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("model", help="scene model file (.srcloc)")
+    p.add_argument("-o", "--output", required=True, help="export folder to write (.srcnative)")
+
+
 def _extractor_study_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("folders", nargs="+", help='"frames" folders with posed RGB-D sequences')
     p.add_argument(
@@ -127,6 +132,10 @@ SUBCOMMANDS: dict[str, tuple[str, Builder]] = {
     "extractor-study": (
         "nearest-neighbour precision of grid descriptors between frames (docs/design.md §5)",
         _extractor_study_args,
+    ),
+    "export": (
+        "write a model's networks (ONNX) and arrays for the native query path",
+        _export_args,
     ),
     "map-many": ("map many scenes, one Ray task each (local or on a cluster)", map_many_args),
     "eval-many": ("evaluate the models of `map-many`, one Ray task per scene", eval_many_args),
@@ -352,6 +361,21 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_export(args: argparse.Namespace) -> int:
+    from srcloc.export import export_model
+    from srcloc.scene_model import SceneModel
+
+    manifest = export_model(SceneModel.load(args.model), args.output)
+    size = sum(entry["bytes"] for entry in manifest["files"].values())
+    _emit(
+        args,
+        {"output": args.output, "manifest": manifest},
+        f"{args.output}: {len(manifest['files'])} files, {size / 1e6:.1f} MB "
+        f"(export format {manifest['format_version']}, ONNX opset {manifest['onnx_opset']})",
+    )
+    return 0
+
+
 def _cmd_extractor_study(args: argparse.Namespace) -> int:
     from srcloc.models.extractor_study import extractor_study
 
@@ -383,6 +407,7 @@ def _commands() -> dict[str, Callable[[argparse.Namespace], int]]:
         "demo": _cmd_demo,
         "bench": _cmd_bench,
         "extractor-study": _cmd_extractor_study,
+        "export": _cmd_export,
         "map-many": cmd_map_many,
         "eval-many": cmd_eval_many,
     }
