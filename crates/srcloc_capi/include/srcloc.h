@@ -8,7 +8,7 @@
 
 // Version of this C ABI (the header's macro; [`srcloc_capi_version`] returns the
 // library's).
-#define SRCLOC_CAPI_VERSION 1
+#define SRCLOC_CAPI_VERSION 2
 
 // Most levels a [`SrclocBuildOptions`] can describe.
 #define SRCLOC_MAX_LEVELS 8
@@ -17,12 +17,93 @@
 // [`srcloc_estimate_free`].
 typedef struct SrclocEstimate SrclocEstimate;
 
+// A localizer: an export with its networks loaded (opaque). Free it with
+// [`srcloc_localizer_free`]. Queries on one localizer from several threads are safe;
+// they take turns at each network.
+typedef struct SrclocLocalizer SrclocLocalizer;
+
 // A hierarchical K-Means partition tree (opaque); free it with
 // [`srcloc_partition_free`].
 typedef struct SrclocPartitionTree SrclocPartitionTree;
 
 // Status code of every fallible call: [`SRCLOC_OK`] or one of the `SRCLOC_ERR_*` codes.
 typedef int32_t SrclocStatus;
+
+// Options of [`srcloc_localizer_open`]; fill with [`srcloc_localizer_options_default`].
+typedef struct {
+  // ONNX Runtime's threads per network; 0 for its default (one per core).
+  size_t num_threads;
+  // Path of the ONNX Runtime shared library (NUL-terminated UTF-8), or null for the
+  // `ORT_DYLIB_PATH` environment variable, else `libonnxruntime.so` on the loader's
+  // path. The first localizer of a process loads it; later ones share it.
+  const char *onnxruntime_path;
+} SrclocLocalizerOptions;
+
+// Options of [`srcloc_localizer_localize`]; fill with [`srcloc_localize_options_default`].
+// The fields and defaults are those of `srcloc_native::LocalizeOptions`, i.e. of Python's
+// `srcloc.localize.LocalizeConfig` (documented there).
+typedef struct {
+  // Minimal sets the RANSAC scores.
+  size_t hypotheses;
+  // τ in pixels of the RANSAC.
+  double threshold_px;
+  // Most refinement rounds, of the RANSAC winner and of the match refinement.
+  size_t refine_iters;
+  // The RANSAC sees only this many most confident grid pixels; 0 for all.
+  size_t max_pixels;
+  // 1: refine the RANSAC pose on descriptor matches; 0: do not.
+  int32_t match_refine;
+  // 1: move each matched pixel to its sub-cell similarity peak first; 0: do not.
+  int32_t match_subcell;
+  // τ in pixels of the match refinement.
+  double match_threshold_px;
+  // A pose whose confidence is below this is rejected.
+  double min_confidence;
+  // Seed of the RANSAC.
+  uint64_t seed;
+  // Threads of the RANSAC and the refinement; 0 for the process-wide pool.
+  size_t num_threads;
+} SrclocLocalizeOptions;
+
+// The pose of one query, filled by [`srcloc_localizer_localize`].
+typedef struct {
+  // 1 when a pose was found and accepted, else 0 ("no pose" is an outcome, not an
+  // error).
+  int32_t found;
+  // 1 when a pose was found but its confidence was below `min_confidence`.
+  int32_t rejected;
+  // camera → world (the inverse of `cam_from_world`), 4 × 4 row-major; all NaN unless
+  // `found`.
+  double cam_to_world[16];
+  // The pose found, accepted or not, as `cam_to_world`; all NaN when none was found.
+  double estimated_cam_to_world[16];
+  // Probability in [0, 1] that the pose is within 5 cm / 5° (0 without a pose).
+  double confidence;
+  // Final inliers among the H/8 · W/8 grid pixels.
+  size_t n_inliers;
+  // The evidence of the confidence (`srcloc_native::Evidence`, documented there).
+  size_t ransac_inliers;
+  // See `ransac_inliers`.
+  size_t ransac_pixels;
+  // See `ransac_inliers`.
+  size_t match_inliers;
+  // See `ransac_inliers`.
+  size_t match_pixels;
+  // See `ransac_inliers`.
+  double match_similarity;
+  // See `ransac_inliers`.
+  double inlier_spread;
+  // Milliseconds per stage (`srcloc_native::Timings`): resize and extractor.
+  double extractor_ms;
+  // Classifier decoding.
+  double classifier_ms;
+  // Pixel selection and RANSAC.
+  double ransac_ms;
+  // Descriptor matching, sub-cell step and refinement.
+  double match_ms;
+  // The whole query.
+  double total_ms;
+} SrclocLocalization;
 
 // Options of [`srcloc_partition_build`]; fill with [`srcloc_build_options_default`]. The
 // fields mirror `kmeans_tree::BuildOptions`; their defaults are that struct's `Default`
@@ -147,7 +228,7 @@ typedef struct {
 // An argument is malformed: a wrong length, NaN/inf, an option out of range.
 #define SRCLOC_ERR_INVALID_INPUT 2
 
-// A file is not a partition tree this version can read.
+// A file is not a partition tree or an export this version can read.
 #define SRCLOC_ERR_BAD_FILE 3
 
 // The operating system refused to read or write a file.
@@ -155,6 +236,10 @@ typedef struct {
 
 // An internal error (a caught panic); please report it with the message.
 #define SRCLOC_ERR_PANIC 5
+
+// ONNX Runtime could not be loaded (missing, or older than 1.22), or failed to load or
+// run a network.
+#define SRCLOC_ERR_RUNTIME 6
 
 #ifdef __cplusplus
 extern "C" {
@@ -169,6 +254,62 @@ const char *srcloc_last_error_message(void);
 
 // The name of a status code as a static string (`"SRCLOC_ERR_NULL_POINTER"`, ...).
 const char *srcloc_status_name(SrclocStatus status);
+
+// Writes the default [`SrclocLocalizerOptions`] (0 threads, null library path).
+//
+// # Safety
+// `options` must be null or point to a writable [`SrclocLocalizerOptions`].
+SrclocStatus srcloc_localizer_options_default(SrclocLocalizerOptions *options);
+
+// Writes `srcloc_native::LocalizeOptions::default()` to `options`.
+//
+// # Safety
+// `options` must be null or point to a writable [`SrclocLocalizeOptions`].
+SrclocStatus srcloc_localize_options_default(SrclocLocalizeOptions *options);
+
+// Opens the export folder `path` (written by `srcloc export`): verifies its manifest and
+// checksums, loads ONNX Runtime and both networks.
+//
+// - `options`: null for the defaults.
+// - `out_localizer`: receives a new handle on success (set to null first).
+//
+// A missing, foreign, newer, truncated or corrupt export gives [`SRCLOC_ERR_BAD_FILE`];
+// an ONNX Runtime that cannot be loaded [`SRCLOC_ERR_RUNTIME`].
+//
+// # Safety
+// `path` must be a NUL-terminated string, `options` null or a readable
+// [`SrclocLocalizerOptions`] whose `onnxruntime_path` is null or NUL-terminated,
+// `out_localizer` a writable pointer.
+SrclocStatus srcloc_localizer_open(const char *path,
+                                   const SrclocLocalizerOptions *options,
+                                   SrclocLocalizer **out_localizer);
+
+// The pose of one query image.
+//
+// - `rgb_hw3`: `height × width × 3` bytes, RGB, row-major; `rgb_len = 3 · height ·
+//   width`; each side at least 32 px. Another size than the export's working size is
+//   resized (K scaled with it).
+// - `k_33`: 3 × 3 row-major intrinsics of this image, in its pixels.
+// - `options`: null for the defaults.
+// - `out`: filled on success.
+//
+// # Safety
+// `localizer` must be a live handle, `rgb_hw3` point to `rgb_len` bytes, `k_33` to 9
+// `double`s, `options` be null or a readable [`SrclocLocalizeOptions`], `out` writable.
+SrclocStatus srcloc_localizer_localize(const SrclocLocalizer *localizer,
+                                       const uint8_t *rgb_hw3,
+                                       size_t rgb_len,
+                                       size_t height,
+                                       size_t width,
+                                       const double *k_33,
+                                       const SrclocLocalizeOptions *options,
+                                       SrclocLocalization *out);
+
+// Frees a localizer from [`srcloc_localizer_open`]; null is a no-op.
+//
+// # Safety
+// `localizer` must be null or a live handle, not used afterwards.
+void srcloc_localizer_free(SrclocLocalizer *localizer);
 
 // Writes `kmeans_tree::BuildOptions::default()` to `options` (`num_threads` 0).
 //

@@ -773,6 +773,7 @@ fn status_names_are_the_header_macros() {
         SRCLOC_ERR_BAD_FILE,
         SRCLOC_ERR_IO,
         SRCLOC_ERR_PANIC,
+        SRCLOC_ERR_RUNTIME,
     ] {
         // SAFETY: a static NUL-terminated string.
         let name = unsafe { CStr::from_ptr(srcloc_status_name(code)) }
@@ -783,4 +784,71 @@ fn status_names_are_the_header_macros() {
             "{name}"
         );
     }
+}
+
+#[test]
+fn localizer_refuses_a_missing_export_and_null_handles() {
+    let mut options = SrclocLocalizerOptions {
+        num_threads: 7,
+        onnxruntime_path: std::ptr::null(),
+    };
+    // SAFETY: a writable struct.
+    assert_eq!(
+        unsafe { srcloc_localizer_options_default(&mut options) },
+        SRCLOC_OK
+    );
+    assert_eq!(options.num_threads, 0);
+    let mut localizer: *mut SrclocLocalizer = std::ptr::NonNull::dangling().as_ptr();
+    let dir = std::env::temp_dir().join(format!("srcloc-capi-no-export-{}", std::process::id()));
+    let path = std::ffi::CString::new(dir.to_str().unwrap()).unwrap();
+    // SAFETY: a NUL-terminated path and a writable out pointer.
+    let status = unsafe { srcloc_localizer_open(path.as_ptr(), &options, &mut localizer) };
+    assert_eq!(status, SRCLOC_ERR_BAD_FILE);
+    assert!(localizer.is_null());
+    assert!(
+        last_error().contains("not a srcloc native export"),
+        "{}",
+        last_error()
+    );
+    // SAFETY: null pointers are what is tested.
+    let status = unsafe { srcloc_localizer_open(std::ptr::null(), &options, &mut localizer) };
+    assert_eq!(status, SRCLOC_ERR_NULL_POINTER);
+    let k = [500.0, 0.0, 16.0, 0.0, 500.0, 16.0, 0.0, 0.0, 1.0];
+    let pixels = [0u8; 32 * 32 * 3];
+    let mut out = std::mem::MaybeUninit::<SrclocLocalization>::uninit();
+    // SAFETY: as above; `out` is writable.
+    let status = unsafe {
+        srcloc_localizer_localize(
+            std::ptr::null(),
+            pixels.as_ptr(),
+            pixels.len(),
+            32,
+            32,
+            k.as_ptr(),
+            std::ptr::null(),
+            out.as_mut_ptr(),
+        )
+    };
+    assert_eq!(status, SRCLOC_ERR_NULL_POINTER);
+    assert!(last_error().starts_with("localizer"), "{}", last_error());
+    // SAFETY: null is accepted.
+    unsafe { srcloc_localizer_free(std::ptr::null_mut()) };
+}
+
+#[test]
+fn localize_options_default_to_the_native_defaults() {
+    let mut options = std::mem::MaybeUninit::<SrclocLocalizeOptions>::uninit();
+    // SAFETY: writable.
+    assert_eq!(
+        unsafe { srcloc_localize_options_default(options.as_mut_ptr()) },
+        SRCLOC_OK
+    );
+    // SAFETY: filled above.
+    let options = unsafe { options.assume_init() };
+    let native = srcloc_native::LocalizeOptions::default();
+    assert_eq!(options.hypotheses, native.hypotheses);
+    assert_eq!(options.max_pixels, native.max_pixels.unwrap());
+    assert_eq!(options.match_threshold_px, native.match_threshold_px);
+    assert_eq!(options.min_confidence, native.min_confidence);
+    assert_eq!((options.match_refine, options.match_subcell), (1, 1));
 }

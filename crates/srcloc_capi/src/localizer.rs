@@ -1,0 +1,319 @@
+//! The whole query path (`srcloc_native`): open an export of `srcloc export`, localize
+//! images, free the localizer.
+
+use std::ffi::{CStr, c_char};
+use std::path::PathBuf;
+
+use nalgebra::{Matrix3, Matrix4};
+use srcloc_native::{LocalizeOptions, Localizer, NativeError, OpenOptions, RgbImage};
+
+use crate::ffi::{
+    Failure, clear_out, free_handle, guard, hand_out, handle_ref, input, options_or, output,
+    path_arg,
+};
+use crate::{
+    SRCLOC_ERR_BAD_FILE, SRCLOC_ERR_INVALID_INPUT, SRCLOC_ERR_IO, SRCLOC_ERR_RUNTIME, SrclocStatus,
+};
+
+impl From<NativeError> for Failure {
+    fn from(e: NativeError) -> Self {
+        let status = match e {
+            NativeError::BadExport { .. } => SRCLOC_ERR_BAD_FILE,
+            NativeError::Io { .. } => SRCLOC_ERR_IO,
+            NativeError::Runtime(_) => SRCLOC_ERR_RUNTIME,
+            NativeError::InvalidInput { .. } | NativeError::Ransac(_) | NativeError::Bank(_) => {
+                SRCLOC_ERR_INVALID_INPUT
+            }
+        };
+        Self::new(status, e.to_string())
+    }
+}
+
+/// Options of [`srcloc_localizer_open`]; fill with [`srcloc_localizer_options_default`].
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SrclocLocalizerOptions {
+    /// ONNX Runtime's threads per network; 0 for its default (one per core).
+    pub num_threads: usize,
+    /// Path of the ONNX Runtime shared library (NUL-terminated UTF-8), or null for the
+    /// `ORT_DYLIB_PATH` environment variable, else `libonnxruntime.so` on the loader's
+    /// path. The first localizer of a process loads it; later ones share it.
+    pub onnxruntime_path: *const c_char,
+}
+
+/// Options of [`srcloc_localizer_localize`]; fill with [`srcloc_localize_options_default`].
+/// The fields and defaults are those of `srcloc_native::LocalizeOptions`, i.e. of Python's
+/// `srcloc.localize.LocalizeConfig` (documented there).
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SrclocLocalizeOptions {
+    /// Minimal sets the RANSAC scores.
+    pub hypotheses: usize,
+    /// τ in pixels of the RANSAC.
+    pub threshold_px: f64,
+    /// Most refinement rounds, of the RANSAC winner and of the match refinement.
+    pub refine_iters: usize,
+    /// The RANSAC sees only this many most confident grid pixels; 0 for all.
+    pub max_pixels: usize,
+    /// 1: refine the RANSAC pose on descriptor matches; 0: do not.
+    pub match_refine: i32,
+    /// 1: move each matched pixel to its sub-cell similarity peak first; 0: do not.
+    pub match_subcell: i32,
+    /// τ in pixels of the match refinement.
+    pub match_threshold_px: f64,
+    /// A pose whose confidence is below this is rejected.
+    pub min_confidence: f64,
+    /// Seed of the RANSAC.
+    pub seed: u64,
+    /// Threads of the RANSAC and the refinement; 0 for the process-wide pool.
+    pub num_threads: usize,
+}
+
+impl From<LocalizeOptions> for SrclocLocalizeOptions {
+    fn from(o: LocalizeOptions) -> Self {
+        Self {
+            hypotheses: o.hypotheses,
+            threshold_px: o.threshold_px,
+            refine_iters: o.refine_iters,
+            max_pixels: o.max_pixels.unwrap_or(0),
+            match_refine: i32::from(o.match_refine),
+            match_subcell: i32::from(o.match_subcell),
+            match_threshold_px: o.match_threshold_px,
+            min_confidence: o.min_confidence,
+            seed: o.seed,
+            num_threads: o.num_threads.unwrap_or(0),
+        }
+    }
+}
+
+impl SrclocLocalizeOptions {
+    fn to_native(self) -> Result<LocalizeOptions, Failure> {
+        let flag = |value: i32, arg: &str| match value {
+            0 => Ok(false),
+            1 => Ok(true),
+            _ => Err(Failure::invalid(
+                arg,
+                format!("must be 0 or 1, got {value}"),
+            )),
+        };
+        Ok(LocalizeOptions {
+            hypotheses: self.hypotheses,
+            threshold_px: self.threshold_px,
+            refine_iters: self.refine_iters,
+            max_pixels: (self.max_pixels != 0).then_some(self.max_pixels),
+            match_refine: flag(self.match_refine, "match_refine")?,
+            match_subcell: flag(self.match_subcell, "match_subcell")?,
+            match_threshold_px: self.match_threshold_px,
+            min_confidence: self.min_confidence,
+            seed: self.seed,
+            num_threads: (self.num_threads != 0).then_some(self.num_threads),
+        })
+    }
+}
+
+/// The pose of one query, filled by [`srcloc_localizer_localize`].
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SrclocLocalization {
+    /// 1 when a pose was found and accepted, else 0 ("no pose" is an outcome, not an
+    /// error).
+    pub found: i32,
+    /// 1 when a pose was found but its confidence was below `min_confidence`.
+    pub rejected: i32,
+    /// camera → world (the inverse of `cam_from_world`), 4 × 4 row-major; all NaN unless
+    /// `found`.
+    pub cam_to_world: [f64; 16],
+    /// The pose found, accepted or not, as `cam_to_world`; all NaN when none was found.
+    pub estimated_cam_to_world: [f64; 16],
+    /// Probability in [0, 1] that the pose is within 5 cm / 5° (0 without a pose).
+    pub confidence: f64,
+    /// Final inliers among the H/8 · W/8 grid pixels.
+    pub n_inliers: usize,
+    /// The evidence of the confidence (`srcloc_native::Evidence`, documented there).
+    pub ransac_inliers: usize,
+    /// See `ransac_inliers`.
+    pub ransac_pixels: usize,
+    /// See `ransac_inliers`.
+    pub match_inliers: usize,
+    /// See `ransac_inliers`.
+    pub match_pixels: usize,
+    /// See `ransac_inliers`.
+    pub match_similarity: f64,
+    /// See `ransac_inliers`.
+    pub inlier_spread: f64,
+    /// Milliseconds per stage (`srcloc_native::Timings`): resize and extractor.
+    pub extractor_ms: f64,
+    /// Classifier decoding.
+    pub classifier_ms: f64,
+    /// Pixel selection and RANSAC.
+    pub ransac_ms: f64,
+    /// Descriptor matching, sub-cell step and refinement.
+    pub match_ms: f64,
+    /// The whole query.
+    pub total_ms: f64,
+}
+
+/// A localizer: an export with its networks loaded (opaque). Free it with
+/// [`srcloc_localizer_free`]. Queries on one localizer from several threads are safe;
+/// they take turns at each network.
+pub struct SrclocLocalizer(Localizer);
+
+/// Writes the default [`SrclocLocalizerOptions`] (0 threads, null library path).
+///
+/// # Safety
+/// `options` must be null or point to a writable [`SrclocLocalizerOptions`].
+#[unsafe(no_mangle)]
+pub unsafe extern "C" fn srcloc_localizer_options_default(
+    options: *mut SrclocLocalizerOptions,
+) -> SrclocStatus {
+    guard(|| {
+        // SAFETY: the caller's contract.
+        let out = unsafe { output(options, 1, "options") }?;
+        out[0] = SrclocLocalizerOptions {
+            num_threads: 0,
+            onnxruntime_path: std::ptr::null(),
+        };
+        Ok(())
+    })
+}
+
+/// Writes `srcloc_native::LocalizeOptions::default()` to `options`.
+///
+/// # Safety
+/// `options` must be null or point to a writable [`SrclocLocalizeOptions`].
+#[unsafe(no_mangle)]
+pub unsafe extern "C" fn srcloc_localize_options_default(
+    options: *mut SrclocLocalizeOptions,
+) -> SrclocStatus {
+    guard(|| {
+        // SAFETY: the caller's contract.
+        let out = unsafe { output(options, 1, "options") }?;
+        out[0] = LocalizeOptions::default().into();
+        Ok(())
+    })
+}
+
+/// Opens the export folder `path` (written by `srcloc export`): verifies its manifest and
+/// checksums, loads ONNX Runtime and both networks.
+///
+/// - `options`: null for the defaults.
+/// - `out_localizer`: receives a new handle on success (set to null first).
+///
+/// A missing, foreign, newer, truncated or corrupt export gives [`SRCLOC_ERR_BAD_FILE`];
+/// an ONNX Runtime that cannot be loaded [`SRCLOC_ERR_RUNTIME`].
+///
+/// # Safety
+/// `path` must be a NUL-terminated string, `options` null or a readable
+/// [`SrclocLocalizerOptions`] whose `onnxruntime_path` is null or NUL-terminated,
+/// `out_localizer` a writable pointer.
+#[unsafe(no_mangle)]
+pub unsafe extern "C" fn srcloc_localizer_open(
+    path: *const c_char,
+    options: *const SrclocLocalizerOptions,
+    out_localizer: *mut *mut SrclocLocalizer,
+) -> SrclocStatus {
+    guard(|| {
+        // SAFETY: the caller's contract.
+        unsafe { clear_out(out_localizer, "out_localizer") }?;
+        let path = path_arg(path)?;
+        let default = SrclocLocalizerOptions {
+            num_threads: 0,
+            onnxruntime_path: std::ptr::null(),
+        };
+        // SAFETY: the caller's contract.
+        let o = unsafe { options_or(options, default) }?;
+        let onnxruntime_path = if o.onnxruntime_path.is_null() {
+            None
+        } else {
+            // SAFETY: NUL-terminated by the caller's contract.
+            let s = unsafe { CStr::from_ptr(o.onnxruntime_path) };
+            let s = s
+                .to_str()
+                .map_err(|_| Failure::invalid("onnxruntime_path", "is not UTF-8"))?;
+            Some(PathBuf::from(s))
+        };
+        let open = OpenOptions {
+            num_threads: (o.num_threads != 0).then_some(o.num_threads),
+            onnxruntime_path,
+        };
+        let localizer = Localizer::open_with(path, &open)?;
+        // SAFETY: checked above.
+        unsafe { hand_out(out_localizer, SrclocLocalizer(localizer)) };
+        Ok(())
+    })
+}
+
+fn row_major(m: Option<Matrix4<f64>>) -> [f64; 16] {
+    m.map_or([f64::NAN; 16], |m| {
+        std::array::from_fn(|i| m[(i / 4, i % 4)])
+    })
+}
+
+/// The pose of one query image.
+///
+/// - `rgb_hw3`: `height × width × 3` bytes, RGB, row-major; `rgb_len = 3 · height ·
+///   width`; each side at least 32 px. Another size than the export's working size is
+///   resized (K scaled with it).
+/// - `k_33`: 3 × 3 row-major intrinsics of this image, in its pixels.
+/// - `options`: null for the defaults.
+/// - `out`: filled on success.
+///
+/// # Safety
+/// `localizer` must be a live handle, `rgb_hw3` point to `rgb_len` bytes, `k_33` to 9
+/// `double`s, `options` be null or a readable [`SrclocLocalizeOptions`], `out` writable.
+#[unsafe(no_mangle)]
+pub unsafe extern "C" fn srcloc_localizer_localize(
+    localizer: *const SrclocLocalizer,
+    rgb_hw3: *const u8,
+    rgb_len: usize,
+    height: usize,
+    width: usize,
+    k_33: *const f64,
+    options: *const SrclocLocalizeOptions,
+    out: *mut SrclocLocalization,
+) -> SrclocStatus {
+    guard(|| {
+        // SAFETY (all): the caller's contract.
+        let localizer = unsafe { handle_ref(localizer, "localizer") }?;
+        let out = unsafe { output(out, 1, "out") }?;
+        let pixels = unsafe { input(rgb_hw3, rgb_len, "rgb_hw3") }?;
+        let k = unsafe { input(k_33, 9, "K") }?;
+        let default = LocalizeOptions::default().into();
+        let options = unsafe { options_or(options, default) }?.to_native()?;
+        let image = RgbImage::new(pixels, height, width)?;
+        let found = localizer
+            .0
+            .localize_with(&image, &Matrix3::from_row_slice(k), &options)?;
+        let (e, t) = (found.evidence, found.timings);
+        out[0] = SrclocLocalization {
+            found: i32::from(found.cam_to_world.is_some()),
+            rejected: i32::from(found.rejected()),
+            cam_to_world: row_major(found.cam_to_world),
+            estimated_cam_to_world: row_major(found.estimated_cam_to_world),
+            confidence: found.confidence,
+            n_inliers: found.n_inliers,
+            ransac_inliers: e.ransac_inliers,
+            ransac_pixels: e.ransac_pixels,
+            match_inliers: e.match_inliers,
+            match_pixels: e.match_pixels,
+            match_similarity: e.match_similarity,
+            inlier_spread: e.inlier_spread,
+            extractor_ms: t.extractor_ms,
+            classifier_ms: t.classifier_ms,
+            ransac_ms: t.ransac_ms,
+            match_ms: t.match_ms,
+            total_ms: t.total_ms,
+        };
+        Ok(())
+    })
+}
+
+/// Frees a localizer from [`srcloc_localizer_open`]; null is a no-op.
+///
+/// # Safety
+/// `localizer` must be null or a live handle, not used afterwards.
+#[unsafe(no_mangle)]
+pub unsafe extern "C" fn srcloc_localizer_free(localizer: *mut SrclocLocalizer) {
+    // SAFETY: the caller's contract.
+    unsafe { free_handle(localizer) }
+}
