@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import contextlib
 import hashlib
+import importlib.util
 import json
 import os
 import shutil
@@ -299,6 +300,22 @@ def read_export(path: str | os.PathLike) -> NativeExport:
     return NativeExport(path, manifest, arrays)
 
 
+def onnxruntime_library() -> Path:
+    """The ONNX Runtime shared library of the installed ``onnxruntime`` wheel, which the
+    native query path loads (``ORT_DYLIB_PATH``); :class:`srcloc.SrclocError` if there is
+    none."""
+    from srcloc.errors import SrclocError
+
+    spec = importlib.util.find_spec("onnxruntime")
+    for root in (spec.submodule_search_locations or []) if spec else []:
+        found = sorted((Path(root) / "capi").glob("libonnxruntime.so*"))
+        if found:
+            return found[0]
+    raise SrclocError(
+        "no ONNX Runtime library: install the 'native' extra (pip install onnxruntime)"
+    )
+
+
 def write_query_files(frames, folder: str | os.PathLike) -> list[Path]:
     """Write query frames for a native program that cannot decode the dataset's images:
     ``NAME.ppm`` (binary 8-bit RGB), ``NAME.K.txt`` (K's 9 values, row-major) and, where the
@@ -324,6 +341,7 @@ __all__ = [
     "EXPORT_FORMAT_VERSION",
     "NativeExport",
     "export_model",
+    "onnxruntime_library",
     "read_export",
     "write_query_files",
 ]

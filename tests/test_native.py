@@ -1,0 +1,259 @@
+"""The native query path (issue #20): `srcloc export` of the mapped SUN3D scene, read back in
+Python, localized by the Rust crate (`crates/srcloc_native`, its example `localize_images`)
+and by the C program `examples/c/localize_images.c` — each in its own process, without
+Python — against the Python path and the ground truth.
+
+The export's classifier is float32, so the Python path it must equal is
+`LocalizeConfig(bf16=False)`; the default bf16 path is compared in the bench
+(`benches/native_localize.py`) and docs/measurements.md ("Native query path").
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import shutil
+import subprocess
+from dataclasses import asdict
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+import srcloc  # noqa: F401  (sets OMP_WAIT_POLICY before torch loads)
+from srcloc.errors import ModelFileError
+from srcloc.evaluation import pose_errors_cm_deg
+from srcloc.export import (
+    EXPORT_FORMAT_VERSION,
+    export_model,
+    onnxruntime_library,
+    read_export,
+    write_query_files,
+)
+from srcloc.localize import LocalizeConfig
+
+ROOT = Path(__file__).resolve().parent.parent
+# Parity: the same model, the same float32 networks, the same RANSAC seed.
+PARITY_CM, PARITY_DEG = 0.1, 0.05
+
+
+def _cargo_target() -> Path:
+    meta = subprocess.run(
+        ["cargo", "metadata", "--format-version", "1", "--no-deps"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    return Path(json.loads(meta.stdout)["target_directory"])
+
+
+@pytest.fixture(scope="module")
+def native(sun3d_mapped, tmp_path_factory):
+    """(frames, model, export folder, query folder, localize_images binary, its env)."""
+    frames, model = sun3d_mapped
+    tmp = tmp_path_factory.mktemp("native")
+    export_model(model, tmp / "scene.srcnative")
+    queries = [f for i, f in enumerate(frames) if i % 5]
+    write_query_files(queries, tmp / "queries")
+    subprocess.run(
+        [
+            "cargo",
+            "build",
+            "--release",
+            "-q",
+            "-p",
+            "srcloc_native",
+            "--example",
+            "localize_images",
+        ],
+        cwd=ROOT,
+        check=True,
+    )
+    binary = _cargo_target() / "release" / "examples" / "localize_images"
+    env = {**os.environ, "ORT_DYLIB_PATH": str(onnxruntime_library())}
+    return frames, model, tmp / "scene.srcnative", tmp / "queries", binary, env
+
+
+def _localize_native(native, names, *args):
+    _, _, export, queries, binary, env = native
+    result = subprocess.run(
+        [str(binary), str(export), *args, *(str(queries / f"{n}.ppm") for n in names)],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=600,
+    )
+    assert result.returncode == 0, result.stderr
+    return [json.loads(line) for line in result.stdout.splitlines()]
+
+
+def test_the_export_holds_the_model(native):
+    _, model, export, _, _, _ = native
+    read = read_export(export)
+    assert read.manifest["format_version"] == EXPORT_FORMAT_VERSION
+    assert read.manifest["image_size"] == list(model.info["image_size"])
+    np.testing.assert_array_equal(read.arrays["leaf_id_table"], model.leaf_id_table)
+    np.testing.assert_array_equal(read.arrays["leaf_candidates"], model.leaf_candidates)
+    np.testing.assert_array_equal(read.arrays["bank_codes"], model.bank.codes_MK.numpy())
+    np.testing.assert_array_equal(read.arrays["bank_points"], model.bank.points_M3)
+    np.testing.assert_array_equal(read.arrays["bank_leaf_starts"], model.bank.leaf_starts)
+    assert set(read.manifest["files"]) >= {"extractor.onnx", "classifier.onnx"}
+
+
+def test_the_graphs_compute_what_the_modules_do(native):
+    import onnxruntime
+
+    frames, model, export, _, _, _ = native
+    image = np.asarray(frames[1].image)
+    localizer = model.localizer()
+    features = localizer.extractor.extract(image)
+    options = onnxruntime.SessionOptions()
+    options.intra_op_num_threads = 2
+    extractor = onnxruntime.InferenceSession(str(export / "extractor.onnx"), options)
+    (onnx_features,) = extractor.run(None, {"image_HW3": image})
+    np.testing.assert_allclose(onnx_features, features.numpy(), atol=1e-5)
+    classifier = onnxruntime.InferenceSession(str(export / "classifier.onnx"), options)
+    leaf, prob = classifier.run(None, {"features_CHW": features.numpy()})
+    leaf_BHW, prob_BHW, _ = localizer.classifier.predict(features[None], model.leaf_id_table)
+    # Float32 both: a leaf may differ only where two children tie to rounding.
+    assert np.mean(leaf == leaf_BHW[0].numpy().ravel()) > 0.999
+    np.testing.assert_allclose(prob, prob_BHW[0].numpy().ravel(), atol=1e-4)
+
+
+def test_native_poses_equal_the_python_float32_path(native):
+    frames, model, _, _, _, _ = native
+    queries = [f for i, f in enumerate(frames) if i % 5][::10]
+    found = _localize_native(
+        native,
+        [f.name for f in queries],
+        "--intrinsics",
+        str(native[3] / f"{queries[0].name}.K.txt"),
+        "--threads",
+        "2",
+    )
+    for frame, rust in zip(queries, found, strict=True):
+        np.testing.assert_array_equal(frame.K, queries[0].K)
+        python = model.localize(frame.image, frame.K, LocalizeConfig(num_threads=2, bf16=False))
+        assert rust["found"] and python.found, frame.name
+        apart_cm, apart_deg = pose_errors_cm_deg(
+            np.array(rust["cam_to_world"]), python.cam_to_world
+        )
+        assert apart_cm < PARITY_CM and apart_deg < PARITY_DEG, (frame.name, apart_cm, apart_deg)
+        assert abs(rust["confidence"] - python.confidence) < 1e-3, frame.name
+
+
+def test_a_query_of_another_size_is_resized_as_python_does(native, tmp_path):
+    # 2x larger (INTER_AREA, whole ratio), 0.8x (INTER_AREA, fractional weights) and 2x
+    # smaller (INTER_LINEAR up): the pose equals Python's resize + localize.
+    frames, model, export, _, binary, env = native
+    frame = frames[1]
+    for h, w in [(960, 1280), (600, 800), (240, 320)]:
+        sx, sy = w / 640, h / 480
+        scale = np.array([[sx, 0, 0.5 * sx - 0.5], [0, sy, 0.5 * sy - 0.5], [0, 0, 1]])
+        query = type("Query", (), {})()
+        query.image = cv2.resize(np.asarray(frame.image), (w, h), interpolation=cv2.INTER_AREA)
+        query.K, query.cam_to_world, query.name = scale @ frame.K, None, f"q{h}x{w}"
+        (ppm,) = write_query_files([query], tmp_path)
+        result = subprocess.run(
+            [
+                str(binary),
+                str(export),
+                "--intrinsics",
+                str(tmp_path / f"{query.name}.K.txt"),
+                "--threads",
+                "2",
+                str(ppm),
+            ],
+            capture_output=True,
+            text=True,
+            env=env,
+            timeout=600,
+            check=True,
+        )
+        rust = json.loads(result.stdout)
+        python = model.localize(query.image, query.K, LocalizeConfig(num_threads=2, bf16=False))
+        apart_cm, apart_deg = pose_errors_cm_deg(
+            np.array(rust["estimated_cam_to_world"]), python.estimated_cam_to_world
+        )
+        assert apart_cm < PARITY_CM and apart_deg < PARITY_DEG, (query.name, apart_cm, apart_deg)
+
+
+def test_native_defaults_are_localize_configs(native):
+    binary, env = native[4], native[5]
+    result = subprocess.run([str(binary), "--defaults"], capture_output=True, text=True, env=env)
+    native_defaults = json.loads(result.stdout)
+    python_defaults = asdict(LocalizeConfig())
+    python_defaults.pop("bf16")  # the export's classifier is float32
+    assert native_defaults == python_defaults
+
+
+def test_a_broken_export_is_one_line_in_python_and_rust(native, tmp_path):
+    _, _, export, queries, binary, env = native
+    names = sorted(p.name for p in queries.glob("*.ppm"))[:1]
+
+    k_file = tmp_path / "K.txt"  # --intrinsics is read before the export is opened
+    shutil.copy(queries / names[0].replace(".ppm", ".K.txt"), k_file)
+
+    def both_fail(folder: Path, expected: str) -> None:
+        with pytest.raises(ModelFileError, match=re.escape(expected)) as python:
+            read_export(folder)
+        assert "\n" not in str(python.value)
+        result = subprocess.run(
+            [
+                str(binary),
+                str(folder),
+                "--intrinsics",
+                str(k_file),
+                *(str(queries / n) for n in names),
+            ],
+            capture_output=True,
+            text=True,
+            env=env,
+        )
+        assert result.returncode == 1
+        assert len(result.stderr.splitlines()) == 1 and expected in result.stderr, result.stderr
+
+    broken = tmp_path / "broken.srcnative"
+    shutil.copytree(export, broken)
+    onnx = broken / "classifier.onnx"
+    data = onnx.read_bytes()
+    onnx.write_bytes(data[: len(data) // 2])
+    both_fail(broken, "(truncated?)")
+    onnx.write_bytes(data[:-1] + bytes([data[-1] ^ 1]))
+    both_fail(broken, "classifier.onnx is corrupt (sha256 mismatch)")
+    onnx.write_bytes(data)
+    manifest = json.loads((broken / "manifest.json").read_text())
+    manifest["format_version"] = EXPORT_FORMAT_VERSION + 1
+    (broken / "manifest.json").write_text(json.dumps(manifest))
+    both_fail(broken, f"export format version {EXPORT_FORMAT_VERSION + 1} is newer")
+    (broken / "manifest.json").unlink()
+    both_fail(broken, "not a srcloc native export")
+
+
+def test_exporting_again_replaces_the_export_whole(native, tmp_path):
+    _, model, export, _, _, _ = native
+    target = tmp_path / "scene.srcnative"
+    shutil.copytree(export, target)
+    (target / "classifier.onnx").write_bytes(b"stale")
+    export_model(model, target)
+    read_export(target)  # every checksum holds: nothing of the old folder is left
+    assert [p.name for p in tmp_path.iterdir()] == ["scene.srcnative"]
+
+
+def test_the_c_program_localizes_sun3d_queries_within_2cm_1deg(native):
+    # Compiled against the static and the shared library and with AddressSanitizer, run
+    # without Python in its process; it checks each pose against the ground truth itself.
+    frames, _, export, queries, _, env = native
+    names = [f.name for i, f in enumerate(frames) if i % 5][:6]
+    result = subprocess.run(
+        ["bash", str(ROOT / "examples" / "c" / "run_native.sh"), str(export), str(queries), *names],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=900,
+    )
+    assert result.returncode == 0, result.stdout + result.stderr
+    assert result.stdout.splitlines().count("OK") == 3, result.stdout
