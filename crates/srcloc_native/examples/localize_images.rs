@@ -2,11 +2,13 @@
 //! `{"image", "found", "rejected", "cam_to_world", "estimated_cam_to_world", "confidence",
 //! "n_inliers", "evidence", "timings_ms"}` (poses 4 × 4 row-major, null when absent).
 //!
-//! `localize_images EXPORT --intrinsics K.txt [--threads N] [--warmup N] IMAGE.ppm...`
-//! (`K.txt`: the 9 values of K, row-major, whitespace-separated; `--warmup` localizes the
-//! first image N times first, unreported). `localize_images --defaults` prints
+//! `localize_images EXPORT --intrinsics K.txt [--threads N] [--warmup N] [--stdin]
+//! IMAGE.ppm...` (`K.txt`: the 9 values of K, row-major, whitespace-separated; `--warmup`
+//! localizes the first image N times first, unreported; `--stdin`: then one image path per
+//! line of stdin, each answered as it arrives, so that a bench can interleave queries). `localize_images --defaults` prints
 //! `LocalizeOptions::default()` as JSON instead.
 
+use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
@@ -67,10 +69,10 @@ fn run(args: &[String]) -> Result<(), String> {
         println!("{out}");
         return Ok(());
     }
-    let usage =
-        "usage: localize_images EXPORT --intrinsics K.txt [--threads N] [--warmup N] IMAGE.ppm...";
+    let usage = "usage: localize_images EXPORT --intrinsics K.txt [--threads N] [--warmup N] [--stdin] IMAGE.ppm...";
     let (mut export, mut k_path, mut threads, mut warmup, mut images) =
         (None, None, None, 0, Vec::new());
+    let mut from_stdin = false;
     let mut it = args.iter();
     while let Some(arg) = it.next() {
         let mut value = || it.next().ok_or_else(|| format!("{arg}: needs a value"));
@@ -88,6 +90,7 @@ fn run(args: &[String]) -> Result<(), String> {
                     .parse::<usize>()
                     .map_err(|e| format!("--warmup: {e}"))?
             }
+            "--stdin" => from_stdin = true,
             _ if export.is_none() => export = Some(PathBuf::from(arg)),
             _ => images.push(PathBuf::from(arg)),
         }
@@ -117,7 +120,13 @@ fn run(args: &[String]) -> Result<(), String> {
         num_threads: threads,
         ..LocalizeOptions::default()
     };
-    for (n, path) in images.iter().enumerate() {
+    let stdin_images = std::io::stdin()
+        .lines()
+        .take_while(|_| from_stdin)
+        .map_while(Result::ok)
+        .map(PathBuf::from);
+    for (n, path) in images.into_iter().chain(stdin_images).enumerate() {
+        let path = path.as_path();
         let (data, h, w) = read_ppm(path)?;
         let image = RgbImage::new(&data, h, w).map_err(|e| format!("{}: {e}", path.display()))?;
         for _ in 0..if n == 0 { warmup } else { 0 } {
@@ -148,7 +157,10 @@ fn run(args: &[String]) -> Result<(), String> {
                 "confidence": t.confidence_ms, "total": t.total_ms,
             },
         });
-        println!("{line}");
+        let mut out = std::io::stdout().lock();
+        writeln!(out, "{line}")
+            .and_then(|()| out.flush())
+            .map_err(|e| e.to_string())?;
     }
     Ok(())
 }
