@@ -171,3 +171,9 @@ fn localizer_errors_are_an_enum_not_a_panic() {
     let err = srcloc_native::RgbImage::new(&pixels, 16, 64).unwrap_err();
     assert!(err.to_string().contains("too small"), "{err}");
 }
+
+#[test]
+fn a_localizer_can_be_shared_between_threads() {
+    fn send_sync<T: Send + Sync>() {}
+    send_sync::<srcloc_native::Localizer>();
+}
