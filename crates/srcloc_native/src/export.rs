@@ -208,6 +208,12 @@ impl Export {
         self.files.get(name).map_or(&[], Vec::as_slice)
     }
 
+    /// Drops the files' bytes once the networks are built from them (the arrays are
+    /// parsed on open); [`Self::network`] is empty after.
+    pub(crate) fn release_files(&mut self) {
+        self.files = BTreeMap::new();
+    }
+
     fn bad(&self, reason: String) -> NativeError {
         NativeError::bad_export(&self.path, reason)
     }

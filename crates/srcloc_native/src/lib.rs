@@ -315,10 +315,11 @@ impl Localizer {
         if options.num_threads == Some(0) {
             return Err(NativeError::invalid("num_threads", "must be >= 1 or None"));
         }
-        let export = Export::open(path)?;
+        let mut export = Export::open(path)?;
         load_runtime(options.onnxruntime_path.as_deref())?;
         let extractor = session(&export, "extractor.onnx", options)?;
         let classifier = session(&export, "classifier.onnx", options)?;
+        export.release_files();
         Ok(Self {
             export,
             extractor: Mutex::new(extractor),
