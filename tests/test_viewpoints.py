@@ -84,9 +84,8 @@ def test_a_novel_view_is_the_view_the_room_renders_there():
     pose = room.off_path_pose(5 / 20, side_m=0.3, up_m=0.2, yaw_deg=20.0)
     near = nearest_frames(pose, frames, 3)
     assert 5 in near
-    view = novel_view(
-        pose, [frames[i] for i in near], [coloured_points(frames[i]) for i in near], DEFAULT_K, "v"
-    )
+    clouds = [coloured_points(frames[i]) for i in near]
+    view = novel_view(pose, clouds, DEFAULT_K, frames[0].size, "v")
     truth = room.render(pose)
     valid = view.depth > 0
     assert 0.5 < valid.mean() < 1.0  # the turn shows walls no mapping frame saw

@@ -159,12 +159,11 @@ def to_working_size(
         return image, K
     import cv2
 
-    sx, sy = size_hw[1] / w, size_hw[0] / h
-    interpolation = cv2.INTER_AREA if sx < 1 else cv2.INTER_LINEAR
+    from srcloc.data.readers.build import scale_intrinsics
+
+    interpolation = cv2.INTER_AREA if size_hw[1] < w else cv2.INTER_LINEAR
     resized = cv2.resize(image, (size_hw[1], size_hw[0]), interpolation=interpolation)
-    # Pixel centres scale about the image corner: x' + 0.5 = s (x + 0.5).
-    scale = np.array([[sx, 0.0, 0.5 * sx - 0.5], [0.0, sy, 0.5 * sy - 0.5], [0.0, 0.0, 1.0]])
-    return resized, scale @ K
+    return resized, scale_intrinsics(K, (h, w), size_hw)
 
 
 class Localizer:

@@ -122,11 +122,15 @@ def nearest_frames(cam_to_world: np.ndarray, frames: Sequence, k: int) -> list[i
 
 
 def novel_view(
-    cam_to_world: np.ndarray, sources: Sequence, clouds: Sequence, K_33: np.ndarray, name: str
+    cam_to_world: np.ndarray,
+    clouds: Sequence,
+    K_33: np.ndarray,
+    size_hw: tuple[int, int],
+    name: str,
 ):
-    """The :class:`srcloc.data.Frame` a camera at ``cam_to_world`` with ``K_33`` would see,
-    splatted from the coloured points ``clouds`` (one per frame of ``sources``, from
-    :func:`coloured_points`) of the ``MapConfig.novel_sources`` nearest source frames.
+    """The ``size_hw`` :class:`srcloc.data.Frame` a camera at ``cam_to_world`` with ``K_33``
+    would see, splatted from the coloured points ``clouds`` (one per source frame, from
+    :func:`coloured_points`), e.g. those of the ``MapConfig.novel_sources`` nearest frames.
 
     Holes are inpainted in the image (so the extractor sees no black edges) and 0 in the
     depth, widened by ``_HOLE_MARGIN_PX`` so the pixels whose features see a hole get no
@@ -135,15 +139,14 @@ def novel_view(
     import cv2
 
     from srcloc.data import Frame
+    from srcloc.data.readers.build import scale_intrinsics
 
-    h, w = sources[0].size
+    h, w = size_hw
     hs, ws = round(h * _SPLAT_SCALE), round(w * _SPLAT_SCALE)
-    sx, sy = ws / w, hs / h
-    # Pixel centres scale about the image corner: x' + 0.5 = s (x + 0.5).
-    scale = np.array([[sx, 0.0, 0.5 * sx - 0.5], [0.0, sy, 0.5 * sy - 0.5], [0.0, 0.0, 1.0]])
     points = np.concatenate([c[0] for c in clouds])
     colours = np.concatenate([c[1] for c in clouds])
-    small, depth_small = splat(points, colours, cam_to_world, scale @ K_33, (hs, ws))
+    K_small = scale_intrinsics(K_33, (h, w), (hs, ws))
+    small, depth_small = splat(points, colours, cam_to_world, K_small, (hs, ws))
     holes = (depth_small == 0).astype(np.uint8)
     if holes.any():
         small = cv2.inpaint(small, holes, 3, cv2.INPAINT_TELEA)
@@ -167,13 +170,7 @@ def novel_views(frames: Sequence, rng: np.random.Generator, cfg: MapConfig) -> l
             pose = virtual_pose(f.cam_to_world, rng, cfg)
             near = nearest_frames(pose, frames, cfg.novel_sources)
             views.append(
-                novel_view(
-                    pose,
-                    [frames[i] for i in near],
-                    [clouds[i] for i in near],
-                    f.K,
-                    f"{f.name}#novel{a}",
-                )
+                novel_view(pose, [clouds[i] for i in near], f.K, f.size, f"{f.name}#novel{a}")
             )
     return views
 
