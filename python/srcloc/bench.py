@@ -48,6 +48,20 @@ def _report(names: Sequence[str], truths: Sequence[np.ndarray], results: Sequenc
     )
 
 
+def _baseline_reports(mapping: Sequence, query_frames: Sequence, threads: int) -> list:
+    """(name, Report, median ms/query) of the HLoc-style and nearest-frame baselines on one
+    split, at ``threads`` threads."""
+    from srcloc.baselines import hloc_baseline, nearest_frame_baseline
+
+    truths = [q.cam_to_world for q in query_frames]
+    names = [q.name for q in query_frames]
+    out = []
+    for name, run in (("HLoc-style", hloc_baseline), ("nearest-frame", nearest_frame_baseline)):
+        report = _report(names, truths, run(mapping, query_frames, num_threads=threads))
+        out.append((name, report, report.median_timings_ms().get("total", float("nan"))))
+    return out
+
+
 def _spread(frames: Sequence, n: int) -> list:
     """At most ``n`` frames, every k-th from the first."""
     return list(frames[:: max(1, len(frames) // n)][:n])
@@ -142,7 +156,6 @@ def run_bench(
     """Run every measurement and return the table's lines."""
     import torch
 
-    from srcloc.baselines import hloc_baseline, nearest_frame_baseline
     from srcloc.demo import demo_frames
     from srcloc.localize import LocalizeConfig
     from srcloc.mapping import MapConfig, map_scene
@@ -187,13 +200,8 @@ def run_bench(
             f"| RANSAC q=1, N=4800 | {n} | srcloc {ours:.1f} ms, PoseLib "
             f"{theirs:.1f} ms ({theirs / ours:.2f}x) |"
         )
-        for name, run in (
-            ("HLoc-style baseline", hloc_baseline),
-            ("nearest-frame baseline", nearest_frame_baseline),
-        ):
-            base = _report(names, truths, run(mapping, query_frames, num_threads=n))
-            total = base.median_timings_ms().get("total", float("nan"))
-            lines.append(f"| {name} | {n} | {total:.0f} ms/query; {_accuracy(base)} |")
+        for name, base, total in _baseline_reports(mapping, query_frames, n):
+            lines.append(f"| {name} baseline | {n} | {total:.0f} ms/query; {_accuracy(base)} |")
     return lines
 
 
@@ -328,7 +336,6 @@ def run_temporal_bench(
 ) -> list[str]:
     """`srcloc bench temporal`: srcloc beside the HLoc-style and nearest-frame baselines on
     :func:`temporal_split` of each real frames folder, all at ``threads`` threads."""
-    from srcloc.baselines import hloc_baseline, nearest_frame_baseline
     from srcloc.data import read_frames
     from srcloc.evaluation import evaluate, query_leaf_accuracy
     from srcloc.localize import LocalizeConfig
@@ -354,13 +361,6 @@ def run_temporal_bench(
                 f"{report.median_timings_ms()['total']:.0f} | "
                 f"{query_leaf_accuracy(model, query_frames, cfg):.2f} |"
             )
-            truths = [q.cam_to_world for q in query_frames]
-            names = [q.name for q in query_frames]
-            for name, run in (
-                ("HLoc-style", hloc_baseline),
-                ("nearest frame", nearest_frame_baseline),
-            ):
-                base = _report(names, truths, run(mapping, query_frames, num_threads=threads))
-                total = base.median_timings_ms().get("total", float("nan"))
+            for name, base, total in _baseline_reports(mapping, query_frames, threads):
                 lines.append(f"| {scene} | {name} | {_accuracy_cells(base)} | {total:.0f} | |")
     return lines
