@@ -27,6 +27,7 @@ LOCALIZE_BAD = [
     ("match_refine", 1),
     ("match_threshold_px", -4.0),
     ("match_subcell", None),
+    ("bf16", 1),
     ("seed", -1),
     ("seed", True),
     ("num_threads", 0),
@@ -56,6 +57,7 @@ def test_localize_config_defaults_and_edges_are_valid():
         ("novel_shift_m", -0.1),
         ("novel_yaw_deg", 120.0),
         ("novel_sources", 0),
+        ("bf16", "yes"),
     ],
 )
 def test_map_config_names_the_field_it_rejects(name, value):

@@ -46,13 +46,13 @@ def test_localizes_the_other_forty_frames(mapped):
 
 
 def test_the_bf16_classifier_localizes_as_the_float32_one(mapped):
-    # LocalizeConfig.bf16 runs the classifier in the precision it was trained in; the
-    # float32 path is the one srcloc ran before. Same model, same queries: same poses up to
-    # SUN3D's ground-truth floor, and no query lost.
+    # LocalizeConfig.bf16 runs the classifier in bf16, the default where the CPU has bf16
+    # kernels; the float32 path is the one srcloc ran before. Same model, same queries: same
+    # poses up to SUN3D's ground-truth floor, and no query lost.
     frames, model, _ = mapped
     queries = [f for i, f in enumerate(frames) if i % 5][::4]
     for f in queries:
-        fast = model.localize(f.image, f.K, LocalizeConfig(num_threads=2))
+        fast = model.localize(f.image, f.K, LocalizeConfig(num_threads=2, bf16=True))
         slow = model.localize(f.image, f.K, LocalizeConfig(num_threads=2, bf16=False))
         assert fast.found and slow.found, f.name
         apart_cm, apart_deg = pose_errors_cm_deg(fast.cam_to_world, slow.cam_to_world)

@@ -11,7 +11,7 @@ from srcloc.data.labels import label_frames
 from srcloc.data.synthetic import DEFAULT_K, make_frames
 from srcloc.errors import InputError, ModelFileError
 from srcloc.mapping import MapConfig, evaluate_pool, map_scene, reptile, save_init
-from srcloc.models.classifier import HierarchicalClassifier
+from srcloc.models.classifier import HierarchicalClassifier, native_bf16
 from srcloc.scene_model import SceneModel, stored_precision
 
 SIZE = (240, 320)
@@ -54,7 +54,7 @@ def _query_accuracy(model: SceneModel, queries) -> tuple[float, torch.Tensor]:
     ex = model.extractor()
     feats = torch.stack([ex.extract(f.image) for f in queries])
     paths = torch.from_numpy(label_frames(queries, model.tree()))
-    acc = evaluate_pool(model.classifier(), feats, paths, model.leaf_id_table, bf16=True)
+    acc = evaluate_pool(model.classifier(), feats, paths, model.leaf_id_table, bf16=native_bf16())
     return acc, feats
 
 
@@ -82,8 +82,9 @@ def test_model_file_round_trip_predicts_identically(mapped, tmp_path):
         assert torch.equal(x, y)
     pts = np.random.default_rng(0).uniform(0, 3, size=(100, 3))
     np.testing.assert_array_equal(loaded.tree().leaf_of(pts), model.tree().leaf_of(pts))
-    assert loaded.map_config == MapConfig(**CFG).to_dict()
-    assert MapConfig.from_dict(loaded.map_config) == MapConfig(**CFG)
+    # The file records the precision this CPU trained in (bf16=None resolved).
+    assert loaded.map_config == MapConfig(**CFG, bf16=native_bf16()).to_dict()
+    assert MapConfig.from_dict(loaded.map_config) == MapConfig(**CFG, bf16=native_bf16())
 
 
 def test_map_scene_is_deterministic_for_a_seed():

@@ -34,10 +34,11 @@ class LocalizeConfig:
     and ``match_threshold_px`` are in ``docs/measurements.md`` ("Localization").
 
     ``bf16``: run the classifier with bf16 weights, channels-last
-    (:meth:`srcloc.models.classifier.HierarchicalClassifier.fast_copy`), the precision it was
-    trained in; False runs it in float32 as srcloc did before (docs/measurements.md,
-    "Localization", has what each costs and gives). On a CPU without native bf16 (AVX-512
-    BF16 or AMX) float32 may be the faster of the two.
+    (:meth:`srcloc.models.classifier.HierarchicalClassifier.fast_copy`); False runs it in
+    float32 as srcloc did before (docs/measurements.md, "Localization", has what each costs
+    and gives); None (the default): bf16 where
+    :func:`srcloc.models.classifier.native_bf16` says the CPU runs it natively, since
+    elsewhere bf16 is emulated and slower than float32.
 
     ``min_confidence``: a pose whose :attr:`Localization.confidence` (the calibrated
     probability that it is within 5 cm / 5°, :mod:`srcloc.confidence`) is below this is
@@ -51,7 +52,7 @@ class LocalizeConfig:
     match_refine: bool = True
     match_threshold_px: float = 4.0
     match_subcell: bool = True
-    bf16: bool = True
+    bf16: bool | None = None
     min_confidence: float = DEFAULT_MIN_CONFIDENCE
     seed: int = RANSAC_DEFAULTS["seed"]
     num_threads: int | None = None
@@ -79,8 +80,9 @@ class LocalizeConfig:
             "max_pixels",
             "an int >= 4 or None",
         )
-        for name in ("match_refine", "match_subcell", "bf16"):
+        for name in ("match_refine", "match_subcell"):
             need(isinstance(getattr(self, name), bool), name, "True or False")
+        need(self.bf16 is None or isinstance(self.bf16, bool), "bf16", "True, False or None")
         need(
             number(self.min_confidence) and 0.0 <= self.min_confidence <= 1.0,
             "min_confidence",
@@ -196,8 +198,10 @@ class Localizer:
     def leaves(self, features, cfg: LocalizeConfig) -> tuple[np.ndarray, np.ndarray]:
         """The classifier's leaf (int64, -1: none) and its probability (float32) for each
         cell of the query's (C, H/8, W/8) features, both (H/8 · W/8,) row-major."""
+        from srcloc.models.classifier import native_bf16
+
         classifier = self.classifier
-        if cfg.bf16:
+        if native_bf16() if cfg.bf16 is None else cfg.bf16:
             if self._fast_classifier is None:
                 self._fast_classifier = classifier.fast_copy(bf16=True)
             classifier = self._fast_classifier

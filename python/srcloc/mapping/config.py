@@ -7,7 +7,7 @@ from dataclasses import asdict, dataclass, fields
 from typing import Any
 
 from srcloc.errors import InputError
-from srcloc.models.classifier import ClassifierConfig
+from srcloc.models.classifier import ClassifierConfig, native_bf16
 from srcloc.models.extractors import DEFAULT_EXTRACTOR
 
 
@@ -25,7 +25,10 @@ class MapConfig:
     frames are fused into the map but never trained on; their leaf accuracy, every
     ``eval_every`` steps, picks the returned weights and stops training after ``patience``
     evaluations without progress or once it reaches ``target_accuracy``.
-    ``docs/measurements.md`` ("Mapping") has the measurements behind ``steps``.
+    ``bf16``: train under bf16 autocast from a bf16 feature cache; None (the default): where
+    :func:`srcloc.models.classifier.native_bf16` says the CPU runs bf16 natively
+    (:attr:`use_bf16`; the model file records the answer).
+    ``docs/measurements.md`` ("Mapping") has the measurements behind ``steps`` and ``bf16``.
     """
 
     # features
@@ -47,7 +50,7 @@ class MapConfig:
     lr: float = 1e-3
     label_smoothing: float = 0.1
     ema_decay: float = 0.98
-    bf16: bool = True
+    bf16: bool | None = None
     aug_views: int = 2
     scale_range: tuple[float, float] = (0.7, 1.5)
     rotation_deg: float = 30.0
@@ -98,6 +101,7 @@ class MapConfig:
         need(self.holdout_frames >= 0, "holdout_frames", "must be >= 0")
         need(self.eval_every >= 1, "eval_every", "must be >= 1")
         need(self.patience >= 1, "patience", "must be >= 1")
+        need(self.bf16 is None or isinstance(self.bf16, bool), "bf16", "True, False or None")
         need(self.num_threads is None or self.num_threads >= 1, "num_threads", "must be >= 1")
         if n_frames is not None and n_frames - self.holdout_frames < 1:
             raise InputError(
@@ -106,6 +110,11 @@ class MapConfig:
             )
         ClassifierConfig(branching=tuple(self.branching), **self._classifier_kwargs()).validate()
         return self
+
+    @property
+    def use_bf16(self) -> bool:
+        """Whether mapping runs in bf16: ``bf16``, or :func:`native_bf16` when it is None."""
+        return native_bf16() if self.bf16 is None else self.bf16
 
     def _classifier_kwargs(self) -> dict[str, Any]:
         return {

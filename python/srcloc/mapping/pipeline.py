@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Sequence
 
@@ -29,6 +30,8 @@ def map_scene(
     from srcloc.scene_model import SceneModel
 
     cfg = (config or MapConfig()).validate(len(frames))
+    # The model file records the precision this CPU trained in, not "whatever it had".
+    cfg = dataclasses.replace(cfg, bf16=cfg.use_bf16)
     init_state = load_init(cfg.init_path) if cfg.init_path else None
     with torch_threads(cfg.num_threads):
         t0 = time.perf_counter()

@@ -105,7 +105,7 @@ def prepare_scene(
     timings["novel_views_s"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
-    store_dtype = torch.bfloat16 if cfg.bf16 else torch.float32
+    store_dtype = torch.bfloat16 if cfg.use_bf16 else torch.float32
 
     def extract_all(views: list) -> tuple[torch.Tensor, torch.Tensor]:
         if not views:

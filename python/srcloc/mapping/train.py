@@ -52,7 +52,7 @@ def training_step(
     Returns the loss, the per-level logits and the batch's paths (B, L, h, w).
     """
     x, y = sample_batch(pool, rng, cfg.batch_size, cfg.crop)
-    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
+    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.use_bf16):
         logits = net(x, y)
     loss = masked_hierarchical_loss(logits, y, cfg.label_smoothing)
     optimizer.zero_grad(set_to_none=True)
@@ -148,7 +148,7 @@ def train_classifier(
             out_of_time = cfg.time_budget_s is not None and elapsed > cfg.time_budget_s
             if has_holdout and (step % cfg.eval_every == 0 or last or out_of_time):
                 eval_acc = evaluate_pool(
-                    ema, pool.holdout_feats, pool.holdout_paths, pool.leaf_id_table, cfg.bf16
+                    ema, pool.holdout_feats, pool.holdout_paths, pool.leaf_id_table, cfg.use_bf16
                 )
                 log["eval_step"].append(step)
                 log["eval_acc"].append(eval_acc)

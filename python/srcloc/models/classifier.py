@@ -13,6 +13,7 @@ Training feeds the ground-truth parents (teacher forcing, all levels in parallel
 
 from __future__ import annotations
 
+import functools
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -134,6 +135,18 @@ class LevelNet(nn.Module):
         return self.out(x)
 
 
+@functools.cache
+def native_bf16() -> bool:
+    """True when oneDNN has bf16 kernels for this CPU (AVX-512 or AMX on x86, BF16 on Arm).
+    Without them (AVX2-only CPUs) bf16 is emulated and slower than float32
+    (docs/measurements.md, "Mapping"), so ``MapConfig.bf16`` and ``LocalizeConfig.bf16``
+    default to this answer."""
+    try:
+        return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    except (AttributeError, RuntimeError):
+        return False
+
+
 class HierarchicalClassifier(nn.Module):
     """Per-pixel hierarchical classification of 1/8-grid descriptor maps."""
 
@@ -166,8 +179,8 @@ class HierarchicalClassifier(nn.Module):
     def fast_copy(self, bf16: bool = True) -> HierarchicalClassifier:
         """A copy in eval mode for CPU inference: channels-last (oneDNN's fast convolution
         layout, which also makes the FiLM products contiguous) and, with ``bf16``, bf16
-        weights (training already runs its convolutions under bf16 autocast). The bf16 gain
-        needs a CPU with native bf16 (AVX-512 BF16 or AMX); elsewhere oneDNN emulates it.
+        weights (the precision :func:`native_bf16` CPUs train in). The bf16 gain needs such
+        a CPU; elsewhere bf16 is emulated and slower than float32.
         :meth:`predict` feeds the copy its own dtype and layout."""
         import copy
 
