@@ -7,7 +7,8 @@ Maps SUN3D fragment 1 from every 5th frame as tests/conftest.py's `sun3d_mapped`
 frames as PPM queries, and localizes them three ways at each thread count, in this one run:
 the native example `localize_images` (a process without Python; ONNX Runtime at that many
 intra-op threads, the RANSAC on as many), the Python path with the float32 classifier the
-export holds (`LocalizeConfig(bf16=False)`) and the Python default (bf16). Prints markdown:
+export holds (`LocalizeConfig(bf16=False)`) and the bf16 one (the default where
+`native_bf16()`). Prints markdown:
 the model file's and the export's sizes, the poses' distance between the paths and to the
 ground truth, and the median time per stage (ms) over the queries, each path warmed up on
 the first query first. Needs the `native` extra and cargo.
@@ -116,7 +117,7 @@ def main() -> None:
     }
     for process in natives.values():
         process.stdout.readline()  # the warmed-up first query
-    names = ("native (Rust, ONNX Runtime)", "Python, float32 classifier", "Python, bf16 (default)")
+    names = ("native (Rust, ONNX Runtime)", "Python, float32 classifier", "Python, bf16 classifier")
     results = {(t, name): [] for t in args.threads for name in names}
     configs = {
         (t, bf16): LocalizeConfig(num_threads=t, bf16=bf16)

@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 import torch
 
+from srcloc import _core
 from srcloc.errors import InputError, ModelFileError
 from srcloc.matching import (
     BANK_DIMENSIONS,
@@ -173,3 +174,79 @@ def test_a_bank_of_real_descriptors_decodes_to_their_directions():
     # Each decoded row is still nearest to its own descriptor among its neighbours'.
     near = rows_MC[:2000].numpy() @ decoded[:2000].T
     assert np.mean(near.argmax(0) == np.arange(2000)) > 0.99
+
+
+def _voxel_descriptors(points_N3: np.ndarray, channels: int = 32, voxel_m: float = 0.05):
+    """(N, channels) unit descriptors, one random direction per 5 cm voxel of the world:
+    two cells look alike exactly when they see the same voxel."""
+    keys = np.floor(points_N3 / voxel_m).astype(np.int64)
+    seeds = np.abs((keys * np.array([73856093, 19349663, 83492791])).sum(axis=1)) % 2**31
+    rows = np.stack([np.random.default_rng(int(s)).standard_normal(channels) for s in seeds])
+    return rows / np.linalg.norm(rows, axis=1, keepdims=True)
+
+
+def test_projected_cells_find_the_surface_point_a_cell_sees_under_its_pose(synthetic_scene):
+    # A bank of one rendered view; a query 10 cm along the walk, whose cells carry the
+    # descriptor of the voxel they truly see. Under the query's true pose, each cell's match
+    # must be a bank point of its own voxel; under a pose 30 cm off it must not.
+    from srcloc.data.labels import grid_world_points
+
+    room = synthetic_scene
+    mapping = room.render(room.pose_at(0.10), name="map")
+    query = room.render(room.pose_at(0.11), name="query")
+    bank_points = grid_world_points(mapping).reshape(-1, 3)
+    bank_points = bank_points[np.isfinite(bank_points).all(axis=1)]
+    bank = DescriptorBank.from_descriptors(
+        torch.from_numpy(_voxel_descriptors(bank_points)).float(),
+        bank_points.astype(np.float32),
+        np.array([0, len(bank_points)]),
+    )
+    truth_HW3 = grid_world_points(query)
+    seen = np.isfinite(truth_HW3).all(axis=2).ravel()
+    truth = truth_HW3.reshape(-1, 3)
+    query_NC = np.random.default_rng(0).standard_normal((len(truth), 32))
+    query_NC[seen] = _voxel_descriptors(truth[seen])
+    h, w = truth_HW3.shape[:2]
+    features = torch.from_numpy(query_NC.T.reshape(32, h, w).copy()).float()
+
+    def voxel_hits(cam_to_world: np.ndarray) -> float:
+        best = bank.projected_cells(features, query.K, np.linalg.inv(cam_to_world), 1)
+        cells = np.flatnonzero(seen & (best >= 0))
+        same = np.all(
+            np.floor(bank.points_M3[best[cells]] / 0.05) == np.floor(truth[cells] / 0.05), axis=1
+        )
+        return same.sum() / seen.sum()
+
+    assert voxel_hits(query.cam_to_world) > 0.8
+    off = query.cam_to_world.copy()
+    off[:3, 3] += off[:3, 0] * 0.3  # 30 cm to the camera's right
+    assert voxel_hits(off) < 0.2
+
+
+def test_projected_cells_names_a_bad_argument():
+    bank = DescriptorBank.from_descriptors(
+        torch.ones(2, 4), np.zeros((2, 3), np.float32) + [0, 0, 1], np.array([0, 2])
+    )
+    K = np.array([[100.0, 0, 16], [0, 100.0, 16], [0, 0, 1]])
+    with pytest.raises(InputError, match="^points_M3: must have 2 rows"):
+        _core.match_projected(
+            np.ones((4, 4, 4), np.float32),
+            np.ones((2, 4), np.float32),
+            np.zeros((3, 3)),
+            K,
+            np.eye(4),
+            8.0,
+            1,
+        )
+    with pytest.raises(InputError, match="^query_HWC: must have 4 channels"):
+        _core.match_projected(
+            np.ones((4, 4, 3), np.float32),
+            np.ones((2, 4), np.float32),
+            np.zeros((2, 3)),
+            K,
+            np.eye(4),
+            8.0,
+            1,
+        )
+    with pytest.raises(InputError, match="^cam_from_world"):
+        bank.projected_cells(torch.ones(4, 4, 4), K, np.eye(3), 1)

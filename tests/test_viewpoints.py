@@ -125,3 +125,21 @@ def test_query_leaf_accuracy_is_the_training_evaluations_accuracy(synthetic_mapp
         ours = query_leaf_accuracy(model, queries, LocalizeConfig(bf16=bf16))
         # bf16: a bf16 copy of the weights against autocast: the same leaves on ~99 % of cells.
         assert ours == pytest.approx(theirs, abs=1e-9 if not bf16 else 0.01)
+
+
+def test_the_projected_match_sharpens_poses_off_the_walk(synthetic_mapped):
+    # Views 0.25 m off the walk and turned 30°: many of their leaves are wrong, so the leaf
+    # match keeps few pixels; the projected match needs no leaf. Against the room's exact
+    # poses its median must be clearly lower (docs/measurements.md, "New viewpoints").
+    from srcloc.evaluation import evaluate
+    from srcloc.localize import LocalizeConfig
+
+    _, _, model = synthetic_mapped
+    frames = synthetic.off_path_frames(10, 0, shift_m=0.25, yaw_deg=30.0)
+    medians = {}
+    for projected in (False, True):
+        cfg = LocalizeConfig(num_threads=2, match_projected=projected, min_confidence=0.0)
+        report = evaluate(model, frames, cfg, progress=False)
+        assert report.recall(5, 5) == 1.0, projected
+        medians[projected] = report.median_t_cm
+    assert medians[True] < 0.85 * medians[False], medians

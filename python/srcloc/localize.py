@@ -29,7 +29,15 @@ class LocalizeConfig:
     ``match_threshold_px`` (px); models without a descriptor bank skip it. ``match_subcell``
     moves each matched pixel to the sub-cell peak of its similarity first
     (:func:`srcloc.matching.subcell_shift_cells`), which is what makes a gate tighter than
-    the 8 px grid pay. ``seed`` makes the RANSAC deterministic; ``num_threads`` (None: torch's
+    the 8 px grid pay.
+
+    ``match_projected``: then match every grid pixel once more, whatever its leaf, to the
+    most similar bank cell whose point the refined pose projects within
+    ``projected_radius_cells`` cells of it and that no nearer bank point hides
+    (:meth:`srcloc.matching.DescriptorBank.projected_cells`), and refine on those matches
+    with inliers within ``projected_threshold_px`` (px). It recovers the pixels whose leaf
+    was wrong, the common case on views far from the mapping frames. ``seed`` makes the
+    RANSAC deterministic; ``num_threads`` (None: torch's
     and rayon's defaults) applies to this query only. The measurements behind ``max_pixels``
     and ``match_threshold_px`` are in ``docs/measurements.md`` ("Localization").
 
@@ -52,6 +60,9 @@ class LocalizeConfig:
     match_refine: bool = True
     match_threshold_px: float = 4.0
     match_subcell: bool = True
+    match_projected: bool = True
+    projected_radius_cells: int = 1
+    projected_threshold_px: float = 2.0
     bf16: bool | None = None
     min_confidence: float = DEFAULT_MIN_CONFIDENCE
     seed: int = RANSAC_DEFAULTS["seed"]
@@ -71,7 +82,7 @@ class LocalizeConfig:
                 raise InputError(f"LocalizeConfig.{name}: {what}, got {getattr(self, name)!r}")
 
         need(integer(self.hypotheses) and self.hypotheses >= 1, "hypotheses", "an int >= 1")
-        for name in ("threshold_px", "match_threshold_px"):
+        for name in ("threshold_px", "match_threshold_px", "projected_threshold_px"):
             value = getattr(self, name)
             need(number(value) and math.isfinite(value) and value > 0, name, "a number > 0")
         need(integer(self.refine_iters) and self.refine_iters >= 0, "refine_iters", "an int >= 0")
@@ -80,7 +91,12 @@ class LocalizeConfig:
             "max_pixels",
             "an int >= 4 or None",
         )
-        for name in ("match_refine", "match_subcell"):
+        need(
+            integer(self.projected_radius_cells) and 0 <= self.projected_radius_cells <= 4,
+            "projected_radius_cells",
+            "an int in [0, 4]",
+        )
+        for name in ("match_refine", "match_subcell", "match_projected"):
             need(isinstance(getattr(self, name), bool), name, "True or False")
         need(self.bf16 is None or isinstance(self.bf16, bool), "bf16", "True, False or None")
         need(
@@ -216,7 +232,6 @@ class Localizer:
         import torch
 
         from srcloc import pnp
-        from srcloc.matching import subcell_shift_cells
 
         t1 = time.perf_counter()
         leaf, prob = self.leaves(features, cfg)
@@ -243,34 +258,37 @@ class Localizer:
         inliers[keep] = estimate.inliers
         match_inliers = match_pixels = 0
         inlier_pairs = None  # (query_CN, bank_NC) of the match inliers, for the confidence
+        query_CM = features.reshape(features.shape[0], -1)
         if cfg.match_refine and self.bank is not None and cam_from_world is not None:
             # Every pixel with a leaf: a wrong leaf gives a far match, which the gate drops.
-            query_CN = features.reshape(features.shape[0], -1)[:, torch.from_numpy(valid)]
-            best = self.bank.best_cells(query_CN, leaf[valid])
+            best = self.bank.best_cells(query_CM[:, torch.from_numpy(valid)], leaf[valid])
             have = best >= 0
-            if have.sum() >= 4:
-                cells, rows = valid[have], best[have]
-                matched_pixels = pixels[cells]
-                bank_NC = self.bank.descriptors_of(rows)
-                if cfg.match_subcell:
-                    shift = subcell_shift_cells(features, cells, bank_NC)
-                    matched_pixels = matched_pixels + GRID_STRIDE * shift
-                refined = pnp.refine(
-                    matched_pixels,
-                    self.bank.points_M3[rows, None],
-                    K,
-                    cam_from_world,
-                    threshold_px=cfg.match_threshold_px,
-                    refine_iters=cfg.refine_iters,
-                    num_threads=cfg.num_threads,
+            refined = self._refine_on_matches(
+                features, K, cam_from_world, valid[have], best[have], cfg.match_threshold_px, cfg
+            )
+            if refined is not None:
+                cam_from_world, cells, rows, matched_inliers = refined
+                inliers[:] = False
+                inliers[cells] = matched_inliers
+                match_pixels, match_inliers = len(cells), int(matched_inliers.sum())
+                inlier_pairs = (
+                    query_CM[:, torch.from_numpy(cells[matched_inliers])],
+                    self.bank.descriptors_of(rows[matched_inliers]),
                 )
-                if refined.cam_from_world is not None:
-                    cam_from_world = refined.cam_from_world
-                    inliers[:] = False
-                    inliers[cells] = refined.inliers
-                    match_pixels, match_inliers = len(cells), int(refined.inliers.sum())
-                    columns = torch.from_numpy(np.flatnonzero(have)[refined.inliers])
-                    inlier_pairs = (query_CN[:, columns], bank_NC[refined.inliers])
+        # The confidence is calibrated on the evidence up to here (docs/design.md §1 step 6).
+        evidence_inliers = inliers.copy()
+        if cfg.match_projected and self.bank is not None and cam_from_world is not None:
+            best = self.bank.projected_cells(
+                features, K, cam_from_world, cfg.projected_radius_cells
+            )
+            cells = np.flatnonzero(best >= 0)
+            refined = self._refine_on_matches(
+                features, K, cam_from_world, cells, best[cells], cfg.projected_threshold_px, cfg
+            )
+            if refined is not None:
+                cam_from_world, cells, _, matched_inliers = refined
+                inliers[:] = False
+                inliers[cells] = matched_inliers
         t4 = time.perf_counter()
         estimated = None if cam_from_world is None else np.linalg.inv(cam_from_world)
         ev = evidence(
@@ -279,7 +297,7 @@ class Localizer:
             match_inliers=match_inliers,
             match_pixels=match_pixels,
             match_similarity=0.0 if inlier_pairs is None else _mean_similarity(*inlier_pairs),
-            inliers_HW=inliers.reshape(grid_hw),
+            inliers_HW=evidence_inliers.reshape(grid_hw),
         )
         confidence = confidence_of(ev) if estimated is not None else 0.0
         accepted = estimated is not None and confidence >= cfg.min_confidence
@@ -302,6 +320,42 @@ class Localizer:
             estimated_cam_to_world=estimated,
             evidence=ev,
         )
+
+    def _refine_on_matches(
+        self,
+        features,
+        K: np.ndarray,
+        cam_from_world: np.ndarray,
+        cells: np.ndarray,
+        rows: np.ndarray,
+        threshold_px: float,
+        cfg: LocalizeConfig,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
+        """Refine ``cam_from_world`` on one-to-one matches of grid ``cells`` to bank
+        ``rows`` (each pixel moved to its sub-cell peak first with ``cfg.match_subcell``):
+        (pose, cells, rows, inliers), or None with fewer than 4 matches or inliers."""
+        from srcloc import pnp
+        from srcloc.matching import subcell_shift_cells
+
+        if len(cells) < 4:
+            return None
+        pixels = grid_pixels(GRID_STRIDE * features.shape[1], GRID_STRIDE * features.shape[2])
+        matched_pixels = pixels[cells]
+        if cfg.match_subcell:
+            shift = subcell_shift_cells(features, cells, self.bank.descriptors_of(rows))
+            matched_pixels = matched_pixels + GRID_STRIDE * shift
+        refined = pnp.refine(
+            matched_pixels,
+            self.bank.points_M3[rows, None],
+            K,
+            cam_from_world,
+            threshold_px=threshold_px,
+            refine_iters=cfg.refine_iters,
+            num_threads=cfg.num_threads,
+        )
+        if refined.cam_from_world is None:
+            return None
+        return refined.cam_from_world, cells, rows, refined.inliers
 
 
 def _mean_similarity(query_CN, bank_NC: np.ndarray) -> float:

@@ -22,6 +22,7 @@ import torch.nn.functional as F
 
 from srcloc import _core
 from srcloc.errors import InputError, ModelFileError
+from srcloc.localize import GRID_STRIDE
 
 # The bank stores each descriptor as int8 codes of its coordinates in a basis of
 # BANK_DIMENSIONS directions, the scene's principal ones: ALIKED's 128 channels are nearly
@@ -152,6 +153,13 @@ class DescriptorBank:
         place."""
         return F.normalize(self.codes_MK.float() @ self.basis_CK.float().T, dim=1).numpy()
 
+    @cached_property
+    def _rows_MK(self) -> np.ndarray:
+        """The unit rows in the basis' coordinates (the codes, normalised): a query's
+        ``basisᵀ q`` dotted with one is its dot with the row of ``_rows_MC`` (the basis is
+        orthonormal), so the projected search runs at half the channels."""
+        return F.normalize(self.codes_MK.float(), dim=1).numpy()
+
     def descriptors_of(self, rows_N: np.ndarray) -> np.ndarray:
         """(N, C) float32 unit descriptors of bank rows ``rows_N``."""
         return self._rows_MC[rows_N]
@@ -161,6 +169,34 @@ class DescriptorBank:
         leaf has no cell. ``query_CN``: descriptors of the N pixels (any scale)."""
         query = np.ascontiguousarray(query_CN.float().T.numpy())
         return _core.match_in_leaves(query, leaf_N, self._rows_MC, self.leaf_starts)
+
+    def projected_cells(
+        self,
+        features_CHW: torch.Tensor,
+        K_33: np.ndarray,
+        cam_from_world: np.ndarray,
+        radius_cells: int,
+    ) -> np.ndarray:
+        """(H · W,) int64 bank row matched to each cell of a query's (C, H, W) descriptor
+        map (row-major), −1 where none: the most similar among the rows whose point
+        ``cam_from_world`` (4, 4) and ``K_33`` (of the working size) put within
+        ``radius_cells`` grid cells of it, whatever their leaf. A row whose point lies
+        deeper than the nearest bank point of its grid cell by more than 10 % of that depth
+        plus 5 cm is hidden (a z-buffer of the bank's own points,
+        ``descriptor_bank::ProjectedOptions``), so that a wall behind a nearer surface is
+        not matched through it."""
+        channels, h, w = features_CHW.shape
+        query_NC = features_CHW.float().reshape(channels, -1).T
+        query_HWK = (query_NC @ self.basis_CK.float()).reshape(h, w, -1).contiguous().numpy()
+        return _core.match_projected(
+            query_HWK,
+            self._rows_MK,
+            self.points_M3,
+            K_33,
+            cam_from_world,
+            float(GRID_STRIDE),
+            int(radius_cells),
+        )
 
     def match(self, query_CN: torch.Tensor, leaf_N: np.ndarray) -> np.ndarray:
         """(N, 3) world point of the most similar bank cell in each pixel's leaf; NaN where

@@ -1,4 +1,5 @@
-//! Descriptor matching restricted to a pixel's predicted leaf (`srcloc.matching`).
+//! Descriptor matching restricted to a pixel's predicted leaf (`srcloc.matching`), and
+//! matching guided by a pose ([`best_projected_cells`]).
 //!
 //! A leaf's K-Means centres place a pixel's 3D point only to within the leaf. The mapping
 //! frames' grid cells carry exact 3D points and descriptors; grouped by leaf, each query
@@ -10,6 +11,9 @@
 
 use rayon::prelude::*;
 use thiserror::Error;
+
+mod projected;
+pub use projected::{PosedCamera, ProjectedOptions, QueryGrid, best_projected_cells};
 
 /// Everything that can go wrong in `descriptor_bank`.
 #[derive(Debug, Clone, PartialEq, Error)]

@@ -8,7 +8,7 @@
 
 // Version of this C ABI (the header's macro; [`srcloc_capi_version`] returns the
 // library's).
-#define SRCLOC_CAPI_VERSION 2
+#define SRCLOC_CAPI_VERSION 3
 
 // Most levels a [`SrclocBuildOptions`] can describe.
 #define SRCLOC_MAX_LEVELS 8
@@ -57,6 +57,13 @@ typedef struct {
   int32_t match_subcell;
   // τ in pixels of the match refinement.
   double match_threshold_px;
+  // 1: match every grid pixel again to the bank cells the refined pose projects near
+  // it, and refine on those; 0: do not.
+  int32_t match_projected;
+  // Query cells searched around where a bank point lands: ±this many (0 to 4).
+  size_t projected_radius_cells;
+  // τ in pixels of the projected refinement.
+  double projected_threshold_px;
   // A pose whose confidence is below this is rejected.
   double min_confidence;
   // Seed of the RANSAC.

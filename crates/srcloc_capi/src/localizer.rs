@@ -61,6 +61,13 @@ pub struct SrclocLocalizeOptions {
     pub match_subcell: i32,
     /// τ in pixels of the match refinement.
     pub match_threshold_px: f64,
+    /// 1: match every grid pixel again to the bank cells the refined pose projects near
+    /// it, and refine on those; 0: do not.
+    pub match_projected: i32,
+    /// Query cells searched around where a bank point lands: ±this many (0 to 4).
+    pub projected_radius_cells: usize,
+    /// τ in pixels of the projected refinement.
+    pub projected_threshold_px: f64,
     /// A pose whose confidence is below this is rejected.
     pub min_confidence: f64,
     /// Seed of the RANSAC.
@@ -79,6 +86,9 @@ impl From<LocalizeOptions> for SrclocLocalizeOptions {
             match_refine: i32::from(o.match_refine),
             match_subcell: i32::from(o.match_subcell),
             match_threshold_px: o.match_threshold_px,
+            match_projected: i32::from(o.match_projected),
+            projected_radius_cells: o.projected_radius_cells,
+            projected_threshold_px: o.projected_threshold_px,
             min_confidence: o.min_confidence,
             seed: o.seed,
             num_threads: o.num_threads.unwrap_or(0),
@@ -104,6 +114,9 @@ impl SrclocLocalizeOptions {
             match_refine: flag(self.match_refine, "match_refine")?,
             match_subcell: flag(self.match_subcell, "match_subcell")?,
             match_threshold_px: self.match_threshold_px,
+            match_projected: flag(self.match_projected, "match_projected")?,
+            projected_radius_cells: self.projected_radius_cells,
+            projected_threshold_px: self.projected_threshold_px,
             min_confidence: self.min_confidence,
             seed: self.seed,
             num_threads: (self.num_threads != 0).then_some(self.num_threads),

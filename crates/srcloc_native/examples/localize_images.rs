@@ -63,7 +63,10 @@ fn run(args: &[String]) -> Result<(), String> {
             "hypotheses": d.hypotheses, "threshold_px": d.threshold_px,
             "refine_iters": d.refine_iters, "max_pixels": d.max_pixels,
             "match_refine": d.match_refine, "match_threshold_px": d.match_threshold_px,
-            "match_subcell": d.match_subcell, "min_confidence": d.min_confidence,
+            "match_subcell": d.match_subcell, "match_projected": d.match_projected,
+            "projected_radius_cells": d.projected_radius_cells,
+            "projected_threshold_px": d.projected_threshold_px,
+            "min_confidence": d.min_confidence,
             "seed": d.seed, "num_threads": d.num_threads,
         });
         println!("{out}");

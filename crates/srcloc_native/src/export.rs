@@ -88,6 +88,11 @@ pub struct Export {
 pub struct Bank {
     /// `(M, C)` unit descriptors, row-major: `basis_CK @ codes_MK[i]`, normalised.
     pub rows_mc: Vec<f32>,
+    /// `(M, K)` the same rows in the basis' coordinates: `codes_MK[i]`, normalised.
+    pub rows_mk: Vec<f32>,
+    /// `(C, K)` the orthonormal basis, row-major: a query's `basisᵀ q` dotted with a row of
+    /// `rows_mk` is its dot with the row of `rows_mc`, at the basis' width.
+    pub basis_ck: Vec<f32>,
     /// `(M, 3)` world points.
     pub points_m3: Vec<[f64; 3]>,
     /// Cells `leaf_starts[l]..leaf_starts[l + 1]` lie in leaf `l`.
@@ -316,6 +321,11 @@ impl Export {
                 *out = (v / norm) as f32;
             }
         }
+        let mut rows_mk: Vec<f32> = codes.data.iter().map(|&v| f32::from(v)).collect();
+        for row in rows_mk.chunks_exact_mut(k.max(1)) {
+            let norm = row.iter().map(|v| v * v).sum::<f32>().sqrt().max(1e-12);
+            row.iter_mut().for_each(|v| *v /= norm);
+        }
         let points_m3 = points
             .data
             .chunks_exact(3)
@@ -323,6 +333,8 @@ impl Export {
             .collect();
         Ok(Bank {
             rows_mc,
+            rows_mk,
+            basis_ck: basis.data,
             points_m3,
             leaf_starts,
         })

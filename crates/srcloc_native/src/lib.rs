@@ -20,7 +20,8 @@
 //! ([`resize`]), the extractor and the level-by-level classifier decoding (ONNX Runtime),
 //! the `max_pixels` most confident grid pixels, `ransac_core`'s one-to-many RANSAC, the
 //! descriptor match of each pixel in its leaf (`descriptor_bank`) with the sub-cell step
-//! ([`subcell`]) and the refinement on those matches, then the calibrated confidence
+//! ([`subcell`]) and the refinement on those matches, the match of every pixel to the bank
+//! cells the pose projects near it and the refinement on those, then the calibrated confidence
 //! ([`confidence`]) and the `min_confidence` rejection. Poses: `cam_from_world` maps world
 //! to camera (`x ≃ K (R X + t)`); a [`Localization`] reports `cam_to_world`, its inverse,
 //! as Python does.
@@ -40,7 +41,7 @@ use std::path::{Path, PathBuf};
 use std::sync::{Mutex, OnceLock};
 use std::time::Instant;
 
-use descriptor_bank::LeafBank;
+use descriptor_bank::{LeafBank, PosedCamera, ProjectedOptions, QueryGrid, best_projected_cells};
 use nalgebra::{Isometry3, Matrix3, Matrix4};
 use ort::session::Session;
 use ort::session::builder::GraphOptimizationLevel;
@@ -84,6 +85,13 @@ pub struct LocalizeOptions {
     pub match_threshold_px: f64,
     /// Move each matched pixel to the sub-cell peak of its similarity first.
     pub match_subcell: bool,
+    /// Match every grid pixel again to the bank cells the refined pose projects near it,
+    /// whatever its leaf, and refine on those matches.
+    pub match_projected: bool,
+    /// Query cells searched around where a bank point lands: ±this many (0..=4).
+    pub projected_radius_cells: usize,
+    /// τ in pixels of the projected refinement.
+    pub projected_threshold_px: f64,
     /// A pose whose confidence is below this is rejected.
     pub min_confidence: f64,
     /// Seed of the RANSAC.
@@ -103,6 +111,9 @@ impl Default for LocalizeOptions {
             match_refine: true,
             match_threshold_px: 4.0,
             match_subcell: true,
+            match_projected: true,
+            projected_radius_cells: 1,
+            projected_threshold_px: 2.0,
             min_confidence: 0.5,
             seed: ransac.seed,
             num_threads: None,
@@ -118,6 +129,18 @@ impl LocalizeOptions {
         }
         if !(self.match_threshold_px.is_finite() && self.match_threshold_px > 0.0) {
             return Err(NativeError::invalid("match_threshold_px", "must be > 0"));
+        }
+        if !(self.projected_threshold_px.is_finite() && self.projected_threshold_px > 0.0) {
+            return Err(NativeError::invalid(
+                "projected_threshold_px",
+                "must be > 0",
+            ));
+        }
+        if self.projected_radius_cells > 4 {
+            return Err(NativeError::invalid(
+                "projected_radius_cells",
+                "must be in [0, 4]",
+            ));
         }
         if !(0.0..=1.0).contains(&self.min_confidence) {
             return Err(NativeError::invalid("min_confidence", "must be in [0, 1]"));
@@ -299,6 +322,66 @@ fn session(export: &Export, name: &str, options: &OpenOptions) -> Result<Session
         .map_err(|e| NativeError::bad_export(&export.path, format!("{name}: {e}")))
 }
 
+/// The pixel centre of row-major cell `cell` of a grid `gw` cells wide.
+fn grid_pixel(cell: usize, gw: usize) -> [f64; 2] {
+    let (i, j) = (cell / gw, cell % gw);
+    [
+        (GRID_STRIDE * j) as f64 + 4.0,
+        (GRID_STRIDE * i) as f64 + 4.0,
+    ]
+}
+
+/// A pose refined on matches and its inlier mask over them.
+type Refined = (Isometry3<f64>, Vec<bool>);
+
+/// A query's `(C, H/8, W/8)` features and its camera, for refining on matches.
+struct Grid<'a> {
+    features: &'a [f32],
+    dims: [usize; 3],
+    k: &'a Intrinsics,
+}
+
+impl Grid<'_> {
+    /// `pose` refined on one-to-one matches of grid `cells` to bank `rows` (each pixel moved
+    /// to its sub-cell peak first with `match_subcell`), with its inlier mask over the
+    /// matches; `None` with fewer than 4 matches or inliers (`localize._refine_on_matches`).
+    fn refine_on_matches(
+        &self,
+        bank: &export::Bank,
+        pose: &Isometry3<f64>,
+        cells: &[usize],
+        rows: &[usize],
+        threshold_px: f64,
+        options: &LocalizeOptions,
+    ) -> Result<Option<Refined>, NativeError> {
+        if cells.len() < 4 {
+            return Ok(None);
+        }
+        let [c, _, gw] = self.dims;
+        let mut pixels: Vec<[f64; 2]> = cells.iter().map(|&i| grid_pixel(i, gw)).collect();
+        if options.match_subcell {
+            let bank_nc: Vec<f32> = rows
+                .iter()
+                .flat_map(|&row| bank.rows_mc[row * c..(row + 1) * c].iter().copied())
+                .collect();
+            let shift = subcell::subcell_shift_cells(self.features, self.dims, cells, &bank_nc);
+            for (p, s) in pixels.iter_mut().zip(&shift) {
+                p[0] += GRID_STRIDE as f64 * s[0];
+                p[1] += GRID_STRIDE as f64 * s[1];
+            }
+        }
+        let points: Vec<[f64; 3]> = rows.iter().map(|&row| bank.points_m3[row]).collect();
+        let refine = RefineOptions {
+            threshold_px,
+            refine_iters: options.refine_iters,
+            ..RefineOptions::default()
+        };
+        let corr = Correspondences::new(&pixels, &points, 1)?;
+        let refined = ransac_core::refine(&corr, self.k, pose, &refine, options.num_threads)?;
+        Ok(refined.cam_from_world.map(|p| (p, refined.inliers)))
+    }
+}
+
 fn inverse(pose: &Isometry3<f64>) -> Matrix4<f64> {
     pose.inverse().to_homogeneous()
 }
@@ -359,6 +442,7 @@ impl Localizer {
         } else {
             resize::to_working_size(image.data_hw3, [image.height, image.width], k_33, [h, w])
         };
+        let k_matrix = k;
         let k = Intrinsics::new(k)?;
         let (gh, gw, c) = (h / GRID_STRIDE, w / GRID_STRIDE, self.export.channels);
         let features = self.run_extractor(pixels_hw3, [h, w], [c, gh, gw])?;
@@ -366,13 +450,7 @@ impl Localizer {
         let (leaf, prob) = self.run_classifier(&features, [c, gh, gw])?;
         let t2 = Instant::now();
 
-        let grid_pixel = |cell: usize| {
-            let (i, j) = (cell / gw, cell % gw);
-            [
-                (GRID_STRIDE * j) as f64 + 4.0,
-                (GRID_STRIDE * i) as f64 + 4.0,
-            ]
-        };
+        let grid_pixel = |cell: usize| grid_pixel(cell, gw);
         let valid: Vec<usize> = (0..gh * gw).filter(|&i| leaf[i] >= 0).collect();
         let mut keep = valid.clone();
         if let Some(max_pixels) = options.max_pixels.filter(|&m| keep.len() > m) {
@@ -407,10 +485,16 @@ impl Localizer {
             inliers[i] = inlier;
         }
         let (mut match_pixels, mut match_inliers, mut match_similarity) = (0, 0, 0.0);
+        let hw = gh * gw;
+        let grid = Grid {
+            features: &features,
+            dims: [c, gh, gw],
+            k: &k,
+        };
         if let (true, Some(bank), Some(pose)) =
             (options.match_refine, &self.export.bank, cam_from_world)
         {
-            let hw = gh * gw;
+            // Every pixel with a leaf: a wrong leaf gives a far match, which the gate drops.
             let mut query = vec![0f32; valid.len() * c];
             for (row, &cell) in query.chunks_exact_mut(c).zip(&valid) {
                 for (ch, v) in row.iter_mut().enumerate() {
@@ -420,58 +504,90 @@ impl Localizer {
             let leaves: Vec<i64> = valid.iter().map(|&i| leaf[i]).collect();
             let best =
                 LeafBank::new(&bank.rows_mc, &bank.leaf_starts, c)?.best_cells(&query, &leaves)?;
-            let matched: Vec<(usize, usize, usize)> = best
+            let matched: Vec<(usize, usize)> = best
                 .iter()
                 .enumerate()
-                .filter_map(|(j, b)| b.map(|row| (j, valid[j], row)))
+                .filter_map(|(j, b)| b.map(|row| (j, row)))
                 .collect();
-            if matched.len() >= 4 {
-                let cells: Vec<usize> = matched.iter().map(|m| m.1).collect();
-                let bank_nc: Vec<f32> = matched
+            let cells: Vec<usize> = matched.iter().map(|&(j, _)| valid[j]).collect();
+            let rows: Vec<usize> = matched.iter().map(|&(_, row)| row).collect();
+            let threshold = options.match_threshold_px;
+            if let Some((refined_pose, refined_inliers)) =
+                grid.refine_on_matches(bank, &pose, &cells, &rows, threshold, options)?
+            {
+                cam_from_world = Some(refined_pose);
+                inliers.iter_mut().for_each(|v| *v = false);
+                for (&cell, &inlier) in cells.iter().zip(&refined_inliers) {
+                    inliers[cell] = inlier;
+                }
+                match_pixels = cells.len();
+                match_inliers = refined_inliers.iter().filter(|v| **v).count();
+                let inlier_of = |j: &usize| refined_inliers[*j];
+                let bank_nc: Vec<f32> = rows
                     .iter()
-                    .flat_map(|m| bank.rows_mc[m.2 * c..(m.2 + 1) * c].iter().copied())
+                    .flat_map(|&row| bank.rows_mc[row * c..(row + 1) * c].iter().copied())
                     .collect();
-                let mut pixels: Vec<[f64; 2]> = cells.iter().map(|&i| grid_pixel(i)).collect();
-                if options.match_subcell {
-                    let shift =
-                        subcell::subcell_shift_cells(&features, [c, gh, gw], &cells, &bank_nc);
-                    for (p, s) in pixels.iter_mut().zip(&shift) {
-                        p[0] += GRID_STRIDE as f64 * s[0];
-                        p[1] += GRID_STRIDE as f64 * s[1];
+                match_similarity = mean_similarity(
+                    &query,
+                    &bank_nc,
+                    c,
+                    (0..matched.len()).filter(inlier_of).map(|j| matched[j].0),
+                    (0..matched.len()).filter(inlier_of),
+                );
+            }
+        }
+        // The confidence is calibrated on the evidence up to here (docs/design.md §1 step 6).
+        let evidence_inliers = inliers.clone();
+        if let (true, Some(bank), Some(pose)) =
+            (options.match_projected, &self.export.bank, cam_from_world)
+        {
+            // Each cell's descriptor in the bank's basis (`DescriptorBank._rows_MK`).
+            let kb = bank.basis_ck.len() / c;
+            let mut query_hwk = vec![0f32; hw * kb];
+            for ch in 0..c {
+                let basis_row = &bank.basis_ck[ch * kb..(ch + 1) * kb];
+                for (cell, out) in query_hwk.chunks_exact_mut(kb).enumerate() {
+                    let v = features[ch * hw + cell];
+                    for (o, &b) in out.iter_mut().zip(basis_row) {
+                        *o += v * b;
                     }
                 }
-                let points: Vec<[f64; 3]> = matched.iter().map(|m| bank.points_m3[m.2]).collect();
-                let refine = RefineOptions {
-                    threshold_px: options.match_threshold_px,
-                    refine_iters: options.refine_iters,
-                    ..RefineOptions::default()
-                };
-                let corr = Correspondences::new(&pixels, &points, 1)?;
-                let refined = ransac_core::refine(&corr, &k, &pose, &refine, options.num_threads)?;
-                if let Some(refined_pose) = refined.cam_from_world {
-                    cam_from_world = Some(refined_pose);
-                    inliers.iter_mut().for_each(|v| *v = false);
-                    for (&cell, &inlier) in cells.iter().zip(&refined.inliers) {
-                        inliers[cell] = inlier;
-                    }
-                    match_pixels = cells.len();
-                    match_inliers = refined.n_inliers;
-                    match_similarity = mean_similarity(
-                        &query,
-                        &bank_nc,
-                        c,
-                        matched
-                            .iter()
-                            .zip(&refined.inliers)
-                            .filter(|(_, i)| **i)
-                            .map(|(m, _)| m.0),
-                        refined
-                            .inliers
-                            .iter()
-                            .enumerate()
-                            .filter(|(_, i)| **i)
-                            .map(|(j, _)| j),
-                    );
+            }
+            let pose_44 = pose.to_homogeneous();
+            let camera = PosedCamera {
+                k_33: std::array::from_fn(|i| k_matrix[(i / 3, i % 3)]),
+                cam_from_world_34: std::array::from_fn(|i| pose_44[(i / 4, i % 4)]),
+            };
+            let projected = ProjectedOptions {
+                radius_cells: options.projected_radius_cells,
+                ..ProjectedOptions::default()
+            };
+            let query = QueryGrid {
+                descriptors: &query_hwk,
+                grid_hw: [gh, gw],
+                stride_px: GRID_STRIDE as f64,
+            };
+            let best = best_projected_cells(
+                &bank.rows_mk,
+                &bank.points_m3,
+                kb,
+                &query,
+                &camera,
+                &projected,
+            )?;
+            let (cells, rows): (Vec<usize>, Vec<usize>) = best
+                .iter()
+                .enumerate()
+                .filter_map(|(cell, b)| b.map(|row| (cell, row)))
+                .unzip();
+            let threshold = options.projected_threshold_px;
+            if let Some((refined_pose, refined_inliers)) =
+                grid.refine_on_matches(bank, &pose, &cells, &rows, threshold, options)?
+            {
+                cam_from_world = Some(refined_pose);
+                inliers.iter_mut().for_each(|v| *v = false);
+                for (&cell, &inlier) in cells.iter().zip(&refined_inliers) {
+                    inliers[cell] = inlier;
                 }
             }
         }
@@ -484,7 +600,7 @@ impl Localizer {
             match_pixels,
             match_similarity,
             inlier_spread: confidence::spread(
-                &inliers,
+                &evidence_inliers,
                 gh,
                 gw,
                 self.export.calibration.spread_blocks,
