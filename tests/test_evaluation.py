@@ -93,3 +93,23 @@ def test_atomic_write_leaves_nothing_on_failure(tmp_path):
         raise RuntimeError("boom")
     assert target.read_bytes() == b"old"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["out.bin"]
+
+
+def test_map_cloud_residual_is_least_at_the_true_pose(synthetic_frames, synthetic_scene):
+    # Exact depth and poses: at the true pose only the cloud's 4 px sampling remains; moving
+    # the camera sideways moves its depth off the room's walls, more the farther it moves.
+    from srcloc.evaluation import MapCloud
+
+    cloud = MapCloud(synthetic_frames)
+    query = synthetic_scene.render(synthetic_scene.pose_at(0.5 / 8), name="between")
+    at_truth = cloud.residual_cm(query, query.cam_to_world)
+    assert at_truth < 1.0
+    moved = []
+    for shift_m in (0.01, 0.02, 0.05):
+        pose = query.cam_to_world.copy()
+        pose[:3, 3] += shift_m * pose[:3, 0]
+        moved.append(cloud.residual_cm(query, pose))
+    assert at_truth < moved[0] < moved[1] < moved[2] and moved[2] > 2.5, (at_truth, moved)
+    assert math.isnan(cloud.residual_cm(query, None))
+    with pytest.raises(InputError, match="^cam_to_world: must have shape"):
+        cloud.residual_cm(query, np.eye(3))

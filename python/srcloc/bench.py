@@ -48,18 +48,37 @@ def _report(names: Sequence[str], truths: Sequence[np.ndarray], results: Sequenc
     )
 
 
-def _baseline_reports(mapping: Sequence, query_frames: Sequence, threads: int) -> list:
-    """(name, Report, median ms/query) of the HLoc-style and nearest-frame baselines on one
-    split, at ``threads`` threads."""
+def _baseline_reports(mapping: Sequence, query_frames: Sequence, threads: int, cloud=None) -> list:
+    """(name, Report, median ms/query, median depth residual cm) of the HLoc-style and
+    nearest-frame baselines on one split, at ``threads`` threads; the residual
+    (:meth:`srcloc.evaluation.MapCloud.residual_cm`) is NaN without ``cloud``."""
     from srcloc.baselines import hloc_baseline, nearest_frame_baseline
 
     truths = [q.cam_to_world for q in query_frames]
     names = [q.name for q in query_frames]
     out = []
     for name, run in (("HLoc-style", hloc_baseline), ("nearest-frame", nearest_frame_baseline)):
-        report = _report(names, truths, run(mapping, query_frames, num_threads=threads))
-        out.append((name, report, report.median_timings_ms().get("total", float("nan"))))
+        results = run(mapping, query_frames, num_threads=threads)
+        report = _report(names, truths, results)
+        poses = [r.cam_to_world for r in results]
+        out.append(
+            (
+                name,
+                report,
+                report.median_timings_ms().get("total", float("nan")),
+                _median_residual_cm(cloud, query_frames, poses),
+            )
+        )
     return out
+
+
+def _median_residual_cm(cloud, frames: Sequence, poses: Sequence) -> float:
+    """Median over the frames of :meth:`MapCloud.residual_cm` (NaN without ``cloud``)."""
+    if cloud is None:
+        return float("nan")
+    residuals = [cloud.residual_cm(f, p) for f, p in zip(frames, poses, strict=True)]
+    finite = [r for r in residuals if math.isfinite(r)]
+    return float(np.median(finite)) if finite else float("nan")
 
 
 def _spread(frames: Sequence, n: int) -> list:
@@ -200,7 +219,7 @@ def run_bench(
             f"| RANSAC q=1, N=4800 | {n} | srcloc {ours:.1f} ms, PoseLib "
             f"{theirs:.1f} ms ({theirs / ours:.2f}x) |"
         )
-        for name, base, total in _baseline_reports(mapping, query_frames, n):
+        for name, base, total, _ in _baseline_reports(mapping, query_frames, n):
             lines.append(f"| {name} baseline | {n} | {total:.0f} ms/query; {_accuracy(base)} |")
     return lines
 
@@ -335,9 +354,15 @@ def run_temporal_bench(
     progress: bool = True,
 ) -> list[str]:
     """`srcloc bench temporal`: srcloc beside the HLoc-style and nearest-frame baselines on
-    :func:`temporal_split` of each real frames folder, all at ``threads`` threads."""
+    :func:`temporal_split` of each real frames folder, all at ``threads`` threads.
+
+    Besides the errors to the ground truth, each method's median depth residual
+    (:class:`srcloc.evaluation.MapCloud`: the query's own depth, placed by the pose, against
+    the mapping frames' depth), and a "ground truth" row with the residual of the true
+    poses: where the ground truth's residual is the larger, the sequence's poses disagree
+    with its depth more than the method does, and its errors are the ground truth's."""
     from srcloc.data import read_frames
-    from srcloc.evaluation import evaluate, query_leaf_accuracy
+    from srcloc.evaluation import MapCloud, evaluate, query_leaf_accuracy
     from srcloc.localize import LocalizeConfig
     from srcloc.mapping import MapConfig, map_scene
 
@@ -345,8 +370,8 @@ def run_temporal_bench(
         f"srcloc bench temporal: one frame in {stride} of the first half maps, the second half "
         f"queries; {threads} threads, {os.cpu_count()} CPUs, load {os.getloadavg()[0]:.1f}",
         "| scene | method | median | recall 2cm2deg | recall 5cm5deg | no pose | ms/query | "
-        "leaf accuracy |",
-        "|---|---|---|---|---|---|---|---|",
+        "leaf accuracy | depth residual |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     splits = {data: temporal_split(read_frames(data), stride) for data in datas}
     with torch_threads(threads):
@@ -356,11 +381,24 @@ def run_temporal_bench(
             model = map_scene(mapping, config)
             cfg = LocalizeConfig(num_threads=threads)
             report = evaluate(model, query_frames, cfg, progress=False)
+            cloud = MapCloud(mapping)
+            poses = [model.localize(q.image, q.K, cfg).estimated_cam_to_world for q in query_frames]
+            truths = [q.cam_to_world for q in query_frames]
+            lines.append(
+                f"| {scene} | ground truth | | | | | | | "
+                f"{_median_residual_cm(cloud, query_frames, truths):.2f} cm |"
+            )
             lines.append(
                 f"| {scene} | srcloc | {_accuracy_cells(report)} | "
                 f"{report.median_timings_ms()['total']:.0f} | "
-                f"{query_leaf_accuracy(model, query_frames, cfg):.2f} |"
+                f"{query_leaf_accuracy(model, query_frames, cfg):.2f} | "
+                f"{_median_residual_cm(cloud, query_frames, poses):.2f} cm |"
             )
-            for name, base, total in _baseline_reports(mapping, query_frames, threads):
-                lines.append(f"| {scene} | {name} | {_accuracy_cells(base)} | {total:.0f} | |")
+            for name, base, total, residual in _baseline_reports(
+                mapping, query_frames, threads, cloud
+            ):
+                lines.append(
+                    f"| {scene} | {name} | {_accuracy_cells(base)} | {total:.0f} | | "
+                    f"{residual:.2f} cm |"
+                )
     return lines

@@ -382,3 +382,58 @@ def query_leaf_accuracy(model, frames: Sequence, config=None) -> float:
             hits += int(np.sum(leaf[labelled] == true_HW.ravel()[labelled]))
             total += int(labelled.sum())
     return hits / total if total else math.nan
+
+
+# Query depth points farther than this from every mapping point are surfaces the map never
+# saw; they say nothing about the pose and are left out of the residual.
+RESIDUAL_RANGE_M = 0.2
+
+
+class MapCloud:
+    """The mapping frames' depth as one world point cloud, to judge a pose without ground
+    truth: :meth:`residual_cm` places a query's own depth with a pose and measures how far it
+    lies from the map. A real sequence's ground-truth poses can disagree with its own depth
+    by centimetres; this judge sees only the images, the depth and the mapping poses.
+
+    ``step``: every ``step``-th pixel of each depth map, in both directions."""
+
+    def __init__(self, mapping_frames: Sequence, step: int = 4) -> None:
+        from sklearn.neighbors import KDTree
+
+        self.step = int(step)
+        world = [
+            self._camera_points(f) @ f.cam_to_world[:3, :3].T + f.cam_to_world[:3, 3]
+            for f in mapping_frames
+        ]
+        points = np.concatenate(world) if world else np.zeros((0, 3))
+        if len(points) == 0:
+            raise InputError("mapping_frames: no depth to build a map cloud from")
+        self._tree = KDTree(points)
+
+    def _camera_points(self, frame) -> np.ndarray:
+        depth = frame.depth
+        if depth is None:
+            raise InputError(f"frame {frame.name!r} has no depth")
+        ys, xs = np.mgrid[0 : depth.shape[0] : self.step, 0 : depth.shape[1] : self.step]
+        z = depth[ys, xs].astype(np.float64)
+        ok = z > 0
+        K = frame.K
+        x = (xs[ok] - K[0, 2]) / K[0, 0] * z[ok]
+        y = (ys[ok] - K[1, 2]) / K[1, 1] * z[ok]
+        return np.stack([x, y, z[ok]], axis=1)
+
+    def residual_cm(self, frame, cam_to_world: np.ndarray | None) -> float:
+        """Median distance (cm) from ``frame``'s depth points, placed by ``cam_to_world``
+        (4, 4), to their nearest map point, over those within ``RESIDUAL_RANGE_M``; NaN
+        without a pose or without such points."""
+        if cam_to_world is None:
+            return math.nan
+        pose = np.asarray(cam_to_world, dtype=np.float64)
+        if pose.shape != (4, 4):
+            raise InputError(f"cam_to_world: must have shape (4, 4), got {pose.shape}")
+        placed = self._camera_points(frame) @ pose[:3, :3].T + pose[:3, 3]
+        if len(placed) == 0:
+            return math.nan
+        distance, _ = self._tree.query(placed, k=1)
+        near = distance[:, 0][distance[:, 0] <= RESIDUAL_RANGE_M]
+        return 100.0 * float(np.median(near)) if len(near) else math.nan
