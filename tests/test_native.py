@@ -145,6 +145,31 @@ def test_native_poses_equal_the_python_float32_path(native):
         assert abs(rust["confidence"] - python.confidence) < 1e-3, frame.name
 
 
+def test_native_projected_match_equals_pythons(native):
+    # LocalizeOptions::match_projected (off by default) against LocalizeConfig's.
+    frames, model, _, _, _, _ = native
+    queries = [f for i, f in enumerate(frames) if i % 5][::10][:2]
+    found = _localize_native(
+        native,
+        [f.name for f in queries],
+        "--intrinsics",
+        str(native[3] / f"{queries[0].name}.K.txt"),
+        "--threads",
+        "2",
+        "--projected",
+    )
+    cfg = LocalizeConfig(num_threads=2, bf16=False, match_projected=True)
+    for frame, rust in zip(queries, found, strict=True):
+        python = model.localize(frame.image, frame.K, cfg)
+        assert rust["found"] and python.found, frame.name
+        # The inliers are the projected match's: as many, to a near tie's rounding.
+        assert abs(rust["n_inliers"] - python.n_inliers) <= 0.01 * python.n_inliers, frame.name
+        apart_cm, apart_deg = pose_errors_cm_deg(
+            np.array(rust["cam_to_world"]), python.cam_to_world
+        )
+        assert apart_cm < PARITY_CM and apart_deg < PARITY_DEG, (frame.name, apart_cm, apart_deg)
+
+
 def test_a_query_of_another_size_is_resized_as_python_does(native, tmp_path):
     # 2x larger (INTER_AREA, whole ratio), 0.8x (INTER_AREA, fractional weights) and 2x
     # smaller (INTER_LINEAR up): the pose equals Python's resize + localize.

@@ -36,7 +36,9 @@ class LocalizeConfig:
     ``projected_radius_cells`` cells of it and that no nearer bank point hides
     (:meth:`srcloc.matching.DescriptorBank.projected_cells`), and refine on those matches
     with inliers within ``projected_threshold_px`` (px). It recovers the pixels whose leaf
-    was wrong, the common case on views far from the mapping frames. ``seed`` makes the
+    was wrong, the common case on views far from the mapping frames; it is off by default
+    because it costs a second search and refinement and did not help on every scene
+    (docs/measurements.md, "New viewpoints"). ``seed`` makes the
     RANSAC deterministic; ``num_threads`` (None: torch's
     and rayon's defaults) applies to this query only. The measurements behind ``max_pixels``
     and ``match_threshold_px`` are in ``docs/measurements.md`` ("Localization").
@@ -60,7 +62,7 @@ class LocalizeConfig:
     match_refine: bool = True
     match_threshold_px: float = 4.0
     match_subcell: bool = True
-    match_projected: bool = True
+    match_projected: bool = False
     projected_radius_cells: int = 1
     projected_threshold_px: float = 2.0
     bf16: bool | None = None

@@ -2,9 +2,10 @@
 //! `{"image", "found", "rejected", "cam_to_world", "estimated_cam_to_world", "confidence",
 //! "n_inliers", "evidence", "timings_ms"}` (poses 4 × 4 row-major, null when absent).
 //!
-//! `localize_images EXPORT --intrinsics K.txt [--threads N] [--warmup N] [--stdin]
-//! IMAGE.ppm...` (`K.txt`: the 9 values of K, row-major, whitespace-separated; `--warmup`
-//! localizes the first image N times first, unreported; `--stdin`: then one image path per
+//! `localize_images EXPORT --intrinsics K.txt [--threads N] [--warmup N] [--projected]
+//! [--stdin] IMAGE.ppm...` (`K.txt`: the 9 values of K, row-major, whitespace-separated;
+//! `--warmup` localizes the first image N times first, unreported; `--projected` turns on
+//! `LocalizeOptions::match_projected`; `--stdin`: then one image path per
 //! line of stdin, each answered as it arrives, so that a bench can interleave queries). `localize_images --defaults` prints
 //! `LocalizeOptions::default()` as JSON instead.
 
@@ -72,10 +73,10 @@ fn run(args: &[String]) -> Result<(), String> {
         println!("{out}");
         return Ok(());
     }
-    let usage = "usage: localize_images EXPORT --intrinsics K.txt [--threads N] [--warmup N] [--stdin] IMAGE.ppm...";
+    let usage = "usage: localize_images EXPORT --intrinsics K.txt [--threads N] [--warmup N] [--projected] [--stdin] IMAGE.ppm...";
     let (mut export, mut k_path, mut threads, mut warmup, mut images) =
         (None, None, None, 0, Vec::new());
-    let mut from_stdin = false;
+    let (mut from_stdin, mut projected) = (false, false);
     let mut it = args.iter();
     while let Some(arg) = it.next() {
         let mut value = || it.next().ok_or_else(|| format!("{arg}: needs a value"));
@@ -94,6 +95,7 @@ fn run(args: &[String]) -> Result<(), String> {
                     .map_err(|e| format!("--warmup: {e}"))?
             }
             "--stdin" => from_stdin = true,
+            "--projected" => projected = true,
             _ if export.is_none() => export = Some(PathBuf::from(arg)),
             _ => images.push(PathBuf::from(arg)),
         }
@@ -121,6 +123,7 @@ fn run(args: &[String]) -> Result<(), String> {
     let localizer = Localizer::open_with(&export, &open).map_err(|e| e.to_string())?;
     let options = LocalizeOptions {
         num_threads: threads,
+        match_projected: projected,
         ..LocalizeOptions::default()
     };
     let stdin_images = std::io::stdin()

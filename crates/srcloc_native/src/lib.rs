@@ -111,7 +111,7 @@ impl Default for LocalizeOptions {
             match_refine: true,
             match_threshold_px: 4.0,
             match_subcell: true,
-            match_projected: true,
+            match_projected: false,
             projected_radius_cells: 1,
             projected_threshold_px: 2.0,
             min_confidence: 0.5,
