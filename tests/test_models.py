@@ -171,7 +171,7 @@ def test_training_learns_held_out_cells_and_logs_every_step():
     # The returned net is the one whose held-out accuracy was logged (measured the same
     # way, under the training precision); fp32 inference must have learned the cells too.
     held_out = evaluate_pool(
-        net, pool.holdout_feats, pool.holdout_paths, pool.leaf_id_table, _small_cfg().bf16
+        net, pool.holdout_feats, pool.holdout_paths, pool.leaf_id_table, _small_cfg().use_bf16
     )
     assert held_out == pytest.approx(log["best_eval_acc"][0], abs=1e-6)
     _, _, pred_fp32 = net.predict(pool.holdout_feats, pool.leaf_id_table)
