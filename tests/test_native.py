@@ -123,9 +123,13 @@ def test_the_graphs_compute_what_the_modules_do(native):
     np.testing.assert_allclose(prob, prob_BHW[0].numpy().ravel(), atol=1e-4)
 
 
-def test_native_poses_equal_the_python_float32_path(native):
+@pytest.mark.parametrize("projected", [False, True])
+def test_native_poses_equal_the_python_float32_path(native, projected):
+    # projected: LocalizeOptions::match_projected (off by default) against LocalizeConfig's.
     frames, model, _, _, _, _ = native
     queries = [f for i, f in enumerate(frames) if i % 5][::10]
+    if projected:
+        queries = queries[:2]
     found = _localize_native(
         native,
         [f.name for f in queries],
@@ -133,41 +137,21 @@ def test_native_poses_equal_the_python_float32_path(native):
         str(native[3] / f"{queries[0].name}.K.txt"),
         "--threads",
         "2",
+        *(["--projected"] if projected else []),
     )
+    cfg = LocalizeConfig(num_threads=2, bf16=False, match_projected=projected)
     for frame, rust in zip(queries, found, strict=True):
         np.testing.assert_array_equal(frame.K, queries[0].K)
-        python = model.localize(frame.image, frame.K, LocalizeConfig(num_threads=2, bf16=False))
+        python = model.localize(frame.image, frame.K, cfg)
         assert rust["found"] and python.found, frame.name
         apart_cm, apart_deg = pose_errors_cm_deg(
             np.array(rust["cam_to_world"]), python.cam_to_world
         )
         assert apart_cm < PARITY_CM and apart_deg < PARITY_DEG, (frame.name, apart_cm, apart_deg)
         assert abs(rust["confidence"] - python.confidence) < 1e-3, frame.name
-
-
-def test_native_projected_match_equals_pythons(native):
-    # LocalizeOptions::match_projected (off by default) against LocalizeConfig's.
-    frames, model, _, _, _, _ = native
-    queries = [f for i, f in enumerate(frames) if i % 5][::10][:2]
-    found = _localize_native(
-        native,
-        [f.name for f in queries],
-        "--intrinsics",
-        str(native[3] / f"{queries[0].name}.K.txt"),
-        "--threads",
-        "2",
-        "--projected",
-    )
-    cfg = LocalizeConfig(num_threads=2, bf16=False, match_projected=True)
-    for frame, rust in zip(queries, found, strict=True):
-        python = model.localize(frame.image, frame.K, cfg)
-        assert rust["found"] and python.found, frame.name
-        # The inliers are the projected match's: as many, to a near tie's rounding.
-        assert abs(rust["n_inliers"] - python.n_inliers) <= 0.01 * python.n_inliers, frame.name
-        apart_cm, apart_deg = pose_errors_cm_deg(
-            np.array(rust["cam_to_world"]), python.cam_to_world
-        )
-        assert apart_cm < PARITY_CM and apart_deg < PARITY_DEG, (frame.name, apart_cm, apart_deg)
+        if projected:
+            # The inliers are the projected match's: as many, to a near tie's rounding.
+            assert abs(rust["n_inliers"] - python.n_inliers) <= 0.01 * python.n_inliers
 
 
 def test_a_query_of_another_size_is_resized_as_python_does(native, tmp_path):

@@ -382,6 +382,14 @@ impl Grid<'_> {
     }
 }
 
+/// The grid's inliers are the refinement's: `cells[j]` is one where match `j` is.
+fn mark_inliers(inliers: &mut [bool], cells: &[usize], refined_inliers: &[bool]) {
+    inliers.iter_mut().for_each(|v| *v = false);
+    for (&cell, &inlier) in cells.iter().zip(refined_inliers) {
+        inliers[cell] = inlier;
+    }
+}
+
 fn inverse(pose: &Isometry3<f64>) -> Matrix4<f64> {
     pose.inverse().to_homogeneous()
 }
@@ -516,23 +524,16 @@ impl Localizer {
                 grid.refine_on_matches(bank, &pose, &cells, &rows, threshold, options)?
             {
                 cam_from_world = Some(refined_pose);
-                inliers.iter_mut().for_each(|v| *v = false);
-                for (&cell, &inlier) in cells.iter().zip(&refined_inliers) {
-                    inliers[cell] = inlier;
-                }
+                mark_inliers(&mut inliers, &cells, &refined_inliers);
                 match_pixels = cells.len();
                 match_inliers = refined_inliers.iter().filter(|v| **v).count();
                 let inlier_of = |j: &usize| refined_inliers[*j];
-                let bank_nc: Vec<f32> = rows
-                    .iter()
-                    .flat_map(|&row| bank.rows_mc[row * c..(row + 1) * c].iter().copied())
-                    .collect();
                 match_similarity = mean_similarity(
                     &query,
-                    &bank_nc,
+                    &bank.rows_mc,
                     c,
                     (0..matched.len()).filter(inlier_of).map(|j| matched[j].0),
-                    (0..matched.len()).filter(inlier_of),
+                    (0..matched.len()).filter(inlier_of).map(|j| rows[j]),
                 );
             }
         }
@@ -585,10 +586,7 @@ impl Localizer {
                 grid.refine_on_matches(bank, &pose, &cells, &rows, threshold, options)?
             {
                 cam_from_world = Some(refined_pose);
-                inliers.iter_mut().for_each(|v| *v = false);
-                for (&cell, &inlier) in cells.iter().zip(&refined_inliers) {
-                    inliers[cell] = inlier;
-                }
+                mark_inliers(&mut inliers, &cells, &refined_inliers);
             }
         }
         let t4 = Instant::now();
