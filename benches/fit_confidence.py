@@ -8,14 +8,20 @@ seed 0, SUN3D fragment 1), each with the demo's split. For every model it locali
 ``min_confidence=0``, its own queries (positive where the pose is within 5 cm / 5°) and
 images of other places, which must be rejected: the other real or synthetic scene's
 queries, the synthetic room of seed 2, constant frames, noise and the model's own queries
-mirrored left-right. It fits a logistic model of the correctness on the fit scenes'
-evidence (:data:`srcloc.confidence.FEATURES`), prints its coefficients for
-``srcloc.confidence.COEFFICIENTS`` and the accept rates at a few thresholds on both sets,
-and writes every row to OUT/evidence.json. A synthetic room's views off its mapping walk
-(``OFF_PATH``: moved and turned as in ``srcloc bench viewpoints``) are localized too and
-their accept rates reported, but kept out of the fit: fitted on, they raised the
-acceptance of the held-out SUN3D fragment's mirrored views (docs/measurements.md,
-"New viewpoints").
+mirrored left-right. Every query runs the projected match too (``match_projected=True``),
+so that each row holds the evidence of both stages.
+
+It fits two logistic models of the correctness on the fit scenes' evidence and prints
+their coefficients: over :data:`srcloc.confidence.FEATURES` (the match refinement's, for
+``COEFFICIENTS``) and over :data:`srcloc.confidence.PROJECTED_FEATURES` (the projected
+match's, for ``PROJECTED_COEFFICIENTS``). It prints the accept rates at a few thresholds on
+both sets, of the fitted models and of ``srcloc.confidence`` as shipped (the larger of the
+two stages' confidences, as a query that runs both is judged), and writes every row to
+OUT/evidence.json. A synthetic room's views off its mapping walk (``OFF_PATH``: moved and
+turned as in ``srcloc bench viewpoints``) are kept out of the first fit: fitted on, they
+raised the acceptance of the held-out SUN3D fragment's mirrored views (docs/measurements.md,
+"New viewpoints"). The second fit, whose evidence separates them, includes them: rescuing
+such views is its job.
 """
 
 from __future__ import annotations
@@ -83,7 +89,7 @@ def evidence_rows(model, scene: str, own, off_path, others: dict, threads: int) 
     from srcloc.evaluation import pose_errors_cm_deg
     from srcloc.localize import LocalizeConfig
 
-    config = LocalizeConfig(min_confidence=0.0, num_threads=threads)
+    config = LocalizeConfig(min_confidence=0.0, match_projected=True, num_threads=threads)
     rows = []
 
     def add(kind: str, image, K, truth=None) -> None:
@@ -132,10 +138,23 @@ def collect(scenes: dict, other_synthetic: int, out: Path, threads: int) -> list
     return rows
 
 
-def features(rows: list[dict]) -> np.ndarray:
-    from srcloc.confidence import feature_vector
+def logistic_fit(x: np.ndarray, labels: np.ndarray, c: float) -> tuple[np.ndarray, float]:
+    """(weights, intercept) of a logistic regression of ``labels`` on the rows of ``x``."""
+    from sklearn.linear_model import LogisticRegression
 
-    return np.array([feature_vector(r) for r in rows])
+    # Standardised features, so that the (strong) regularisation treats them alike and puts
+    # the boundary mid-way between the classes where they separate; then folded back.
+    mean, std = x.mean(0), np.maximum(x.std(0), 1e-9)
+    fit = LogisticRegression(C=c, max_iter=10_000).fit((x - mean) / std, labels)
+    weights = fit.coef_[0] / std
+    return weights, fit.intercept_[0] - float(weights @ mean)
+
+
+def print_coefficients(title: str, names: tuple[str, ...], weights, intercept: float) -> None:
+    print(f"{title} = {{")
+    for name, w in zip(names, weights, strict=True):
+        print(f'    "{name}": {w:.4f},')
+    print(f'    "intercept": {intercept:.4f},\n}}')
 
 
 def rates(rows: list[dict], probability: np.ndarray) -> str:
@@ -169,39 +188,48 @@ def main() -> None:
     args = parser.parse_args()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    from sklearn.linear_model import LogisticRegression
-
-    from srcloc.confidence import FEATURES, confidence_of
+    from srcloc.confidence import (
+        FEATURES,
+        PROJECTED_FEATURES,
+        confidence_of,
+        feature_vector,
+        projected_confidence_of,
+        projected_feature_vector,
+    )
 
     fit_rows = collect(FIT_SCENES, 2, out, args.threads)
     test_rows = [] if args.no_held_out else collect(TEST_SCENES, 3, out, args.threads)
     (out / "evidence.json").write_text(
         json.dumps({"fit": fit_rows, "test": test_rows}, indent=1, default=float)
     )
-    fitted_rows = [r for r in fit_rows if r["kind"] != "off-path"]
-    labels = np.array([r["kind"] == "own" and r["correct"] for r in fitted_rows])
-    # Standardised features, so that the (strong) regularisation treats them alike and puts
-    # the boundary mid-way between the classes where they separate; then folded back.
-    x = features(fitted_rows)
-    mean, std = x.mean(0), np.maximum(x.std(0), 1e-9)
-    fit = LogisticRegression(C=args.c, max_iter=10_000).fit((x - mean) / std, labels)
-    weights = fit.coef_[0] / std
-    intercept = fit.intercept_[0] - float(weights @ mean)
-    print("COEFFICIENTS = {")
-    for name, w in zip(FEATURES, weights, strict=True):
-        print(f'    "{name}": {w:.4f},')
-    print(f'    "intercept": {intercept:.4f},\n}}')
+    correct = [r["kind"] in OWN_KINDS and r["correct"] for r in fit_rows]
+    leaf_rows = [i for i, r in enumerate(fit_rows) if r["kind"] != "off-path"]
+    leaf_x = np.array([feature_vector(fit_rows[i]) for i in leaf_rows])
+    leaf_fit = logistic_fit(leaf_x, np.array([correct[i] for i in leaf_rows]), args.c)
+    projected_x = np.array([projected_feature_vector(r) for r in fit_rows])
+    projected_fit = logistic_fit(projected_x, np.array(correct), args.c)
+    print_coefficients("COEFFICIENTS", FEATURES, *leaf_fit)
+    print_coefficients("PROJECTED_COEFFICIENTS", PROJECTED_FEATURES, *projected_fit)
 
     def fitted(rows: list[dict]) -> np.ndarray:
-        return 1.0 / (1.0 + np.exp(-(features(rows) @ weights + intercept)))
+        def p(x: np.ndarray, fit: tuple[np.ndarray, float]) -> np.ndarray:
+            return 1.0 / (1.0 + np.exp(-(x @ fit[0] + fit[1])))
+
+        leaf = p(np.array([feature_vector(r) for r in rows]), leaf_fit)
+        return np.maximum(
+            leaf, p(np.array([projected_feature_vector(r) for r in rows]), projected_fit)
+        )
+
+    def shipped(rows: list[dict]) -> np.ndarray:
+        return np.array([max(confidence_of(r), projected_confidence_of(r)) for r in rows])
 
     for title, rows in (("fit scenes", fit_rows), ("held-out scenes", test_rows)):
         if not rows:
             continue
-        print(f"{title}, fitted model:")
+        print(f"{title}, fitted models:")
         print(rates(rows, fitted(rows)))
         print(f"{title}, srcloc.confidence as shipped:")
-        print(rates(rows, np.array([confidence_of(r) for r in rows])))
+        print(rates(rows, shipped(rows)))
 
 
 if __name__ == "__main__":

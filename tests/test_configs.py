@@ -27,6 +27,8 @@ LOCALIZE_BAD = [
     ("match_refine", 1),
     ("match_threshold_px", -4.0),
     ("match_subcell", None),
+    ("match_projected", 1),
+    ("match_projected", "rescue"),
     ("bf16", 1),
     ("seed", -1),
     ("seed", True),
@@ -44,6 +46,8 @@ def test_localize_config_names_each_bad_field(name, value):
 def test_localize_config_defaults_and_edges_are_valid():
     LocalizeConfig().validate()
     LocalizeConfig(max_pixels=None, refine_iters=0, num_threads=1, seed=np.int64(3)).validate()
+    for projected in (None, False, True):
+        LocalizeConfig(match_projected=projected).validate()
 
 
 @pytest.mark.parametrize(

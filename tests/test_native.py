@@ -23,6 +23,7 @@ import numpy as np
 import pytest
 
 import srcloc  # noqa: F401  (sets OMP_WAIT_POLICY before torch loads)
+from srcloc.confidence import SPREAD_BLOCKS
 from srcloc.errors import ModelFileError
 from srcloc.evaluation import pose_errors_cm_deg
 from srcloc.export import (
@@ -123,13 +124,19 @@ def test_the_graphs_compute_what_the_modules_do(native):
     np.testing.assert_allclose(prob, prob_BHW[0].numpy().ravel(), atol=1e-4)
 
 
-@pytest.mark.parametrize("projected", [False, True])
+# The native --projected mode and LocalizeConfig.match_projected.
+PROJECTED_MODES = {"never": False, "always": True, "rescue": None}
+
+
+@pytest.mark.parametrize("projected", list(PROJECTED_MODES))
 def test_native_poses_equal_the_python_float32_path(native, projected):
-    # projected: LocalizeOptions::match_projected (off by default) against LocalizeConfig's.
+    # The rescue runs with min_confidence 0.99 on both sides, so that the match refinement's
+    # confidence falls short of it and the projected match runs, as it would on a hard view.
     frames, model, _, _, _, _ = native
     queries = [f for i, f in enumerate(frames) if i % 5][::10]
-    if projected:
-        queries = queries[:2]
+    if projected != "never":
+        queries = queries[:2]  # the projected match makes each query slower
+    min_confidence = 0.99 if projected == "rescue" else LocalizeConfig().min_confidence
     found = _localize_native(
         native,
         [f.name for f in queries],
@@ -137,21 +144,49 @@ def test_native_poses_equal_the_python_float32_path(native, projected):
         str(native[3] / f"{queries[0].name}.K.txt"),
         "--threads",
         "2",
-        *(["--projected"] if projected else []),
+        "--projected",
+        projected,
+        "--min-confidence",
+        str(min_confidence),
     )
-    cfg = LocalizeConfig(num_threads=2, bf16=False, match_projected=projected)
+    cfg = LocalizeConfig(
+        num_threads=2,
+        bf16=False,
+        match_projected=PROJECTED_MODES[projected],
+        min_confidence=min_confidence,
+    )
+    ran = []
     for frame, rust in zip(queries, found, strict=True):
         np.testing.assert_array_equal(frame.K, queries[0].K)
         python = model.localize(frame.image, frame.K, cfg)
-        assert rust["found"] and python.found, frame.name
+        assert rust["estimated_cam_to_world"] is not None, frame.name
+        assert python.estimated_cam_to_world is not None, frame.name
         apart_cm, apart_deg = pose_errors_cm_deg(
-            np.array(rust["cam_to_world"]), python.cam_to_world
+            np.array(rust["estimated_cam_to_world"]), python.estimated_cam_to_world
         )
         assert apart_cm < PARITY_CM and apart_deg < PARITY_DEG, (frame.name, apart_cm, apart_deg)
         assert abs(rust["confidence"] - python.confidence) < 1e-3, frame.name
-        if projected:
+        assert rust["found"] == python.found, frame.name
+        # The evidence itself, so that parity holds whatever the calibrations weigh.
+        for key, value in python.evidence.items():
+            if key.endswith("_similarity"):
+                tolerance = 1e-3
+            elif key.endswith("_spread"):
+                tolerance = 1.001 / np.prod(SPREAD_BLOCKS)  # one block, where a near tie flips
+            else:
+                tolerance = 0.01 * value  # counts: as many, to a near tie's rounding
+            assert abs(rust["evidence"][key] - value) <= tolerance, (frame.name, key)
+        ran.append(python.evidence["projected_pixels"] > 0)
+        assert (rust["evidence"]["projected_pixels"] > 0) == ran[-1], frame.name
+        if ran[-1]:
             # The inliers are the projected match's: as many, to a near tie's rounding.
             assert abs(rust["n_inliers"] - python.n_inliers) <= 0.01 * python.n_inliers
+    if projected == "never":
+        assert not any(ran), ran
+    elif projected == "always":
+        assert all(ran), ran
+    else:
+        assert any(ran), "the rescue ran on no query"
 
 
 def test_a_query_of_another_size_is_resized_as_python_does(native, tmp_path):

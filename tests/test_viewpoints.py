@@ -143,3 +143,31 @@ def test_the_projected_match_sharpens_poses_off_the_walk(synthetic_mapped):
         assert report.recall(5, 5) == 1.0, projected
         medians[projected] = report.median_t_cm
     assert medians[True] < 0.85 * medians[False], medians
+
+
+def test_the_projected_match_rescues_right_poses_far_from_the_walk(synthetic_mapped):
+    # 0.5 m off the walk and turned 30°, a right pose can keep too few leaf-match inliers
+    # for the match refinement's confidence; the projected match's evidence is what then
+    # accepts it, and it accepts no wrong pose. The rate is issue #18's target.
+    from srcloc.evaluation import pose_errors_cm_deg
+    from srcloc.localize import LocalizeConfig
+
+    _, _, model = synthetic_mapped
+    frames = synthetic.off_path_frames(20, 0, shift_m=0.5, yaw_deg=30.0)
+    accepted_right = {}
+    for projected in (False, None):
+        cfg = LocalizeConfig(num_threads=2, match_projected=projected)
+        right = rescued = 0
+        for f in frames:
+            loc = model.localize(f.image, f.K, cfg)
+            if loc.found:
+                t_cm, r_deg = pose_errors_cm_deg(loc.cam_to_world, f.cam_to_world)
+                assert t_cm <= 5.0 and r_deg <= 5.0, (f.name, projected, t_cm, r_deg)
+                right += 1
+                rescued += loc.evidence["projected_pixels"] > 0
+        accepted_right[projected] = right
+        if projected is None:
+            # The leaf stage is the same in both: what None adds is what it rescued.
+            assert rescued == right - accepted_right[False], (rescued, accepted_right)
+    assert accepted_right[None] >= 0.95 * len(frames), accepted_right
+    assert accepted_right[None] >= accepted_right[False], accepted_right

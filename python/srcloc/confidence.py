@@ -8,8 +8,14 @@ of another place can still give a pose with many RANSAC inliers (a blank frame p
 same leaves everywhere); what it cannot give is many pixels that match their mapping cells
 closely, spread over the image, under one pose.
 
-The coefficients are fitted by ``benches/fit_confidence.py`` on scenes that the checks in
-``tests/test_confidence.py`` never see; docs/design.md §1 "Confidence" says how.
+A view far from every mapping frame can be right and still have few such pixels, because
+its leaves are mostly wrong. The projected match (:attr:`srcloc.localize.LocalizeConfig.
+match_projected`) then gathers, for every pixel, the bank cell the pose itself projects
+there; a right pose finds many that agree with it, a wrong one few. A second logistic model,
+over that stage's evidence (:data:`PROJECTED_FEATURES`), judges the pose it refines.
+
+Both sets of coefficients are fitted by ``benches/fit_confidence.py`` on scenes that the
+checks in ``tests/test_confidence.py`` never see; docs/design.md §1 "Confidence" says how.
 """
 
 from __future__ import annotations
@@ -39,6 +45,20 @@ COEFFICIENTS = {
     "ransac_inlier_fraction": 1.4486,
     "intercept": -6.6409,
 }
+PROJECTED_FEATURES = (
+    "log_projected_inliers",
+    "projected_inlier_fraction",
+    "projected_similarity",
+    "projected_spread",
+)
+# Fitted by benches/fit_confidence.py (a logistic regression over PROJECTED_FEATURES).
+PROJECTED_COEFFICIENTS = {
+    "log_projected_inliers": 0.5683,
+    "projected_inlier_fraction": 3.3718,
+    "projected_similarity": 9.3249,
+    "projected_spread": 3.1621,
+    "intercept": -15.3075,
+}
 # LocalizeConfig.min_confidence's default, chosen on the fit scenes (benches/fit_confidence.py).
 DEFAULT_MIN_CONFIDENCE = 0.5
 
@@ -55,7 +75,9 @@ def evidence(
     """The evidence of one localization, as plain numbers (kept in ``Localization.evidence``).
 
     ``match_similarity``: mean cosine similarity of the match-refinement inliers to their
-    bank cells (0 without a refinement); ``inliers_HW``: the final inliers on the 1/8 grid.
+    bank cells (0 without a refinement); ``inliers_HW``: its inliers (the RANSAC's without
+    one) on the 1/8 grid. The projected match's keys are 0 until
+    :func:`projected_evidence` fills them.
     """
     return {
         "ransac_inliers": int(ransac_inliers),
@@ -64,6 +86,23 @@ def evidence(
         "match_pixels": int(match_pixels),
         "match_similarity": float(match_similarity),
         "inlier_spread": spread(inliers_HW),
+        **projected_evidence(
+            inliers=0, pixels=0, similarity=0.0, inliers_HW=np.zeros((0, 0), dtype=bool)
+        ),
+    }
+
+
+def projected_evidence(
+    *, inliers: int, pixels: int, similarity: float, inliers_HW: np.ndarray
+) -> dict[str, float]:
+    """The projected match's evidence: its refinement's inliers among the ``pixels`` it
+    matched, their mean cosine similarity to their bank cells, and the spread of its
+    ``inliers_HW`` on the 1/8 grid."""
+    return {
+        "projected_inliers": int(inliers),
+        "projected_pixels": int(pixels),
+        "projected_similarity": float(similarity),
+        "projected_spread": spread(inliers_HW),
     }
 
 
@@ -92,11 +131,36 @@ def feature_vector(ev: dict) -> np.ndarray:
     )
 
 
-def confidence_of(ev: dict) -> float:
-    """Probability in [0, 1] that the pose behind evidence ``ev`` is within 5 cm / 5°."""
-    weights = np.array([COEFFICIENTS[name] for name in FEATURES])
-    z = float(feature_vector(ev) @ weights) + COEFFICIENTS["intercept"]
+def projected_feature_vector(ev: dict) -> np.ndarray:
+    """PROJECTED_FEATURES of an evidence dict, in order."""
+    return np.array(
+        [
+            math.log1p(ev["projected_inliers"]),
+            ev["projected_inliers"] / max(ev["projected_pixels"], 1),
+            ev["projected_similarity"],
+            ev["projected_spread"],
+        ]
+    )
+
+
+def _logistic(x: np.ndarray, names: tuple[str, ...], coefficients: dict) -> float:
+    weights = np.array([coefficients[name] for name in names])
+    z = float(x @ weights) + coefficients["intercept"]
     return 1.0 / (1.0 + math.exp(-z)) if z > -700 else 0.0
+
+
+def confidence_of(ev: dict) -> float:
+    """Probability in [0, 1] that the pose behind evidence ``ev`` is within 5 cm / 5°,
+    judged by the match refinement (before any projected match)."""
+    return _logistic(feature_vector(ev), FEATURES, COEFFICIENTS)
+
+
+def projected_confidence_of(ev: dict) -> float:
+    """The same probability for the pose the projected match refined, judged by that
+    stage's evidence (0 where it did not run)."""
+    if ev["projected_pixels"] == 0:
+        return 0.0
+    return _logistic(projected_feature_vector(ev), PROJECTED_FEATURES, PROJECTED_COEFFICIENTS)
 
 
 def unrelated_images(height: int = 480, width: int = 640, seed: int = 0) -> list[np.ndarray]:

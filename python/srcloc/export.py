@@ -15,8 +15,9 @@ without Python or torch:
   ``bank_leaf_starts`` ``(n_leaves + 1,)`` int64 (:class:`srcloc.matching.DescriptorBank`);
 - ``manifest.json``: magic, ``format_version``, the srcloc version, the ONNX opset, the
   working ``image_size`` ``[H, W]`` px, the extractor's name and weights digest, the
-  confidence calibration (:mod:`srcloc.confidence`), and the byte size and SHA-256 of every
-  other file.
+  confidence calibrations (:mod:`srcloc.confidence`: ``confidence`` of the match
+  refinement, ``projected_confidence`` of the projected match, from format 2 on), and the
+  byte size and SHA-256 of every other file.
 
 The folder is written beside the target and renamed over it. :func:`read_export` (and the
 Rust ``Localizer::open``) fails with one line on a missing, foreign, newer, truncated or
@@ -41,7 +42,8 @@ import numpy as np
 
 from srcloc.errors import InputError, ModelFileError
 
-EXPORT_FORMAT_VERSION = 1
+# 2: the projected match's calibration, `projected_confidence`.
+EXPORT_FORMAT_VERSION = 2
 EXPORT_MAGIC = "srcloc-native-export"
 MANIFEST = "manifest.json"
 # 18: the first opset whose Resize has `antialias` (the extractor's half-size input).
@@ -150,7 +152,13 @@ def export_model(model, output: str | os.PathLike) -> dict[str, Any]:
     import torch
 
     import srcloc
-    from srcloc.confidence import COEFFICIENTS, FEATURES, SPREAD_BLOCKS
+    from srcloc.confidence import (
+        COEFFICIENTS,
+        FEATURES,
+        PROJECTED_COEFFICIENTS,
+        PROJECTED_FEATURES,
+        SPREAD_BLOCKS,
+    )
 
     target = Path(output)
     if target.exists() and not (target.is_dir() and (target / MANIFEST).is_file()):
@@ -214,6 +222,10 @@ def export_model(model, output: str | os.PathLike) -> dict[str, Any]:
                 "features": list(FEATURES),
                 "coefficients": dict(COEFFICIENTS),
                 "spread_blocks": list(SPREAD_BLOCKS),
+            },
+            "projected_confidence": {
+                "features": list(PROJECTED_FEATURES),
+                "coefficients": dict(PROJECTED_COEFFICIENTS),
             },
             "files": {
                 name: {"bytes": (tmp / name).stat().st_size, "sha256": _sha256(tmp / name)}

@@ -8,7 +8,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from srcloc.confidence import DEFAULT_MIN_CONFIDENCE, confidence_of, evidence
+from srcloc.confidence import (
+    DEFAULT_MIN_CONFIDENCE,
+    confidence_of,
+    evidence,
+    projected_confidence_of,
+    projected_evidence,
+)
 from srcloc.errors import InputError
 from srcloc.pnp import RANSAC_DEFAULTS
 
@@ -31,17 +37,22 @@ class LocalizeConfig:
     (:func:`srcloc.matching.subcell_shift_cells`), which is what makes a gate tighter than
     the 8 px grid pay.
 
-    ``match_projected``: then match every grid pixel once more, whatever its leaf, to the
-    most similar bank cell whose point the refined pose projects within
-    ``projected_radius_cells`` cells of it and that no nearer bank point hides
+    ``match_projected``: match every grid pixel once more, whatever its leaf, to the most
+    similar bank cell whose point the refined pose projects within ``projected_radius_cells``
+    cells of it and that no nearer bank point hides
     (:meth:`srcloc.matching.DescriptorBank.projected_cells`), and refine on those matches
     with inliers within ``projected_threshold_px`` (px). It recovers the pixels whose leaf
-    was wrong, the common case on views far from the mapping frames; it is off by default
+    was wrong, the common case on views far from the mapping frames, and its evidence judges
+    the pose it refines (:func:`srcloc.confidence.projected_confidence_of`); the
+    :attr:`Localization.confidence` is then the larger of the two stages'. None (the
+    default) runs it only to rescue a pose whose match-refinement confidence is below
+    ``min_confidence``; True on every pose; False never. It is not on every pose by default
     because it costs a second search and refinement and did not help on every scene
-    (docs/measurements.md, "New viewpoints"). ``seed`` makes the
-    RANSAC deterministic; ``num_threads`` (None: torch's
-    and rayon's defaults) applies to this query only. The measurements behind ``max_pixels``
-    and ``match_threshold_px`` are in ``docs/measurements.md`` ("Localization").
+    (docs/measurements.md, "New viewpoints").
+
+    ``seed`` makes the RANSAC deterministic; ``num_threads`` (None: torch's and rayon's
+    defaults) applies to this query only. The measurements behind ``max_pixels`` and
+    ``match_threshold_px`` are in ``docs/measurements.md`` ("Localization").
 
     ``bf16``: run the classifier with bf16 weights, channels-last
     (:meth:`srcloc.models.classifier.HierarchicalClassifier.fast_copy`); False runs it in
@@ -62,7 +73,7 @@ class LocalizeConfig:
     match_refine: bool = True
     match_threshold_px: float = 4.0
     match_subcell: bool = True
-    match_projected: bool = False
+    match_projected: bool | None = None
     projected_radius_cells: int = 1
     projected_threshold_px: float = 2.0
     bf16: bool | None = None
@@ -98,8 +109,13 @@ class LocalizeConfig:
             "projected_radius_cells",
             "an int in [0, 4]",
         )
-        for name in ("match_refine", "match_subcell", "match_projected"):
+        for name in ("match_refine", "match_subcell"):
             need(isinstance(getattr(self, name), bool), name, "True or False")
+        need(
+            self.match_projected is None or isinstance(self.match_projected, bool),
+            "match_projected",
+            "True, False or None",
+        )
         need(self.bf16 is None or isinstance(self.bf16, bool), "bf16", "True, False or None")
         need(
             number(self.min_confidence) and 0.0 <= self.min_confidence <= 1.0,
@@ -278,8 +294,21 @@ class Localizer:
                     self.bank.descriptors_of(rows[matched_inliers]),
                 )
         # The confidence is calibrated on the evidence up to here (docs/design.md §1 step 6).
-        evidence_inliers = inliers.copy()
-        if cfg.match_projected and self.bank is not None and cam_from_world is not None:
+        t_evidence = time.perf_counter()
+        ev = evidence(
+            ransac_inliers=estimate.n_inliers if cam_from_world is not None else 0,
+            ransac_pixels=len(keep),
+            match_inliers=match_inliers,
+            match_pixels=match_pixels,
+            match_similarity=0.0 if inlier_pairs is None else _mean_similarity(*inlier_pairs),
+            inliers_HW=inliers.reshape(grid_hw),
+        )
+        confidence = confidence_of(ev) if cam_from_world is not None else 0.0
+        confidence_s = time.perf_counter() - t_evidence
+        projected = (
+            confidence < cfg.min_confidence if cfg.match_projected is None else cfg.match_projected
+        )
+        if projected and self.bank is not None and cam_from_world is not None:
             best = self.bank.projected_cells(
                 features, K, cam_from_world, cfg.projected_radius_cells
             )
@@ -288,28 +317,31 @@ class Localizer:
                 features, K, cam_from_world, cells, best[cells], cfg.projected_threshold_px, cfg
             )
             if refined is not None:
-                cam_from_world, cells, _, matched_inliers = refined
+                cam_from_world, cells, rows, matched_inliers = refined
                 inliers[:] = False
                 inliers[cells] = matched_inliers
+                t_evidence = time.perf_counter()
+                ev |= projected_evidence(
+                    inliers=int(matched_inliers.sum()),
+                    pixels=len(cells),
+                    similarity=_mean_similarity(
+                        query_CM[:, torch.from_numpy(cells[matched_inliers])],
+                        self.bank.descriptors_of(rows[matched_inliers]),
+                    ),
+                    inliers_HW=inliers.reshape(grid_hw),
+                )
+                confidence = max(confidence, projected_confidence_of(ev))
+                confidence_s += time.perf_counter() - t_evidence
         t4 = time.perf_counter()
         estimated = None if cam_from_world is None else np.linalg.inv(cam_from_world)
-        ev = evidence(
-            ransac_inliers=estimate.n_inliers if estimated is not None else 0,
-            ransac_pixels=len(keep),
-            match_inliers=match_inliers,
-            match_pixels=match_pixels,
-            match_similarity=0.0 if inlier_pairs is None else _mean_similarity(*inlier_pairs),
-            inliers_HW=evidence_inliers.reshape(grid_hw),
-        )
-        confidence = confidence_of(ev) if estimated is not None else 0.0
         accepted = estimated is not None and confidence >= cfg.min_confidence
         t5 = time.perf_counter()
         timings = {
             "extractor": extractor_ms,
             "classifier": 1e3 * (t2 - t1),
             "ransac": 1e3 * (t3 - t2),
-            "match": 1e3 * (t4 - t3),
-            "confidence": 1e3 * (t5 - t4),
+            "match": 1e3 * (t4 - t3 - confidence_s),
+            "confidence": 1e3 * (t5 - t4 + confidence_s),
             "total": extractor_ms + 1e3 * (time.perf_counter() - t1),
         }
         return Localization(

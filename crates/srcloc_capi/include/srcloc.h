@@ -8,10 +8,21 @@
 
 // Version of this C ABI (the header's macro; [`srcloc_capi_version`] returns the
 // library's).
-#define SRCLOC_CAPI_VERSION 3
+#define SRCLOC_CAPI_VERSION 4
 
 // Most levels a [`SrclocBuildOptions`] can describe.
 #define SRCLOC_MAX_LEVELS 8
+
+// `SrclocLocalizeOptions.match_projected`: never run the projected match (Python's
+// `match_projected=False`).
+#define SRCLOC_PROJECTED_NEVER 0
+
+// `match_projected`: run it on every pose (Python's `True`).
+#define SRCLOC_PROJECTED_ALWAYS 1
+
+// `match_projected`: run it only to rescue a pose whose match-refinement confidence is
+// below `min_confidence` (Python's `None`, the default).
+#define SRCLOC_PROJECTED_RESCUE 2
 
 // A pose estimate (opaque). Read it with the `srcloc_estimate_*` functions, free it with
 // [`srcloc_estimate_free`].
@@ -57,8 +68,10 @@ typedef struct {
   int32_t match_subcell;
   // τ in pixels of the match refinement.
   double match_threshold_px;
-  // 1: match every grid pixel again to the bank cells the refined pose projects near
-  // it, and refine on those; 0: do not.
+  // When to match every grid pixel again to the bank cells the refined pose projects
+  // near it, and refine on those (the confidence is then the larger of the two
+  // stages'): [`SRCLOC_PROJECTED_NEVER`] (0), [`SRCLOC_PROJECTED_ALWAYS`] (1) or
+  // [`SRCLOC_PROJECTED_RESCUE`] (2, the default).
   int32_t match_projected;
   // Query cells searched around where a bank point lands: ±this many (0 to 4).
   size_t projected_radius_cells;
@@ -100,13 +113,22 @@ typedef struct {
   double match_similarity;
   // See `ransac_inliers`.
   double inlier_spread;
+  // See `ransac_inliers`; this and the next three are 0 where the projected match did
+  // not run or found no pose.
+  size_t projected_inliers;
+  // See `ransac_inliers`.
+  size_t projected_pixels;
+  // See `ransac_inliers`.
+  double projected_similarity;
+  // See `ransac_inliers`.
+  double projected_spread;
   // Milliseconds per stage (`srcloc_native::Timings`): resize and extractor.
   double extractor_ms;
   // Classifier decoding.
   double classifier_ms;
   // Pixel selection and RANSAC.
   double ransac_ms;
-  // Descriptor matching, sub-cell step and refinement.
+  // Both match stages: descriptor matching, sub-cell steps and refinements.
   double match_ms;
   // The whole query.
   double total_ms;

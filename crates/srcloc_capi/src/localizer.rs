@@ -5,7 +5,9 @@ use std::ffi::{CStr, c_char};
 use std::path::PathBuf;
 
 use nalgebra::{Matrix3, Matrix4};
-use srcloc_native::{LocalizeOptions, Localizer, NativeError, OpenOptions, RgbImage};
+use srcloc_native::{
+    LocalizeOptions, Localizer, NativeError, OpenOptions, ProjectedMatch, RgbImage,
+};
 
 use crate::ffi::{
     Failure, clear_out, free_handle, guard, hand_out, handle_ref, input, options_or, output,
@@ -41,6 +43,15 @@ pub struct SrclocLocalizerOptions {
     pub onnxruntime_path: *const c_char,
 }
 
+/// `SrclocLocalizeOptions.match_projected`: never run the projected match (Python's
+/// `match_projected=False`).
+pub const SRCLOC_PROJECTED_NEVER: i32 = 0;
+/// `match_projected`: run it on every pose (Python's `True`).
+pub const SRCLOC_PROJECTED_ALWAYS: i32 = 1;
+/// `match_projected`: run it only to rescue a pose whose match-refinement confidence is
+/// below `min_confidence` (Python's `None`, the default).
+pub const SRCLOC_PROJECTED_RESCUE: i32 = 2;
+
 /// Options of [`srcloc_localizer_localize`]; fill with [`srcloc_localize_options_default`].
 /// The fields and defaults are those of `srcloc_native::LocalizeOptions`, i.e. of Python's
 /// `srcloc.localize.LocalizeConfig` (documented there).
@@ -61,8 +72,10 @@ pub struct SrclocLocalizeOptions {
     pub match_subcell: i32,
     /// τ in pixels of the match refinement.
     pub match_threshold_px: f64,
-    /// 1: match every grid pixel again to the bank cells the refined pose projects near
-    /// it, and refine on those; 0: do not.
+    /// When to match every grid pixel again to the bank cells the refined pose projects
+    /// near it, and refine on those (the confidence is then the larger of the two
+    /// stages'): [`SRCLOC_PROJECTED_NEVER`] (0), [`SRCLOC_PROJECTED_ALWAYS`] (1) or
+    /// [`SRCLOC_PROJECTED_RESCUE`] (2, the default).
     pub match_projected: i32,
     /// Query cells searched around where a bank point lands: ±this many (0 to 4).
     pub projected_radius_cells: usize,
@@ -86,7 +99,11 @@ impl From<LocalizeOptions> for SrclocLocalizeOptions {
             match_refine: i32::from(o.match_refine),
             match_subcell: i32::from(o.match_subcell),
             match_threshold_px: o.match_threshold_px,
-            match_projected: i32::from(o.match_projected),
+            match_projected: match o.match_projected {
+                ProjectedMatch::Never => SRCLOC_PROJECTED_NEVER,
+                ProjectedMatch::Always => SRCLOC_PROJECTED_ALWAYS,
+                ProjectedMatch::Rescue => SRCLOC_PROJECTED_RESCUE,
+            },
             projected_radius_cells: o.projected_radius_cells,
             projected_threshold_px: o.projected_threshold_px,
             min_confidence: o.min_confidence,
@@ -114,7 +131,17 @@ impl SrclocLocalizeOptions {
             match_refine: flag(self.match_refine, "match_refine")?,
             match_subcell: flag(self.match_subcell, "match_subcell")?,
             match_threshold_px: self.match_threshold_px,
-            match_projected: flag(self.match_projected, "match_projected")?,
+            match_projected: match self.match_projected {
+                SRCLOC_PROJECTED_NEVER => ProjectedMatch::Never,
+                SRCLOC_PROJECTED_ALWAYS => ProjectedMatch::Always,
+                SRCLOC_PROJECTED_RESCUE => ProjectedMatch::Rescue,
+                other => {
+                    return Err(Failure::invalid(
+                        "match_projected",
+                        format!("must be 0 (never), 1 (always) or 2 (rescue), got {other}"),
+                    ));
+                }
+            },
             projected_radius_cells: self.projected_radius_cells,
             projected_threshold_px: self.projected_threshold_px,
             min_confidence: self.min_confidence,
@@ -154,13 +181,22 @@ pub struct SrclocLocalization {
     pub match_similarity: f64,
     /// See `ransac_inliers`.
     pub inlier_spread: f64,
+    /// See `ransac_inliers`; this and the next three are 0 where the projected match did
+    /// not run or found no pose.
+    pub projected_inliers: usize,
+    /// See `ransac_inliers`.
+    pub projected_pixels: usize,
+    /// See `ransac_inliers`.
+    pub projected_similarity: f64,
+    /// See `ransac_inliers`.
+    pub projected_spread: f64,
     /// Milliseconds per stage (`srcloc_native::Timings`): resize and extractor.
     pub extractor_ms: f64,
     /// Classifier decoding.
     pub classifier_ms: f64,
     /// Pixel selection and RANSAC.
     pub ransac_ms: f64,
-    /// Descriptor matching, sub-cell step and refinement.
+    /// Both match stages: descriptor matching, sub-cell steps and refinements.
     pub match_ms: f64,
     /// The whole query.
     pub total_ms: f64,
@@ -311,6 +347,10 @@ pub unsafe extern "C" fn srcloc_localizer_localize(
             match_pixels: e.match_pixels,
             match_similarity: e.match_similarity,
             inlier_spread: e.inlier_spread,
+            projected_inliers: e.projected_inliers,
+            projected_pixels: e.projected_pixels,
+            projected_similarity: e.projected_similarity,
+            projected_spread: e.projected_spread,
             extractor_ms: t.extractor_ms,
             classifier_ms: t.classifier_ms,
             ransac_ms: t.ransac_ms,
@@ -329,4 +369,42 @@ pub unsafe extern "C" fn srcloc_localizer_localize(
 pub unsafe extern "C" fn srcloc_localizer_free(localizer: *mut SrclocLocalizer) {
     // SAFETY: the caller's contract.
     unsafe { free_handle(localizer) }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn match_projected_round_trips_and_refuses_other_values() {
+        for mode in [
+            ProjectedMatch::Never,
+            ProjectedMatch::Rescue,
+            ProjectedMatch::Always,
+        ] {
+            let native = LocalizeOptions {
+                match_projected: mode,
+                ..LocalizeOptions::default()
+            };
+            assert_eq!(
+                SrclocLocalizeOptions::from(native).to_native().ok(),
+                Some(native)
+            );
+        }
+        let bad = SrclocLocalizeOptions {
+            match_projected: 3,
+            ..LocalizeOptions::default().into()
+        };
+        let Err(failure) = bad.to_native() else {
+            panic!("match_projected 3 was accepted");
+        };
+        assert_eq!(failure.status, SRCLOC_ERR_INVALID_INPUT);
+        assert!(
+            failure
+                .message
+                .starts_with("match_projected: must be 0 (never)"),
+            "{}",
+            failure.message
+        );
+    }
 }

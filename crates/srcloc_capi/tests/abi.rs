@@ -851,4 +851,9 @@ fn localize_options_default_to_the_native_defaults() {
     assert_eq!(options.match_threshold_px, native.match_threshold_px);
     assert_eq!(options.min_confidence, native.min_confidence);
     assert_eq!((options.match_refine, options.match_subcell), (1, 1));
+    assert_eq!(
+        native.match_projected,
+        srcloc_native::ProjectedMatch::Rescue
+    );
+    assert_eq!(options.match_projected, SRCLOC_PROJECTED_RESCUE);
 }

@@ -2,12 +2,16 @@
 //! `{"image", "found", "rejected", "cam_to_world", "estimated_cam_to_world", "confidence",
 //! "n_inliers", "evidence", "timings_ms"}` (poses 4 × 4 row-major, null when absent).
 //!
-//! `localize_images EXPORT --intrinsics K.txt [--threads N] [--warmup N] [--projected]
-//! [--stdin] IMAGE.ppm...` (`K.txt`: the 9 values of K, row-major, whitespace-separated;
-//! `--warmup` localizes the first image N times first, unreported; `--projected` turns on
-//! `LocalizeOptions::match_projected`; `--stdin`: then one image path per
-//! line of stdin, each answered as it arrives, so that a bench can interleave queries). `localize_images --defaults` prints
-//! `LocalizeOptions::default()` as JSON instead.
+//! `localize_images EXPORT --intrinsics K.txt [--threads N] [--warmup N]
+//! [--projected never|rescue|always] [--min-confidence X] [--stdin] IMAGE.ppm...` (`K.txt`:
+//! the 9 values of K, row-major, whitespace-separated; `--warmup` localizes the first image
+//! N times first, unreported; `--projected` sets `LocalizeOptions::match_projected` and
+//! `--min-confidence` its `min_confidence`, both else their defaults; `--stdin`: then one
+//! image path per line of stdin, each answered as it arrives, so that a bench can
+//! interleave queries). The evidence object has the keys of Python's
+//! `Localization.evidence`. `localize_images --defaults` prints `LocalizeOptions::default()`
+//! as JSON instead, as `dataclasses.asdict(LocalizeConfig())` spells it (`match_projected`:
+//! null for rescue, true for always, false for never).
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -15,7 +19,7 @@ use std::process::ExitCode;
 
 use nalgebra::{Matrix3, Matrix4};
 use serde_json::{Value, json};
-use srcloc_native::{LocalizeOptions, Localizer, OpenOptions, RgbImage};
+use srcloc_native::{LocalizeOptions, Localizer, OpenOptions, ProjectedMatch, RgbImage};
 
 fn read_ppm(path: &Path) -> Result<(Vec<u8>, usize, usize), String> {
     let bytes = std::fs::read(path).map_err(|e| format!("{}: {e}", path.display()))?;
@@ -57,6 +61,15 @@ fn pose(m: &Option<Matrix4<f64>>) -> Value {
     })
 }
 
+/// `LocalizeConfig.match_projected` of a mode: None, True or False.
+fn projected_json(mode: ProjectedMatch) -> Value {
+    match mode {
+        ProjectedMatch::Never => json!(false),
+        ProjectedMatch::Rescue => Value::Null,
+        ProjectedMatch::Always => json!(true),
+    }
+}
+
 fn run(args: &[String]) -> Result<(), String> {
     if args.first().map(String::as_str) == Some("--defaults") {
         let d = LocalizeOptions::default();
@@ -64,7 +77,7 @@ fn run(args: &[String]) -> Result<(), String> {
             "hypotheses": d.hypotheses, "threshold_px": d.threshold_px,
             "refine_iters": d.refine_iters, "max_pixels": d.max_pixels,
             "match_refine": d.match_refine, "match_threshold_px": d.match_threshold_px,
-            "match_subcell": d.match_subcell, "match_projected": d.match_projected,
+            "match_subcell": d.match_subcell, "match_projected": projected_json(d.match_projected),
             "projected_radius_cells": d.projected_radius_cells,
             "projected_threshold_px": d.projected_threshold_px,
             "min_confidence": d.min_confidence,
@@ -73,10 +86,12 @@ fn run(args: &[String]) -> Result<(), String> {
         println!("{out}");
         return Ok(());
     }
-    let usage = "usage: localize_images EXPORT --intrinsics K.txt [--threads N] [--warmup N] [--projected] [--stdin] IMAGE.ppm...";
+    let usage = "usage: localize_images EXPORT --intrinsics K.txt [--threads N] [--warmup N] \
+                 [--projected never|rescue|always] [--min-confidence X] [--stdin] IMAGE.ppm...";
     let (mut export, mut k_path, mut threads, mut warmup, mut images) =
         (None, None, None, 0, Vec::new());
-    let (mut from_stdin, mut projected) = (false, false);
+    let mut from_stdin = false;
+    let mut options = LocalizeOptions::default();
     let mut it = args.iter();
     while let Some(arg) = it.next() {
         let mut value = || it.next().ok_or_else(|| format!("{arg}: needs a value"));
@@ -95,7 +110,23 @@ fn run(args: &[String]) -> Result<(), String> {
                     .map_err(|e| format!("--warmup: {e}"))?
             }
             "--stdin" => from_stdin = true,
-            "--projected" => projected = true,
+            "--projected" => {
+                options.match_projected = match value()?.as_str() {
+                    "never" => ProjectedMatch::Never,
+                    "rescue" => ProjectedMatch::Rescue,
+                    "always" => ProjectedMatch::Always,
+                    other => {
+                        return Err(format!(
+                            "--projected: {other:?} is not never, rescue or always"
+                        ));
+                    }
+                }
+            }
+            "--min-confidence" => {
+                options.min_confidence = value()?
+                    .parse::<f64>()
+                    .map_err(|e| format!("--min-confidence: {e}"))?
+            }
             _ if export.is_none() => export = Some(PathBuf::from(arg)),
             _ => images.push(PathBuf::from(arg)),
         }
@@ -121,11 +152,7 @@ fn run(args: &[String]) -> Result<(), String> {
         onnxruntime_path: None,
     };
     let localizer = Localizer::open_with(&export, &open).map_err(|e| e.to_string())?;
-    let options = LocalizeOptions {
-        num_threads: threads,
-        match_projected: projected,
-        ..LocalizeOptions::default()
-    };
+    options.num_threads = threads;
     let stdin_images = std::io::stdin()
         .lines()
         .take_while(|_| from_stdin)
@@ -156,6 +183,10 @@ fn run(args: &[String]) -> Result<(), String> {
                 "ransac_inliers": e.ransac_inliers, "ransac_pixels": e.ransac_pixels,
                 "match_inliers": e.match_inliers, "match_pixels": e.match_pixels,
                 "match_similarity": e.match_similarity, "inlier_spread": e.inlier_spread,
+                "projected_inliers": e.projected_inliers,
+                "projected_pixels": e.projected_pixels,
+                "projected_similarity": e.projected_similarity,
+                "projected_spread": e.projected_spread,
             },
             "timings_ms": {
                 "extractor": t.extractor_ms, "classifier": t.classifier_ms,

@@ -9,9 +9,12 @@ use serde::Deserialize;
 use sha2::{Digest, Sha256};
 
 use crate::NativeError;
+use crate::confidence::{FEATURES, PROJECTED_FEATURES};
 
-/// The export format this crate reads (`srcloc.export.EXPORT_FORMAT_VERSION`).
-pub const EXPORT_FORMAT_VERSION: u32 = 1;
+/// The newest export format this crate reads (`srcloc.export.EXPORT_FORMAT_VERSION`); it
+/// reads every older one too. 2 added the projected match's calibration,
+/// `projected_confidence`.
+pub const EXPORT_FORMAT_VERSION: u32 = 2;
 /// `manifest.json`'s `magic`.
 pub const EXPORT_MAGIC: &str = "srcloc-native-export";
 const MANIFEST: &str = "manifest.json";
@@ -40,6 +43,17 @@ pub struct Calibration {
     pub spread_blocks: [usize; 2],
 }
 
+/// The projected match's calibration (`srcloc.confidence.PROJECTED_FEATURES` and
+/// `PROJECTED_COEFFICIENTS`): a logistic model over that stage's evidence, whose spread is
+/// over the [`Calibration`]'s `spread_blocks`.
+#[derive(Debug, Clone, Deserialize)]
+pub struct ProjectedCalibration {
+    /// The feature names, in `srcloc.confidence.PROJECTED_FEATURES` order.
+    pub features: Vec<String>,
+    /// One weight per feature, and `intercept`.
+    pub coefficients: BTreeMap<String, f64>,
+}
+
 #[derive(Debug, Deserialize)]
 struct Manifest {
     magic: String,
@@ -49,6 +63,8 @@ struct Manifest {
     channels: usize,
     arrays: BTreeMap<String, ArrayEntry>,
     confidence: Calibration,
+    // Absent before format 2.
+    projected_confidence: Option<ProjectedCalibration>,
     files: BTreeMap<String, FileEntry>,
 }
 
@@ -72,8 +88,11 @@ pub struct Export {
     pub image_size: [usize; 2],
     /// Descriptor channels C.
     pub channels: usize,
-    /// The confidence calibration.
+    /// The confidence calibration of the match refinement.
     pub calibration: Calibration,
+    /// The projected match's calibration; `None` in a format-1 export, whose projected
+    /// match can then rescue no pose (its confidence is 0).
+    pub projected_calibration: Option<ProjectedCalibration>,
     /// `(n_leaves, q, 3)` candidate world points per leaf, NaN-padded.
     pub leaf_candidates: Array<f64>,
     /// The descriptor bank, when the model has one.
@@ -159,6 +178,12 @@ impl Export {
             .map_err(|e| bad(format!("incomplete or inconsistent export ({e})")))?;
         debug_assert_eq!(manifest.magic, EXPORT_MAGIC);
         debug_assert!(manifest.format_version <= EXPORT_FORMAT_VERSION);
+        if manifest.format_version >= 2 && manifest.projected_confidence.is_none() {
+            return Err(bad(format!(
+                "projected_confidence is missing (format version {})",
+                manifest.format_version
+            )));
+        }
         let mut files = BTreeMap::new();
         for (name, entry) in &manifest.files {
             files.insert(name.clone(), verified_file(path, name, entry)?);
@@ -174,6 +199,7 @@ impl Export {
             image_size: manifest.image_size,
             channels: manifest.channels,
             calibration: manifest.confidence,
+            projected_calibration: manifest.projected_confidence,
             leaf_candidates: Array {
                 shape: vec![],
                 data: vec![],
@@ -225,18 +251,35 @@ impl Export {
 
     fn check_calibration(&self) -> Result<(), NativeError> {
         let c = &self.calibration;
-        for name in c.features.iter().map(String::as_str).chain(["intercept"]) {
-            if !c.coefficients.contains_key(name) {
-                return Err(self.bad(format!("confidence: no coefficient for {name}")));
-            }
-        }
-        for name in &c.features {
-            if !crate::confidence::FEATURES.contains(&name.as_str()) {
-                return Err(self.bad(format!("confidence: unknown feature {name}")));
-            }
-        }
+        self.check_logistic("confidence", &c.features, &c.coefficients, &FEATURES)?;
         if c.spread_blocks.contains(&0) {
             return Err(self.bad("confidence: spread_blocks must be positive".into()));
+        }
+        if let Some(p) = &self.projected_calibration {
+            let known = &PROJECTED_FEATURES;
+            self.check_logistic("projected_confidence", &p.features, &p.coefficients, known)?;
+        }
+        Ok(())
+    }
+
+    /// The manifest's `block` weighs only `known` features, each with a coefficient, and has
+    /// an intercept.
+    fn check_logistic(
+        &self,
+        block: &str,
+        features: &[String],
+        coefficients: &BTreeMap<String, f64>,
+        known: &[&str],
+    ) -> Result<(), NativeError> {
+        for name in features.iter().map(String::as_str).chain(["intercept"]) {
+            if !coefficients.contains_key(name) {
+                return Err(self.bad(format!("{block}: no coefficient for {name}")));
+            }
+        }
+        for name in features {
+            if !known.contains(&name.as_str()) {
+                return Err(self.bad(format!("{block}: unknown feature {name}")));
+            }
         }
         Ok(())
     }

@@ -20,9 +20,11 @@
 //! ([`resize`]), the extractor and the level-by-level classifier decoding (ONNX Runtime),
 //! the `max_pixels` most confident grid pixels, `ransac_core`'s one-to-many RANSAC, the
 //! descriptor match of each pixel in its leaf (`descriptor_bank`) with the sub-cell step
-//! ([`subcell`]) and the refinement on those matches, the match of every pixel to the bank
-//! cells the pose projects near it and the refinement on those, then the calibrated confidence
-//! ([`confidence`]) and the `min_confidence` rejection. Poses: `cam_from_world` maps world
+//! ([`subcell`]) and the refinement on those matches, its calibrated confidence
+//! ([`confidence`]), the match of every pixel to the bank cells the pose projects near it and
+//! the refinement on those ([`ProjectedMatch`]: by default only to rescue a pose below
+//! `min_confidence`) with that stage's confidence, the larger of the two kept, and the
+//! `min_confidence` rejection. Poses: `cam_from_world` maps world
 //! to camera (`x ≃ K (R X + t)`); a [`Localization`] reports `cam_to_world`, its inverse,
 //! as Python does.
 //!
@@ -39,7 +41,7 @@ pub mod subcell;
 
 use std::path::{Path, PathBuf};
 use std::sync::{Mutex, OnceLock};
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use descriptor_bank::{LeafBank, PosedCamera, ProjectedOptions, QueryGrid, best_projected_cells};
 use nalgebra::{Isometry3, Matrix3, Matrix4};
@@ -67,6 +69,20 @@ pub struct OpenOptions {
     pub onnxruntime_path: Option<PathBuf>,
 }
 
+/// When the projected match runs (`LocalizeConfig.match_projected`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum ProjectedMatch {
+    /// Never (Python's `False`).
+    Never,
+    /// Only to rescue a pose whose match-refinement confidence is below
+    /// [`LocalizeOptions::min_confidence`] (Python's `None`, the default). An export
+    /// without a projected calibration (format 1) can rescue none, so it never runs there.
+    #[default]
+    Rescue,
+    /// On every pose (Python's `True`).
+    Always,
+}
+
 /// Options of one query: those of `srcloc.localize.LocalizeConfig`, with its defaults
 /// (`bf16` has no counterpart: the exported classifier is float32).
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -85,9 +101,10 @@ pub struct LocalizeOptions {
     pub match_threshold_px: f64,
     /// Move each matched pixel to the sub-cell peak of its similarity first.
     pub match_subcell: bool,
-    /// Match every grid pixel again to the bank cells the refined pose projects near it,
-    /// whatever its leaf, and refine on those matches.
-    pub match_projected: bool,
+    /// When to match every grid pixel again to the bank cells the refined pose projects
+    /// near it, whatever its leaf, and refine on those matches; the confidence is then the
+    /// larger of the two stages'.
+    pub match_projected: ProjectedMatch,
     /// Query cells searched around where a bank point lands: ±this many (0..=4).
     pub projected_radius_cells: usize,
     /// τ in pixels of the projected refinement.
@@ -111,7 +128,7 @@ impl Default for LocalizeOptions {
             match_refine: true,
             match_threshold_px: 4.0,
             match_subcell: true,
-            match_projected: false,
+            match_projected: ProjectedMatch::Rescue,
             projected_radius_cells: 1,
             projected_threshold_px: 2.0,
             min_confidence: 0.5,
@@ -211,9 +228,9 @@ pub struct Timings {
     pub classifier_ms: f64,
     /// Pixel selection and RANSAC.
     pub ransac_ms: f64,
-    /// Descriptor matching, sub-cell step and refinement.
+    /// Both match stages: descriptor matching, sub-cell steps and refinements.
     pub match_ms: f64,
-    /// Evidence and confidence.
+    /// Evidence and confidence of both stages, and the rejection.
     pub confidence_ms: f64,
     /// The whole query.
     pub total_ms: f64,
@@ -382,6 +399,19 @@ impl Grid<'_> {
     }
 }
 
+/// The `(cells.len(), C)` descriptors of grid `cells`, row-major, from the `(C, H/8 · W/8)`
+/// `features`.
+fn cell_descriptors(features: &[f32], c: usize, cells: &[usize]) -> Vec<f32> {
+    let hw = features.len() / c;
+    let mut out = vec![0f32; cells.len() * c];
+    for (row, &cell) in out.chunks_exact_mut(c).zip(cells) {
+        for (ch, v) in row.iter_mut().enumerate() {
+            *v = features[ch * hw + cell];
+        }
+    }
+    out
+}
+
 /// The grid's inliers are the refinement's: `cells[j]` is one where match `j` is.
 fn mark_inliers(inliers: &mut [bool], cells: &[usize], refined_inliers: &[bool]) {
     inliers.iter_mut().for_each(|v| *v = false);
@@ -492,23 +522,22 @@ impl Localizer {
         for (&i, &inlier) in keep.iter().zip(&estimate.inliers) {
             inliers[i] = inlier;
         }
-        let (mut match_pixels, mut match_inliers, mut match_similarity) = (0, 0, 0.0);
         let hw = gh * gw;
         let grid = Grid {
             features: &features,
             dims: [c, gh, gw],
             k: &k,
         };
+        let calibration = &self.export.calibration;
+        // Time spent on the evidence and the confidence within and between the match stages,
+        // reported as `confidence_ms` rather than `match_ms`.
+        let mut evidence_time = Duration::ZERO;
+        let (mut match_pixels, mut match_inliers, mut match_similarity) = (0, 0, 0.0);
         if let (true, Some(bank), Some(pose)) =
             (options.match_refine, &self.export.bank, cam_from_world)
         {
             // Every pixel with a leaf: a wrong leaf gives a far match, which the gate drops.
-            let mut query = vec![0f32; valid.len() * c];
-            for (row, &cell) in query.chunks_exact_mut(c).zip(&valid) {
-                for (ch, v) in row.iter_mut().enumerate() {
-                    *v = features[ch * hw + cell];
-                }
-            }
+            let query = cell_descriptors(&features, c, &valid);
             let leaves: Vec<i64> = valid.iter().map(|&i| leaf[i]).collect();
             let best =
                 LeafBank::new(&bank.rows_mc, &bank.leaf_starts, c)?.best_cells(&query, &leaves)?;
@@ -527,6 +556,7 @@ impl Localizer {
                 mark_inliers(&mut inliers, &cells, &refined_inliers);
                 match_pixels = cells.len();
                 match_inliers = refined_inliers.iter().filter(|v| **v).count();
+                let started = Instant::now();
                 let inlier_of = |j: &usize| refined_inliers[*j];
                 match_similarity = mean_similarity(
                     &query,
@@ -535,13 +565,37 @@ impl Localizer {
                     (0..matched.len()).filter(inlier_of).map(|j| matched[j].0),
                     (0..matched.len()).filter(inlier_of).map(|j| rows[j]),
                 );
+                evidence_time += started.elapsed();
             }
         }
-        // The confidence is calibrated on the evidence up to here (docs/design.md §1 step 6).
-        let evidence_inliers = inliers.clone();
-        if let (true, Some(bank), Some(pose)) =
-            (options.match_projected, &self.export.bank, cam_from_world)
-        {
+        // The match refinement's confidence is calibrated on the evidence up to here
+        // (docs/design.md §1 step 6); the projected match, if it runs, adds its own.
+        let started = Instant::now();
+        let found = cam_from_world.is_some();
+        let mut evidence = Evidence {
+            ransac_inliers: if found { estimate.n_inliers } else { 0 },
+            ransac_pixels: keep.len(),
+            match_inliers,
+            match_pixels,
+            match_similarity,
+            inlier_spread: confidence::spread(&inliers, gh, gw, calibration.spread_blocks),
+            ..Evidence::default()
+        };
+        let mut confidence = if found {
+            confidence::confidence(calibration, &evidence)
+        } else {
+            0.0
+        };
+        evidence_time += started.elapsed();
+        let projected_calibration = self.export.projected_calibration.as_ref();
+        let run_projected = match options.match_projected {
+            ProjectedMatch::Never => false,
+            ProjectedMatch::Rescue => {
+                projected_calibration.is_some() && confidence < options.min_confidence
+            }
+            ProjectedMatch::Always => true,
+        };
+        if let (true, Some(bank), Some(pose)) = (run_projected, &self.export.bank, cam_from_world) {
             // Each cell's descriptor in the bank's basis (`DescriptorBank._rows_MK`).
             let kb = bank.basis_ck.len() / c;
             let mut query_hwk = vec![0f32; hw * kb];
@@ -587,32 +641,36 @@ impl Localizer {
             {
                 cam_from_world = Some(refined_pose);
                 mark_inliers(&mut inliers, &cells, &refined_inliers);
+                let started = Instant::now();
+                let (inlier_cells, inlier_rows): (Vec<usize>, Vec<usize>) = (0..cells.len())
+                    .filter(|&j| refined_inliers[j])
+                    .map(|j| (cells[j], rows[j]))
+                    .unzip();
+                evidence.projected_inliers = inlier_cells.len();
+                evidence.projected_pixels = cells.len();
+                evidence.projected_similarity = mean_similarity(
+                    &cell_descriptors(&features, c, &inlier_cells),
+                    &bank.rows_mc,
+                    c,
+                    0..inlier_cells.len(),
+                    inlier_rows.into_iter(),
+                );
+                evidence.projected_spread =
+                    confidence::spread(&inliers, gh, gw, calibration.spread_blocks);
+                if let Some(calibration) = projected_calibration {
+                    let projected_confidence =
+                        confidence::projected_confidence(calibration, &evidence);
+                    confidence = confidence.max(projected_confidence);
+                }
+                evidence_time += started.elapsed();
             }
         }
         let t4 = Instant::now();
-        let found = cam_from_world.is_some();
-        let evidence = Evidence {
-            ransac_inliers: if found { estimate.n_inliers } else { 0 },
-            ransac_pixels: keep.len(),
-            match_inliers,
-            match_pixels,
-            match_similarity,
-            inlier_spread: confidence::spread(
-                &evidence_inliers,
-                gh,
-                gw,
-                self.export.calibration.spread_blocks,
-            ),
-        };
-        let confidence = if found {
-            confidence::confidence(&self.export.calibration, &evidence)
-        } else {
-            0.0
-        };
         let estimated = cam_from_world.as_ref().map(inverse);
         let accepted = found && confidence >= options.min_confidence;
         let t5 = Instant::now();
         let ms = |a: Instant, b: Instant| 1e3 * (b - a).as_secs_f64();
+        let evidence_ms = 1e3 * evidence_time.as_secs_f64();
         Ok(Localization {
             cam_to_world: if accepted { estimated } else { None },
             estimated_cam_to_world: estimated,
@@ -625,8 +683,8 @@ impl Localizer {
                 extractor_ms: ms(t0, t1),
                 classifier_ms: ms(t1, t2),
                 ransac_ms: ms(t2, t3),
-                match_ms: ms(t3, t4),
-                confidence_ms: ms(t4, t5),
+                match_ms: ms(t3, t4) - evidence_ms,
+                confidence_ms: ms(t4, t5) + evidence_ms,
                 total_ms: ms(t0, t5),
             },
         })

@@ -49,7 +49,7 @@ fn write_export(dir: &Path) -> Value {
     let array = |file: &str, dtype: &str, shape: Value| json!({"file": file, "dtype": dtype, "shape": shape});
     let manifest = json!({
         "magic": "srcloc-native-export",
-        "format_version": 1,
+        "format_version": 2,
         "srcloc_version": "0.1.0",
         "onnx_opset": 18,
         "image_size": [32, 48],
@@ -66,6 +66,10 @@ fn write_export(dir: &Path) -> Value {
             "features": ["log_match_inliers", "inlier_spread"],
             "coefficients": {"log_match_inliers": 0.5, "inlier_spread": 1.0, "intercept": -2.0},
             "spread_blocks": [6, 8],
+        },
+        "projected_confidence": {
+            "features": ["log_projected_inliers", "projected_spread"],
+            "coefficients": {"log_projected_inliers": 0.7, "projected_spread": 2.0, "intercept": -3.0},
         },
         "files": entries,
     });
@@ -96,6 +100,74 @@ fn a_well_formed_export_opens_with_its_bank_decoded() {
     assert_eq!(bank.rows_mc, [1.0, 0.0, 0.0, 1.0, s, s]);
     assert_eq!(bank.points_m3[1], [f64::from(0.1f32), 0.0, 1.0]);
     assert_eq!(export.network("classifier.onnx"), b"nor this");
+    let projected = export.projected_calibration.as_ref().unwrap();
+    assert_eq!(
+        projected.features,
+        ["log_projected_inliers", "projected_spread"]
+    );
+    assert_eq!(projected.coefficients["intercept"], -3.0);
+}
+
+#[test]
+fn a_format_1_export_opens_without_a_projected_calibration() {
+    let tmp = tempfile::tempdir().unwrap();
+    let mut manifest = write_export(tmp.path());
+    manifest["format_version"] = json!(1);
+    manifest
+        .as_object_mut()
+        .unwrap()
+        .remove("projected_confidence");
+    fs::write(tmp.path().join("manifest.json"), manifest.to_string()).unwrap();
+    let export = Export::open(tmp.path()).unwrap();
+    assert!(export.projected_calibration.is_none());
+    // From format 2 on it is required.
+    manifest["format_version"] = json!(2);
+    fs::write(tmp.path().join("manifest.json"), manifest.to_string()).unwrap();
+    assert!(open_error(tmp.path()).contains("projected_confidence is missing (format version 2)"));
+}
+
+/// The open error of the export in `dir` once `edit` changes its `manifest`.
+fn open_edited(dir: &Path, manifest: &Value, edit: impl FnOnce(&mut Value)) -> String {
+    let mut edited = manifest.clone();
+    edit(&mut edited);
+    fs::write(dir.join("manifest.json"), edited.to_string()).unwrap();
+    open_error(dir)
+}
+
+#[test]
+fn a_calibration_with_an_unknown_feature_or_no_coefficient_is_refused() {
+    let tmp = tempfile::tempdir().unwrap();
+    let manifest = write_export(tmp.path());
+    let message = open_edited(tmp.path(), &manifest, |m| {
+        m["confidence"]["features"][0] = json!("log_projected_inliers");
+    });
+    assert!(
+        message.contains("confidence: no coefficient for log_projected_inliers"),
+        "{message}"
+    );
+    let message = open_edited(tmp.path(), &manifest, |m| {
+        m["projected_confidence"]["features"][1] = json!("match_similarity");
+        m["projected_confidence"]["coefficients"]["match_similarity"] = json!(1.0);
+    });
+    assert!(
+        message.contains("projected_confidence: unknown feature match_similarity"),
+        "{message}"
+    );
+    let message = open_edited(tmp.path(), &manifest, |m| {
+        let coefficients = m["projected_confidence"]["coefficients"].as_object_mut();
+        coefficients.unwrap().remove("intercept");
+    });
+    assert!(
+        message.contains("projected_confidence: no coefficient for intercept"),
+        "{message}"
+    );
+    let message = open_edited(tmp.path(), &manifest, |m| {
+        m["projected_confidence"]["coefficients"]["projected_spread"] = json!("high");
+    });
+    assert!(
+        message.contains("incomplete or inconsistent export"),
+        "{message}"
+    );
 }
 
 #[test]
@@ -112,11 +184,11 @@ fn a_missing_or_foreign_export_is_one_line() {
 fn a_newer_format_names_the_writer() {
     let tmp = tempfile::tempdir().unwrap();
     let mut manifest = write_export(tmp.path());
-    manifest["format_version"] = json!(2);
+    manifest["format_version"] = json!(3);
     manifest["srcloc_version"] = json!("9.9.9");
     fs::write(tmp.path().join("manifest.json"), manifest.to_string()).unwrap();
     let message = open_error(tmp.path());
-    assert!(message.contains("format version 2 is newer"), "{message}");
+    assert!(message.contains("format version 3 is newer"), "{message}");
     assert!(message.contains("written by srcloc 9.9.9"), "{message}");
 }
 
