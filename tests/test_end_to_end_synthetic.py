@@ -10,7 +10,7 @@ import pytest
 
 import srcloc  # noqa: F401  (sets OMP_WAIT_POLICY before torch loads)
 from srcloc.errors import InputError
-from srcloc.evaluation import evaluate
+from srcloc.evaluation import evaluate, pose_errors_cm_deg
 from srcloc.localize import LocalizeConfig
 
 
@@ -23,6 +23,10 @@ def test_synthetic_room_meets_the_demo_targets(synthetic_mapped):
     assert report.median_r_deg < 0.5
     assert report.recall(5, 5) >= 0.95
     assert report.recall(2, 2) >= 0.8
+    truth = {q.name: q.cam_to_world for q in queries}
+    for row in report.rows:  # the estimate is kept beside its errors (srcloc bench reads it)
+        errors = pose_errors_cm_deg(row.estimated_cam_to_world, truth[row.name])
+        assert errors == (row.estimated_t_err_cm, row.estimated_r_err_deg), row.name
     # The sub-cell step halved the median on the demo's 60 queries (0.58 -> 0.28 cm) and cut
     # it by 30 % on these 20 (0.43 -> 0.30 cm, 1200-step model); ask for a fifth less.
     whole_cells = evaluate(

@@ -382,7 +382,8 @@ def run_temporal_bench(
             cfg = LocalizeConfig(num_threads=threads)
             report = evaluate(model, query_frames, cfg, progress=False)
             cloud = MapCloud(mapping)
-            poses = [model.localize(q.image, q.K, cfg).estimated_cam_to_world for q in query_frames]
+            estimated = {r.name: r.estimated_cam_to_world for r in report.rows}
+            poses = [estimated[q.name] for q in query_frames]
             truths = [q.cam_to_world for q in query_frames]
             lines.append(
                 f"| {scene} | ground truth | | | | | | | "

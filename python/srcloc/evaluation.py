@@ -40,8 +40,8 @@ def pose_errors_cm_deg(
 @dataclass
 class FrameResult:
     """One query: the errors of the pose returned (inf when none was found or it was
-    rejected), per-stage times (ms), its confidence and the errors of the pose estimated
-    before the accept decision (inf when none was found)."""
+    rejected), per-stage times (ms), its confidence, and the pose estimated before the
+    accept decision with its errors (None / inf when none was found)."""
 
     name: str
     t_err_cm: float
@@ -52,6 +52,7 @@ class FrameResult:
     confidence: float = math.nan  # NaN for estimators that give none (the baselines)
     estimated_t_err_cm: float = math.inf
     estimated_r_err_deg: float = math.inf
+    estimated_cam_to_world: list[list[float]] | None = None
 
     @property
     def found(self) -> bool:
@@ -352,6 +353,8 @@ def evaluate(
         row.estimated_t_err_cm, row.estimated_r_err_deg = pose_errors_cm_deg(
             loc.estimated_cam_to_world, frame.cam_to_world
         )
+        if loc.estimated_cam_to_world is not None:
+            row.estimated_cam_to_world = np.asarray(loc.estimated_cam_to_world).tolist()
     return Report(rows)
 
 
