@@ -93,7 +93,12 @@ def test_a_rejected_pose_is_kept_for_debugging(scenes):
     assert rejected.cam_to_world is None and rejected.rejected
     assert rejected.estimated_cam_to_world is not None
     assert rejected.confidence < DEFAULT_MIN_CONFIDENCE
-    everything = room.localize(black, queries[0].K, ALL)
+    # The rejection ran the projected match to rescue the pose; min_confidence 0 runs it
+    # only when asked to, and then returns the same pose and confidence.
+    assert rejected.evidence["projected_pixels"] > 0
+    everything = room.localize(
+        black, queries[0].K, LocalizeConfig(min_confidence=0.0, match_projected=True, num_threads=2)
+    )
     np.testing.assert_array_equal(everything.cam_to_world, rejected.estimated_cam_to_world)
     assert not everything.rejected and everything.confidence == rejected.confidence
     with pytest.raises(srcloc.InputError, match="min_confidence"):

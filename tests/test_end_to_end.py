@@ -39,9 +39,13 @@ def test_localizes_the_other_forty_frames(mapped):
     assert report.median_r_deg < 0.75
     assert report.recall(5, 5) >= 0.95
     # The descriptor matches are what brings the median under the leaf-limited RANSAC's.
-    leaf_only = evaluate(
-        model, frames, LocalizeConfig(num_threads=2, match_refine=False), progress=False
+    # Every RANSAC pose is kept (its confidence, without match evidence, would reject it)
+    # and no projected match refines it.
+    ransac_only = LocalizeConfig(
+        num_threads=2, match_refine=False, match_projected=False, min_confidence=0.0
     )
+    leaf_only = evaluate(model, frames, ransac_only, progress=False)
+    assert leaf_only.failures == 0
     assert report.median_t_cm < 0.85 * leaf_only.median_t_cm
 
 
