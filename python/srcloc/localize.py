@@ -275,7 +275,7 @@ class Localizer:
         inliers = np.zeros(len(pixels), dtype=bool)
         inliers[keep] = estimate.inliers
         match_inliers = match_pixels = 0
-        inlier_pairs = None  # (query_CN, bank_NC) of the match inliers, for the confidence
+        inlier_pairs = None  # (grid cells, bank rows) of the match inliers, for the confidence
         query_CM = features.reshape(features.shape[0], -1)
         if cfg.match_refine and self.bank is not None and cam_from_world is not None:
             # Every pixel with a leaf: a wrong leaf gives a far match, which the gate drops.
@@ -289,10 +289,7 @@ class Localizer:
                 inliers[:] = False
                 inliers[cells] = matched_inliers
                 match_pixels, match_inliers = len(cells), int(matched_inliers.sum())
-                inlier_pairs = (
-                    query_CM[:, torch.from_numpy(cells[matched_inliers])],
-                    self.bank.descriptors_of(rows[matched_inliers]),
-                )
+                inlier_pairs = (cells[matched_inliers], rows[matched_inliers])
         # The confidence is calibrated on the evidence up to here (docs/design.md §1 step 6).
         t_evidence = time.perf_counter()
         ev = evidence(
@@ -300,7 +297,9 @@ class Localizer:
             ransac_pixels=len(keep),
             match_inliers=match_inliers,
             match_pixels=match_pixels,
-            match_similarity=0.0 if inlier_pairs is None else _mean_similarity(*inlier_pairs),
+            match_similarity=(
+                0.0 if inlier_pairs is None else self._mean_similarity(query_CM, *inlier_pairs)
+            ),
             inliers_HW=inliers.reshape(grid_hw),
         )
         confidence = confidence_of(ev) if cam_from_world is not None else 0.0
@@ -324,9 +323,8 @@ class Localizer:
                 ev |= projected_evidence(
                     inliers=int(matched_inliers.sum()),
                     pixels=len(cells),
-                    similarity=_mean_similarity(
-                        query_CM[:, torch.from_numpy(cells[matched_inliers])],
-                        self.bank.descriptors_of(rows[matched_inliers]),
+                    similarity=self._mean_similarity(
+                        query_CM, cells[matched_inliers], rows[matched_inliers]
                     ),
                     inliers_HW=inliers.reshape(grid_hw),
                 )
@@ -391,11 +389,14 @@ class Localizer:
             return None
         return refined.cam_from_world, cells, rows, refined.inliers
 
+    def _mean_similarity(self, query_CM, cells: np.ndarray, rows: np.ndarray) -> float:
+        """Mean cosine similarity of the query descriptors (columns of ``query_CM``, any
+        scale) of grid ``cells`` to their matched unit bank ``rows``; 0 without any."""
+        import torch
 
-def _mean_similarity(query_CN, bank_NC: np.ndarray) -> float:
-    """Mean cosine similarity of query descriptors (columns, any scale) to unit bank rows."""
-    if bank_NC.shape[0] == 0:
-        return 0.0
-    query_NC = query_CN.float().T.numpy()
-    norms = np.maximum(np.linalg.norm(query_NC, axis=1), 1e-12)
-    return float(np.mean(np.einsum("nc,nc->n", query_NC, bank_NC) / norms))
+        if len(cells) == 0:
+            return 0.0
+        query_NC = query_CM[:, torch.from_numpy(cells)].float().T.numpy()
+        bank_NC = self.bank.descriptors_of(rows)
+        norms = np.maximum(np.linalg.norm(query_NC, axis=1), 1e-12)
+        return float(np.mean(np.einsum("nc,nc->n", query_NC, bank_NC) / norms))
