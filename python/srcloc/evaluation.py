@@ -11,6 +11,7 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
+from srcloc.data.frame import camera_points
 from srcloc.errors import InputError
 from srcloc.fileio import atomic_write
 
@@ -420,10 +421,7 @@ class MapCloud:
         ys, xs = np.mgrid[0 : depth.shape[0] : self.step, 0 : depth.shape[1] : self.step]
         z = depth[ys, xs].astype(np.float64)
         ok = z > 0
-        K = frame.K
-        x = (xs[ok] - K[0, 2]) / K[0, 0] * z[ok]
-        y = (ys[ok] - K[1, 2]) / K[1, 1] * z[ok]
-        return np.stack([x, y, z[ok]], axis=1)
+        return camera_points(frame.K, xs[ok], ys[ok], z[ok])
 
     def residual_cm(self, frame, cam_to_world: np.ndarray | None) -> float:
         """Median distance (cm) from ``frame``'s depth points, placed by ``cam_to_world``

@@ -55,6 +55,15 @@ def check_intrinsics(K: np.ndarray, what: str) -> np.ndarray:
     return K
 
 
+def camera_points(K_33: np.ndarray, u: np.ndarray, v: np.ndarray, z: np.ndarray) -> np.ndarray:
+    """``(N, 3)`` float64 camera-frame points (m) of pixels ``(u, v)`` (px) at depths ``z``
+    (m): ``z K⁻¹ (u, v, 1)``, written out so that K's skew term is kept."""
+    K = K_33
+    x = (u - K[0, 2] - K[0, 1] * (v - K[1, 2]) / K[1, 1]) / K[0, 0] * z
+    y = (v - K[1, 2]) / K[1, 1] * z
+    return np.stack([x, y, z], axis=1)
+
+
 def load_pose_file(path: Path) -> np.ndarray:
     """Read a 4x4 camera-to-world text pose file; DataError naming the file if it is bad."""
     try:

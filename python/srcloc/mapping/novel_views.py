@@ -15,6 +15,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from srcloc.data.frame import camera_points
 from srcloc.mapping.config import MapConfig
 
 # The virtual view is splatted at this fraction of the frame size: each target pixel then
@@ -58,15 +59,10 @@ def virtual_pose(cam_to_world: np.ndarray, rng: np.random.Generator, cfg: MapCon
 def coloured_points(frame) -> tuple[np.ndarray, np.ndarray]:
     """``(N, 3)`` float32 world points (m) and ``(N, 3)`` uint8 colours of a frame's pixels
     with depth."""
-    h, w = frame.size
     depth = frame.depth.astype(np.float64)
     v, u = np.nonzero(depth > 0)
-    z = depth[v, u]
-    K = frame.K
-    x = (u - K[0, 2] - K[0, 1] * (v - K[1, 2]) / K[1, 1]) / K[0, 0] * z
-    y = (v - K[1, 2]) / K[1, 1] * z
     T = frame.cam_to_world
-    points = np.stack([x, y, z], axis=1) @ T[:3, :3].T + T[:3, 3]
+    points = camera_points(frame.K, u, v, depth[v, u]) @ T[:3, :3].T + T[:3, 3]
     return points.astype(np.float32), frame.image[v, u]
 
 
