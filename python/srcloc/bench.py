@@ -304,19 +304,24 @@ def run_viewpoints_bench(
     """`srcloc bench viewpoints`: each synthetic room mapped from its demo's 20 views on the
     walk, then localizing ``queries`` views per (shift, yaw) displaced from the walk
     (:func:`srcloc.data.synthetic.off_path_frames`). Per displacement: median error, recalls
-    at 2 cm/2° and 5 cm/5°, no-pose count and the classifier's leaf accuracy.
+    at 2 cm/2° and 5 cm/5°, no-pose count, median time and the classifier's leaf accuracy,
+    and the HLoc-style peer's row on the same queries, judged by the same exact poses (its
+    mapping features extracted once per room, at ``localize_config.num_threads``).
     ``map_config`` (default: the defaults) maps every room with the room's seed."""
+    from srcloc.baselines import HlocBaseline
     from srcloc.data import synthetic
     from srcloc.demo import demo_frames
     from srcloc.evaluation import evaluate, query_leaf_accuracy
+    from srcloc.localize import LocalizeConfig
     from srcloc.mapping import MapConfig, map_scene
 
+    threads = (localize_config or LocalizeConfig()).num_threads
     lines = [
         f"srcloc bench viewpoints: rooms {list(seeds)}, {queries} queries per displacement, "
         f"{os.cpu_count()} CPUs, load {os.getloadavg()[0]:.1f}",
-        "| room | shift | yaw | median | recall 2cm2deg | recall 5cm5deg | no pose | "
-        "leaf accuracy |",
-        "|---|---|---|---|---|---|---|---|",
+        "| room | shift | yaw | method | median | recall 2cm2deg | recall 5cm5deg | no pose | "
+        "ms/query | leaf accuracy |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for seed in seeds:
         mapping, _ = demo_frames(None, seed)
@@ -324,17 +329,26 @@ def run_viewpoints_bench(
         config = dataclasses.replace(map_config or MapConfig(progress=progress), seed=seed)
         model = map_scene(mapping, config)
         lines.append(
-            f"| {seed} | mapping | | {time.perf_counter() - t0:.0f} s, "
-            f"{len(model.info['frame_names'])} views | | | | "
+            f"| {seed} | mapping | | srcloc | {time.perf_counter() - t0:.0f} s, "
+            f"{len(model.info['frame_names'])} views | | | | | "
             f"held-out {model.info['holdout_leaf_accuracy']:.2f} |"
         )
+        peer = HlocBaseline(mapping, num_threads=threads)
         for shift in shifts_m:
             for yaw in yaws_deg:
                 frames = synthetic.off_path_frames(queries, seed, shift_m=shift, yaw_deg=yaw)
                 report = evaluate(model, frames, localize_config, progress=False)
+                cell = f"| {seed} | {shift:g} m | {yaw:g} deg"
                 lines.append(
-                    f"| {seed} | {shift:g} m | {yaw:g} deg | {_accuracy_cells(report)} | "
+                    f"{cell} | srcloc | {_accuracy_cells(report)} | "
+                    f"{report.median_timings_ms()['total']:.0f} | "
                     f"{query_leaf_accuracy(model, frames, localize_config):.2f} |"
+                )
+                results = [peer.localize(f.image, f.K, f.name) for f in frames]
+                base = _report([f.name for f in frames], [f.cam_to_world for f in frames], results)
+                lines.append(
+                    f"{cell} | HLoc-style | {_accuracy_cells(base)} | "
+                    f"{base.median_timings_ms()['total']:.0f} | |"
                 )
     return lines
 
