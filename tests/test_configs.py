@@ -27,6 +27,8 @@ LOCALIZE_BAD = [
     ("match_refine", 1),
     ("match_threshold_px", -4.0),
     ("match_subcell", None),
+    ("match_cauchy_px", -1.0),
+    ("match_cauchy_px", float("inf")),
     ("match_projected", 1),
     ("match_projected", "rescue"),
     ("bf16", 1),

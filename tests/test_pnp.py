@@ -193,6 +193,41 @@ def test_refine_from_a_perturbed_pose_returns_to_the_truth(problem):
     assert pnp.refine(x, p["points_N3"], K_33, away).cam_from_world is None
 
 
+def test_cauchy_refinement_matches_scipy_least_squares(problem):
+    """``cauchy_px`` fits c² ln(1 + e²/c²) of each reprojection error e: the pose equals
+    scipy's robust least squares on the same matches, where a biased fifth of the matches
+    puts the squared fit elsewhere."""
+    from scipy.optimize import least_squares
+    from scipy.spatial.transform import Rotation
+
+    p = problem
+    truth, points = p["cam_from_world"], p["points_N3"][:600]
+    rng = np.random.default_rng(0)
+    pixels = project(points, truth) + rng.normal(scale=0.3, size=(len(points), 2))
+    pixels[::5] += [3.0, 1.5]  # inside the 2 τ refinement gate (τ = 4 px)
+    start = truth.copy()
+    start[:3, 3] += [0.01, -0.01, 0.01]
+
+    def pose_of(x: np.ndarray) -> np.ndarray:
+        pose = np.eye(4)
+        pose[:3, :3] = Rotation.from_rotvec(x[:3]).as_matrix()
+        pose[:3, 3] = x[3:]
+        return pose
+
+    def errors_px(x: np.ndarray) -> np.ndarray:
+        return np.linalg.norm(project(points, pose_of(x)) - pixels, axis=1)
+
+    x0 = np.r_[Rotation.from_matrix(start[:3, :3]).as_rotvec(), start[:3, 3]]
+    fit = least_squares(errors_px, x0, loss="cauchy", f_scale=2.0, xtol=1e-12, ftol=1e-12)
+    peer = pose_of(fit.x)
+    kw = dict(threshold_px=4.0, refine_iters=100, soft_px=0.0)
+    cauchy = pnp.refine(pixels, points, K_33, start, cauchy_px=2.0, **kw).cam_from_world
+    squared = pnp.refine(pixels, points, K_33, start, cauchy_px=0.0, **kw).cam_from_world
+    t, r = pnp.pose_errors(peer, cauchy)
+    assert t < 2e-4 and r < 0.01, (t, r)
+    assert pnp.pose_errors(peer, squared)[0] > 10 * t
+
+
 def _bad(fn, arg: str, *args, **kwargs):
     with pytest.raises(srcloc.InputError, match=f"^{arg}: "):
         fn(*args, **kwargs)
@@ -245,6 +280,7 @@ def test_every_bad_input_names_its_argument(problem):
     _bad(pnp.refine, "cam_from_world", x, c, k, not_rigid)
     _bad(pnp.refine, "cam_from_world", x, c, k, np.eye(3))
     _bad(pnp.refine, "threshold_px", x, c, k, np.eye(4), threshold_px=0.0)
+    _bad(pnp.refine, "cauchy_px", x, c, k, np.eye(4), cauchy_px=-1.0)
     _bad(pnp.synthetic_problem, "inlier_ratio", inlier_ratio=1.5)
     _bad(pnp.synthetic_problem, "q", q=0)
     _bad(pnp.synthetic_problem, "noise_px", noise_px=-1.0)

@@ -72,6 +72,7 @@ def pnp_ransac(
     soft_px: float,
     max_sample_tries: int,
     local_optimization: int,
+    cauchy_px: float,
 ) -> dict[str, object]:
     """One-to-many PnP-RANSAC; see srcloc.pnp.ransac."""
 
@@ -84,6 +85,7 @@ def pnp_refine(
     refine_iters: int,
     soft_px: float,
     num_threads: int | None,
+    cauchy_px: float,
 ) -> dict[str, object]:
     """Pose refinement; see srcloc.pnp.refine."""
 

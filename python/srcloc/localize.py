@@ -35,7 +35,10 @@ class LocalizeConfig:
     ``match_threshold_px`` (px); models without a descriptor bank skip it. ``match_subcell``
     moves each matched pixel to the sub-cell peak of its similarity first
     (:func:`srcloc.matching.subcell_shift_cells`), which is what makes a gate tighter than
-    the 8 px grid pay.
+    the 8 px grid pay. ``match_cauchy_px``: both match refinements fit a Cauchy loss of this
+    scale (px) to the reprojection errors, not their squares (0: the squares), because the
+    sub-cell positions' errors are correlated over image regions and a robust fit lets the
+    regions that disagree pull the pose less (docs/measurements.md, "Cauchy loss").
 
     ``match_projected``: match every grid pixel once more, whatever its leaf, to the most
     similar bank cell whose point the refined pose projects within ``projected_radius_cells``
@@ -73,6 +76,7 @@ class LocalizeConfig:
     match_refine: bool = True
     match_threshold_px: float = 4.0
     match_subcell: bool = True
+    match_cauchy_px: float = 2.0
     match_projected: bool | None = None
     projected_radius_cells: int = 1
     projected_threshold_px: float = 2.0
@@ -98,6 +102,13 @@ class LocalizeConfig:
         for name in ("threshold_px", "match_threshold_px", "projected_threshold_px"):
             value = getattr(self, name)
             need(number(value) and math.isfinite(value) and value > 0, name, "a number > 0")
+        need(
+            number(self.match_cauchy_px)
+            and math.isfinite(self.match_cauchy_px)
+            and self.match_cauchy_px >= 0,
+            "match_cauchy_px",
+            "a number >= 0",
+        )
         need(integer(self.refine_iters) and self.refine_iters >= 0, "refine_iters", "an int >= 0")
         need(
             self.max_pixels is None or (integer(self.max_pixels) and self.max_pixels >= 4),
@@ -384,6 +395,7 @@ class Localizer:
             threshold_px=threshold_px,
             refine_iters=cfg.refine_iters,
             num_threads=cfg.num_threads,
+            cauchy_px=cfg.match_cauchy_px,
         )
         if refined.cam_from_world is None:
             return None

@@ -81,6 +81,7 @@ def ransac(
     soft_px: float = _D["soft_px"],
     max_sample_tries: int = _D["max_sample_tries"],
     local_optimization: int = _D["local_optimization"],
+    cauchy_px: float = _D["cauchy_px"],
 ) -> Estimate:
     """Robust pose from one-to-many 2D–3D correspondences (paper §3.3).
 
@@ -90,7 +91,9 @@ def ransac(
     the lowest soft outlier count wins after the ``local_optimization`` best are briefly
     polished; then up to ``refine_iters`` rounds of inlier selection + Levenberg–Marquardt
     (``soft_px`` = 0 matches each inlier to its best candidate as in the paper; the default
-    matches it to a soft candidate average, which does not drift). Deterministic for a
+    matches it to a soft candidate average, which does not drift; ``cauchy_px`` > 0 fits a
+    Cauchy loss c² ln(1 + e²/c²) of that scale c (px) to the reprojection errors e instead
+    of their squares, 0 the squares). Deterministic for a
     ``seed`` whatever ``num_threads`` (None: all cores). The GIL is released. The defaults
     are :data:`RANSAC_DEFAULTS`; bad options raise :class:`srcloc.InputError` naming them.
     """
@@ -107,6 +110,7 @@ def ransac(
             soft_px,
             max_sample_tries,
             local_optimization,
+            cauchy_px,
         )
     )
 
@@ -121,6 +125,7 @@ def refine(
     refine_iters: int = _D["refine_iters"],
     soft_px: float = _D["soft_px"],
     num_threads: int | None = _D["num_threads"],
+    cauchy_px: float = _D["cauchy_px"],
 ) -> Estimate:
     """Refines ``cam_from_world`` (4, 4) as :func:`ransac` refines its winner.
 
@@ -136,6 +141,7 @@ def refine(
             refine_iters,
             soft_px,
             num_threads,
+            cauchy_px,
         )
     )
 

@@ -76,27 +76,56 @@ pub fn perturb(pose: &Isometry3<f64>, delta: &Vector6<f64>) -> Isometry3<f64> {
     Isometry3::new(v, omega) * pose
 }
 
-fn cost(k: &Intrinsics, pose: &Isometry3<f64>, points: &[[f64; 3]], pixels: &[[f64; 2]]) -> f64 {
+/// ρ(e²) of a squared reprojection error e² (px²): e² itself for `cauchy_px` = 0, else the
+/// Cauchy loss c² ln(1 + e²/c²) with c = `cauchy_px`.
+fn loss(e2: f64, cauchy_px: f64) -> f64 {
+    if cauchy_px > 0.0 {
+        let c2 = cauchy_px * cauchy_px;
+        c2 * (e2 / c2).ln_1p()
+    } else {
+        e2
+    }
+}
+
+/// dρ/d(e²) of [`loss`]: each residual's weight in the reweighted normal equations.
+fn loss_weight(e2: f64, cauchy_px: f64) -> f64 {
+    if cauchy_px > 0.0 {
+        1.0 / (1.0 + e2 / (cauchy_px * cauchy_px))
+    } else {
+        1.0
+    }
+}
+
+fn cost(
+    k: &Intrinsics,
+    pose: &Isometry3<f64>,
+    points: &[[f64; 3]],
+    pixels: &[[f64; 2]],
+    cauchy_px: f64,
+) -> f64 {
     let projector = Projector::new(k, pose);
     // A point that crosses behind the camera costs as much as a far miss.
     points
         .iter()
         .zip(pixels)
-        .map(|(x, px)| projector.error2(x, px).min(1e12))
+        .map(|(x, px)| loss(projector.error2(x, px).min(1e12), cauchy_px))
         .sum()
 }
 
-/// Up to `iterations` of Levenberg–Marquardt on Σ |project(pose · x_i) − pixel_i|² from
-/// `init`.
+/// Up to `iterations` of Levenberg–Marquardt on Σ ρ(|project(pose · x_i) − pixel_i|²) from
+/// `init`, ρ as [`loss`]: the squared error for `cauchy_px` = 0, else the Cauchy loss of
+/// scale `cauchy_px` (px), fitted by reweighting each residual with dρ/d(e²) at the
+/// iteration's pose.
 pub fn levenberg_marquardt(
     k: &Intrinsics,
     init: &Isometry3<f64>,
     points: &[[f64; 3]],
     pixels: &[[f64; 2]],
     iterations: usize,
+    cauchy_px: f64,
 ) -> Isometry3<f64> {
     let mut pose = *init;
-    let mut current = cost(k, &pose, points, pixels);
+    let mut current = cost(k, &pose, points, pixels, cauchy_px);
     let mut lambda = 1e-3;
     for _ in 0..iterations {
         let rotation = *pose.rotation.to_rotation_matrix().matrix();
@@ -105,7 +134,8 @@ pub fn levenberg_marquardt(
         let mut jtr = Vector6::zeros();
         for (x, px) in points.iter().zip(pixels) {
             if let Some((r, j)) = residual_jacobian_rt(k, &rotation, &translation, x, px) {
-                let jt = j.transpose();
+                let w = loss_weight(r.norm_squared(), cauchy_px);
+                let jt = j.transpose() * w;
                 jtj += jt * j;
                 jtr += jt * r;
             }
@@ -122,7 +152,7 @@ pub fn levenberg_marquardt(
             };
             let delta = -chol.solve(&jtr);
             let candidate = perturb(&pose, &delta);
-            let next = cost(k, &candidate, points, pixels);
+            let next = cost(k, &candidate, points, pixels, cauchy_px);
             if next < current {
                 step = Some((candidate, next, delta.norm()));
                 lambda = (lambda * 0.1).max(1e-12);
@@ -185,28 +215,73 @@ mod tests {
         }
     }
 
-    #[test]
-    fn lm_recovers_the_pose_from_exact_correspondences() {
+    /// 50 points in front of `truth` and their exact pixels.
+    fn exact_problem(truth: &Isometry3<f64>) -> (Vec<[f64; 3]>, Vec<[f64; 2]>) {
         let k = k_skewed();
-        let truth = Isometry3::new(Vector3::new(0.2, 0.1, 3.0), Vector3::new(-0.1, 0.3, 0.05));
         let points: Vec<[f64; 3]> = (0..50)
             .map(|i| {
                 let a = i as f64;
                 [(a * 0.37).sin(), (a * 0.91).cos(), (a * 0.13).sin() * 0.5]
             })
             .collect();
-        let pixels: Vec<[f64; 2]> = points
+        let pixels = points
             .iter()
             .map(|x| {
                 let uv = k.project(&(truth * Point3::from(*x))).unwrap();
                 [uv.x, uv.y]
             })
             .collect();
-        let start = Isometry3::new(
+        (points, pixels)
+    }
+
+    fn start_near(truth: &Isometry3<f64>) -> Isometry3<f64> {
+        Isometry3::new(
             Vector3::new(0.05, -0.05, 0.1),
             Vector3::new(0.03, -0.02, 0.04),
-        ) * truth;
-        let found = levenberg_marquardt(&k, &start, &points, &pixels, 10);
-        assert!(pose_change(&found, &truth) < 1e-9);
+        ) * truth
+    }
+
+    #[test]
+    fn lm_recovers_the_pose_from_exact_correspondences() {
+        let truth = Isometry3::new(Vector3::new(0.2, 0.1, 3.0), Vector3::new(-0.1, 0.3, 0.05));
+        let (points, pixels) = exact_problem(&truth);
+        for cauchy_px in [0.0, 1.0] {
+            let found = levenberg_marquardt(
+                &k_skewed(),
+                &start_near(&truth),
+                &points,
+                &pixels,
+                20,
+                cauchy_px,
+            );
+            assert!(pose_change(&found, &truth) < 1e-9, "cauchy_px {cauchy_px}");
+        }
+    }
+
+    #[test]
+    fn cauchy_loss_discounts_a_biased_minority() {
+        // A fifth of the pixels shifted by 6 px the same way: the squared fit moves
+        // toward them, the Cauchy fit (c = 1 px) barely.
+        let truth = Isometry3::new(Vector3::new(0.2, 0.1, 3.0), Vector3::new(-0.1, 0.3, 0.05));
+        let (points, mut pixels) = exact_problem(&truth);
+        for px in pixels.iter_mut().step_by(5) {
+            px[0] += 6.0;
+        }
+        let fit = |cauchy_px| {
+            let found = levenberg_marquardt(
+                &k_skewed(),
+                &start_near(&truth),
+                &points,
+                &pixels,
+                50,
+                cauchy_px,
+            );
+            pose_change(&found, &truth)
+        };
+        let (squared, cauchy) = (fit(0.0), fit(1.0));
+        assert!(
+            cauchy < squared / 10.0,
+            "cauchy {cauchy:e}, squared {squared:e}"
+        );
     }
 }

@@ -23,6 +23,10 @@ pub struct RefineOptions {
     /// σ in pixels of the soft candidate average each inlier is matched to; 0 matches
     /// it to its best candidate (see [`crate::refine::refine_pose`]).
     pub soft_px: f64,
+    /// Scale c in pixels of a Cauchy loss c² ln(1 + e²/c²) on each inlier's reprojection
+    /// error e in the Levenberg–Marquardt fits; 0 fits the squared errors. A small c lets
+    /// the inliers near the gate, whose targets are the least sure, pull the pose less.
+    pub cauchy_px: f64,
 }
 
 impl Default for RefineOptions {
@@ -31,6 +35,7 @@ impl Default for RefineOptions {
             threshold_px: 10.0,
             refine_iters: 20,
             soft_px: 10.0,
+            cauchy_px: 0.0,
         }
     }
 }
@@ -45,11 +50,13 @@ impl RefineOptions {
                 format!("must be a finite number > 0, got {}", self.threshold_px),
             ));
         }
-        if !(self.soft_px.is_finite() && self.soft_px >= 0.0) {
-            return Err(RansacError::invalid(
-                "soft_px",
-                format!("must be a finite number >= 0, got {}", self.soft_px),
-            ));
+        for (name, value) in [("soft_px", self.soft_px), ("cauchy_px", self.cauchy_px)] {
+            if !(value.is_finite() && value >= 0.0) {
+                return Err(RansacError::invalid(
+                    name,
+                    format!("must be a finite number >= 0, got {value}"),
+                ));
+            }
         }
         Ok(())
     }
@@ -197,6 +204,13 @@ mod tests {
                 ..dr
             })),
             "soft_px"
+        );
+        assert_eq!(
+            arg(refine(RefineOptions {
+                cauchy_px: f64::NAN,
+                ..dr
+            })),
+            "cauchy_px"
         );
     }
 }

@@ -143,7 +143,14 @@ pub(crate) fn refine_pose_after(
                 pose = *init;
                 break 'stages;
             }
-            let next = levenberg_marquardt(k, &pose, &points, &pixels, ROUND_LM_ITERATIONS);
+            let next = levenberg_marquardt(
+                k,
+                &pose,
+                &points,
+                &pixels,
+                ROUND_LM_ITERATIONS,
+                options.cauchy_px,
+            );
             let change = pose_change(&pose, &next);
             pose = next;
             rounds += 1;
@@ -191,7 +198,9 @@ pub(crate) fn coarse_refine(
         if points.len() < 4 {
             break;
         }
-        pose = levenberg_marquardt(k, &pose, &points, &pixels, ROUND_LM_ITERATIONS);
+        // Squared errors: a hypothesis' polish pulls it into its basin, where every
+        // pixel near the gate should count.
+        pose = levenberg_marquardt(k, &pose, &points, &pixels, ROUND_LM_ITERATIONS, 0.0);
     }
     let polished = packed.pose_score(k, &pose, threshold_px);
     let start = packed.pose_score(k, init, threshold_px);

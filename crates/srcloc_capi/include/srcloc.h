@@ -8,7 +8,7 @@
 
 // Version of this C ABI (the header's macro; [`srcloc_capi_version`] returns the
 // library's).
-#define SRCLOC_CAPI_VERSION 4
+#define SRCLOC_CAPI_VERSION 5
 
 // Most levels a [`SrclocBuildOptions`] can describe.
 #define SRCLOC_MAX_LEVELS 8
@@ -68,6 +68,8 @@ typedef struct {
   int32_t match_subcell;
   // τ in pixels of the match refinement.
   double match_threshold_px;
+  // Scale in pixels of the Cauchy loss both match refinements fit; 0: squared errors.
+  double match_cauchy_px;
   // When to match every grid pixel again to the bank cells the refined pose projects
   // near it, and refine on those (the confidence is then the larger of the two
   // stages'): [`SRCLOC_PROJECTED_NEVER`] (0), [`SRCLOC_PROJECTED_ALWAYS`] (1) or
@@ -180,6 +182,9 @@ typedef struct {
   size_t refine_iters;
   // σ in pixels of the soft candidate average refinement matches to.
   double soft_px;
+  // Scale in pixels of the Cauchy loss of the refinement's Levenberg–Marquardt fits; 0:
+  // squared errors.
+  double cauchy_px;
   // Seed: the result is identical for a seed whatever the thread count.
   uint64_t seed;
   // Minimal sets drawn per hypothesis before it is given up.
@@ -200,6 +205,9 @@ typedef struct {
   size_t refine_iters;
   // σ in pixels of the soft candidate average; 0 matches the best candidate.
   double soft_px;
+  // Scale in pixels of the Cauchy loss of the Levenberg–Marquardt fits; 0: squared
+  // errors.
+  double cauchy_px;
   // Worker threads; 0 uses the process-wide pool.
   size_t num_threads;
 } SrclocRefineOptions;

@@ -72,6 +72,8 @@ pub struct SrclocLocalizeOptions {
     pub match_subcell: i32,
     /// τ in pixels of the match refinement.
     pub match_threshold_px: f64,
+    /// Scale in pixels of the Cauchy loss both match refinements fit; 0: squared errors.
+    pub match_cauchy_px: f64,
     /// When to match every grid pixel again to the bank cells the refined pose projects
     /// near it, and refine on those (the confidence is then the larger of the two
     /// stages'): [`SRCLOC_PROJECTED_NEVER`] (0), [`SRCLOC_PROJECTED_ALWAYS`] (1) or
@@ -99,6 +101,7 @@ impl From<LocalizeOptions> for SrclocLocalizeOptions {
             match_refine: i32::from(o.match_refine),
             match_subcell: i32::from(o.match_subcell),
             match_threshold_px: o.match_threshold_px,
+            match_cauchy_px: o.match_cauchy_px,
             match_projected: match o.match_projected {
                 ProjectedMatch::Never => SRCLOC_PROJECTED_NEVER,
                 ProjectedMatch::Always => SRCLOC_PROJECTED_ALWAYS,
@@ -131,6 +134,7 @@ impl SrclocLocalizeOptions {
             match_refine: flag(self.match_refine, "match_refine")?,
             match_subcell: flag(self.match_subcell, "match_subcell")?,
             match_threshold_px: self.match_threshold_px,
+            match_cauchy_px: self.match_cauchy_px,
             match_projected: match self.match_projected {
                 SRCLOC_PROJECTED_NEVER => ProjectedMatch::Never,
                 SRCLOC_PROJECTED_ALWAYS => ProjectedMatch::Always,

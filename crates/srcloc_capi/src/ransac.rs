@@ -24,6 +24,9 @@ pub struct SrclocRansacOptions {
     pub refine_iters: usize,
     /// σ in pixels of the soft candidate average refinement matches to.
     pub soft_px: f64,
+    /// Scale in pixels of the Cauchy loss of the refinement's Levenberg–Marquardt fits; 0:
+    /// squared errors.
+    pub cauchy_px: f64,
     /// Seed: the result is identical for a seed whatever the thread count.
     pub seed: u64,
     /// Minimal sets drawn per hypothesis before it is given up.
@@ -41,6 +44,7 @@ impl From<RansacOptions> for SrclocRansacOptions {
             threshold_px: o.refine.threshold_px,
             refine_iters: o.refine.refine_iters,
             soft_px: o.refine.soft_px,
+            cauchy_px: o.refine.cauchy_px,
             seed: o.seed,
             max_sample_tries: o.max_sample_tries,
             local_optimization: o.local_optimization,
@@ -61,6 +65,7 @@ impl From<SrclocRansacOptions> for RansacOptions {
                 threshold_px: o.threshold_px,
                 refine_iters: o.refine_iters,
                 soft_px: o.soft_px,
+                cauchy_px: o.cauchy_px,
             },
         }
     }
@@ -78,6 +83,9 @@ pub struct SrclocRefineOptions {
     pub refine_iters: usize,
     /// σ in pixels of the soft candidate average; 0 matches the best candidate.
     pub soft_px: f64,
+    /// Scale in pixels of the Cauchy loss of the Levenberg–Marquardt fits; 0: squared
+    /// errors.
+    pub cauchy_px: f64,
     /// Worker threads; 0 uses the process-wide pool.
     pub num_threads: usize,
 }
@@ -89,6 +97,7 @@ impl SrclocRefineOptions {
             threshold_px: o.threshold_px,
             refine_iters: o.refine_iters,
             soft_px: o.soft_px,
+            cauchy_px: o.cauchy_px,
             num_threads: 0,
         }
     }
@@ -99,6 +108,7 @@ impl SrclocRefineOptions {
             threshold_px: self.threshold_px,
             refine_iters: self.refine_iters,
             soft_px: self.soft_px,
+            cauchy_px: self.cauchy_px,
         };
         (refine, (self.num_threads != 0).then_some(self.num_threads))
     }

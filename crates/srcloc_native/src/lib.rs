@@ -101,6 +101,8 @@ pub struct LocalizeOptions {
     pub match_threshold_px: f64,
     /// Move each matched pixel to the sub-cell peak of its similarity first.
     pub match_subcell: bool,
+    /// Scale in pixels of the Cauchy loss both match refinements fit; 0: squared errors.
+    pub match_cauchy_px: f64,
     /// When to match every grid pixel again to the bank cells the refined pose projects
     /// near it, whatever its leaf, and refine on those matches; the confidence is then the
     /// larger of the two stages'.
@@ -128,6 +130,7 @@ impl Default for LocalizeOptions {
             match_refine: true,
             match_threshold_px: 4.0,
             match_subcell: true,
+            match_cauchy_px: 2.0,
             match_projected: ProjectedMatch::Rescue,
             projected_radius_cells: 1,
             projected_threshold_px: 2.0,
@@ -146,6 +149,9 @@ impl LocalizeOptions {
         }
         if !(self.match_threshold_px.is_finite() && self.match_threshold_px > 0.0) {
             return Err(NativeError::invalid("match_threshold_px", "must be > 0"));
+        }
+        if !(self.match_cauchy_px.is_finite() && self.match_cauchy_px >= 0.0) {
+            return Err(NativeError::invalid("match_cauchy_px", "must be >= 0"));
         }
         if !(self.projected_threshold_px.is_finite() && self.projected_threshold_px > 0.0) {
             return Err(NativeError::invalid(
@@ -391,6 +397,7 @@ impl Grid<'_> {
         let refine = RefineOptions {
             threshold_px,
             refine_iters: options.refine_iters,
+            cauchy_px: options.match_cauchy_px,
             ..RefineOptions::default()
         };
         let corr = Correspondences::new(&pixels, &points, 1)?;

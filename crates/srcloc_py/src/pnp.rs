@@ -101,11 +101,13 @@ fn refine_options(
     threshold_px: &Bound<'_, PyAny>,
     refine_iters: &Bound<'_, PyAny>,
     soft_px: &Bound<'_, PyAny>,
+    cauchy_px: &Bound<'_, PyAny>,
 ) -> PyResult<RefineOptions> {
     Ok(RefineOptions {
         threshold_px: float_arg(threshold_px, "threshold_px")?,
         refine_iters: count_arg(refine_iters, "refine_iters")?,
         soft_px: float_arg(soft_px, "soft_px")?,
+        cauchy_px: float_arg(cauchy_px, "cauchy_px")?,
     })
 }
 
@@ -153,6 +155,7 @@ fn ransac_defaults(py: Python<'_>) -> PyResult<Bound<'_, PyDict>> {
     out.set_item("seed", d.seed)?;
     out.set_item("num_threads", d.num_threads)?;
     out.set_item("soft_px", d.refine.soft_px)?;
+    out.set_item("cauchy_px", d.refine.cauchy_px)?;
     out.set_item("max_sample_tries", d.max_sample_tries)?;
     out.set_item("local_optimization", d.local_optimization)?;
     Ok(out)
@@ -161,7 +164,8 @@ fn ransac_defaults(py: Python<'_>) -> PyResult<Bound<'_, PyDict>> {
 /// `_core.pnp_ransac(pixels_N2, candidates, K_33, ...) -> dict` (see `srcloc.pnp.ransac`).
 #[pyfunction]
 #[pyo3(signature = (pixels_N2, candidates, K_33, hypotheses, threshold_px, refine_iters,
-                    seed, num_threads, soft_px, max_sample_tries, local_optimization))]
+                    seed, num_threads, soft_px, max_sample_tries, local_optimization,
+                    cauchy_px))]
 #[allow(clippy::too_many_arguments)] // mirrors the keyword arguments of srcloc.pnp.ransac
 fn pnp_ransac<'py>(
     py: Python<'py>,
@@ -176,6 +180,7 @@ fn pnp_ransac<'py>(
     soft_px: &Bound<'py, PyAny>,
     max_sample_tries: &Bound<'py, PyAny>,
     local_optimization: &Bound<'py, PyAny>,
+    cauchy_px: &Bound<'py, PyAny>,
 ) -> PyResult<Bound<'py, PyDict>> {
     let options = RansacOptions {
         hypotheses: count_arg(hypotheses, "hypotheses")?,
@@ -183,7 +188,7 @@ fn pnp_ransac<'py>(
         max_sample_tries: count_arg(max_sample_tries, "max_sample_tries")?,
         local_optimization: count_arg(local_optimization, "local_optimization")?,
         num_threads: threads(num_threads)?,
-        refine: refine_options(threshold_px, refine_iters, soft_px)?,
+        refine: refine_options(threshold_px, refine_iters, soft_px, cauchy_px)?,
     };
     let (corr, k) = problem(py, pixels_N2, candidates, K_33)?;
     let est = py
@@ -195,7 +200,7 @@ fn pnp_ransac<'py>(
 /// `_core.pnp_refine(pixels_N2, candidates, K_33, cam_from_world, ...) -> dict`.
 #[pyfunction]
 #[pyo3(signature = (pixels_N2, candidates, K_33, cam_from_world, threshold_px, refine_iters,
-                    soft_px, num_threads))]
+                    soft_px, num_threads, cauchy_px))]
 #[allow(clippy::too_many_arguments)] // mirrors the keyword arguments of srcloc.pnp.refine
 fn pnp_refine<'py>(
     py: Python<'py>,
@@ -207,8 +212,9 @@ fn pnp_refine<'py>(
     refine_iters: &Bound<'py, PyAny>,
     soft_px: &Bound<'py, PyAny>,
     num_threads: Option<&Bound<'py, PyAny>>,
+    cauchy_px: &Bound<'py, PyAny>,
 ) -> PyResult<Bound<'py, PyDict>> {
-    let options = refine_options(threshold_px, refine_iters, soft_px)?;
+    let options = refine_options(threshold_px, refine_iters, soft_px, cauchy_px)?;
     let num_threads = threads(num_threads)?;
     let init = isometry(py, cam_from_world, "cam_from_world")?;
     let (corr, k) = problem(py, pixels_N2, candidates, K_33)?;
