@@ -93,9 +93,9 @@ def ransac(
     (``soft_px`` = 0 matches each inlier to its best candidate as in the paper; the default
     matches it to a soft candidate average, which does not drift; ``cauchy_px`` > 0 fits a
     Cauchy loss c² ln(1 + e²/c²) of that scale c (px) to the reprojection errors e instead
-    of their squares, 0 the squares). Deterministic for a
-    ``seed`` whatever ``num_threads`` (None: all cores). The GIL is released. The defaults
-    are :data:`RANSAC_DEFAULTS`; bad options raise :class:`srcloc.InputError` naming them.
+    of their squares, 0 the squares). Deterministic for a ``seed`` whatever
+    ``num_threads`` (None: all cores). The GIL is released. The defaults are
+    :data:`RANSAC_DEFAULTS`; bad options raise :class:`srcloc.InputError` naming them.
     """
     return Estimate._from_core(
         _core.pnp_ransac(
