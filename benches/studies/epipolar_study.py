@@ -2,17 +2,25 @@
 
 `ground_truth_study.py` checks the poses against the depth; this checks them against the
 colour images alone. Each query frame (the demo's split: every 5th frame maps, the others
-query) is matched to its three nearest mapping frames with ALIKED + LightGlue (the HLoc
-baseline's matcher). Under the ground-truth relative pose a correct match lies on its
-epipolar line, up to the keypoints' own noise; the Sampson distance measures how far off it
-is, in pixels, without any depth. The study reports that distance at the ground-truth
-poses, then moves the query pose (the mapping frames' ground-truth poses held fixed) to the
-pose that minimises it — the pose the images themselves support — and reports how far that
-is from the query's ground truth. `--synthetic` runs the same on a rendered room with exact
-poses, as the control: there the distance is the matcher's noise and the move is close to 0.
+query; or with ``--split temporal`` the split of ``srcloc bench temporal``: every 3rd frame
+of the first half maps, the second half queries) is matched to its three nearest mapping
+frames with ALIKED + LightGlue (the HLoc baseline's matcher). Under the ground-truth
+relative pose a correct match lies on its epipolar line, up to the keypoints' own noise; the
+Sampson distance measures how far off it is, in pixels, without any depth. The study reports
+that distance at the ground-truth poses, then moves the query pose (the mapping frames'
+ground-truth poses held fixed) to the pose that minimises it — the pose the images
+themselves support — and reports how far that is from the query's ground truth.
+`--synthetic` runs the same on a rendered room with exact poses, as the control: there the
+distance is the matcher's noise and the move is close to 0.
+
+With ``--model`` (mapped from the same split) and ``--peer`` (the HLoc-style baseline on the
+same split), each method's poses are judged against both the ground truth and the
+image-consistent pose. That pose uses the mapping frames' poses but not the query's, so it
+judges the methods where the queries' ground truth drifts from the map.
 
     python benches/studies/epipolar_study.py \\
-        tests/data/sun3d-office/fragment-1-rgbd-frames [--model scene.srcloc]
+        tests/data/sun3d-office/fragment-1-rgbd-frames [--model scene.srcloc] [--peer]
+    python benches/studies/epipolar_study.py FOLDER --split temporal --map --model M --peer
     python benches/studies/epipolar_study.py --synthetic 0
 """
 
@@ -30,9 +38,10 @@ MAX_KEYPOINTS = 2048
 RANSAC_PX = 1.0
 # Robust loss scale (px): matches farther than this from their epipolar line count less.
 LOSS_SCALE_PX = 0.5
-# The image-consistent pose is looked for within this of the ground truth, per axis.
-MAX_MOVE_M = 0.10
-MAX_TURN_RAD = 0.035
+# The image-consistent pose is looked for within this of the ground truth, per axis
+# (defaults of --max-move-cm / --max-turn-deg).
+MAX_MOVE_CM = 10.0
+MAX_TURN_DEG = 2.0
 # The synthetic control: 50 views over 8 % of the room's loop, ~1.2 cm apart like SUN3D's.
 SYNTHETIC_FRAMES = 50
 SYNTHETIC_PHASE_SPAN = 0.08
@@ -90,9 +99,10 @@ class Matcher:
         )
 
 
-def image_consistent_pose(K_33, query_cam_to_world, views):
+def image_consistent_pose(K_33, query_cam_to_world, views, max_move_m, max_turn_rad):
     """The query cam_to_world nearest the given one that minimises the robust Sampson
-    distances to ``views`` [(mapping cam_to_world, mapping pixels, query pixels)], the
+    distances to ``views`` [(mapping cam_to_world, mapping pixels, query pixels)], searched
+    within ``max_move_m`` (m) and ``max_turn_rad`` (rad) of it per axis; the
     distances before and after, whether the search ended at its bounds, and the largest
     standard deviation (m) of its centre."""
     import cv2
@@ -117,7 +127,7 @@ def image_consistent_pose(K_33, query_cam_to_world, views):
     # x_scale: a milliradian and a centimetre move the residuals by similar amounts. The
     # bounds keep the search local: epipolar distances alone also shrink for a camera
     # sliding off to infinity, which is no pose of this query.
-    bound = np.array([MAX_TURN_RAD] * 3 + [MAX_MOVE_M] * 3)
+    bound = np.array([max_turn_rad] * 3 + [max_move_m] * 3)
     sol = least_squares(
         residuals,
         np.zeros(6),
@@ -134,6 +144,13 @@ def image_consistent_pose(K_33, query_cam_to_world, views):
     covariance = noise_px**2 * np.linalg.pinv(sol.jac.T @ sol.jac)
     centre_std_m = float(np.sqrt(np.linalg.eigvalsh(covariance[3:, 3:]).max()))
     return pose(sol.x), np.abs(residuals(np.zeros(6))), np.abs(r), at_bound, centre_std_m
+
+
+def median_or_none(values, digits: int):
+    """The median rounded to ``digits``; None when every query ended at the search bounds."""
+    import numpy as np
+
+    return round(float(np.median(values)), digits) if len(values) else None
 
 
 def load_frames(a):
@@ -155,6 +172,7 @@ def main() -> None:
     import cv2
     import numpy as np
 
+    from srcloc.bench import temporal_split
     from srcloc.demo import REAL_MAPPING_STRIDE
     from srcloc.evaluation import pose_errors_cm_deg
 
@@ -162,25 +180,58 @@ def main() -> None:
     p.add_argument("folder", nargs="?", help="a frames folder (SUN3D sample)")
     p.add_argument("--synthetic", type=int, metavar="SEED", help="the rendered control instead")
     p.add_argument("--model", help="a model mapped from the same split (srcloc demo --data)")
+    p.add_argument(
+        "--map",
+        action="store_true",
+        help="first map the split (MapConfig defaults, 2 threads, as srcloc bench temporal "
+        "--threads 2 does) and save that model to --model",
+    )
+    p.add_argument(
+        "--split",
+        choices=("demo", "temporal"),
+        default="demo",
+        help="demo: every 5th frame maps (srcloc demo); temporal: as srcloc bench temporal",
+    )
+    p.add_argument("--peer", action="store_true", help="also judge the HLoc-style baseline")
+    bound = "the image-consistent pose's search bound, per axis"
+    p.add_argument("--max-move-cm", type=float, default=MAX_MOVE_CM, help=bound)
+    p.add_argument("--max-turn-deg", type=float, default=MAX_TURN_DEG, help=bound)
     a = p.parse_args()
     if (a.folder is None) == (a.synthetic is None):
         p.error("give a folder or --synthetic SEED")
+    if a.map and not a.model:
+        p.error("--map needs --model PATH to save the model to")
 
     frames = load_frames(a)
     matcher = Matcher(frames)
-    mapping = list(range(0, len(frames), REAL_MAPPING_STRIDE))
-    queries = [i for i in range(len(frames)) if i not in mapping]
-    model = None
+    if a.split == "temporal":
+        mapping, queries = (list(ix) for ix in temporal_split(range(len(frames))))
+    else:
+        mapping = list(range(0, len(frames), REAL_MAPPING_STRIDE))
+        queries = [i for i in range(len(frames)) if i not in mapping]
+    methods = {}
+    if a.map:
+        from srcloc.mapping import MapConfig, map_scene
+
+        map_scene([frames[m] for m in mapping], MapConfig(num_threads=2)).save(a.model)
     if a.model:
         from srcloc.scene_model import SceneModel
 
         model = SceneModel.load(a.model)
+        methods["model"] = [
+            model.localize(frames[q].image, frames[q].K).cam_to_world for q in queries
+        ]
+    if a.peer:
+        from srcloc.baselines import hloc_baseline
 
-    at_truth, at_consistent, fitted_E, moves, model_vs_truth, model_vs_consistent = (
-        [] for _ in range(6)
-    )
+        peer = hloc_baseline([frames[m] for m in mapping], [frames[q] for q in queries])
+        methods["peer"] = [r.cam_to_world for r in peer]
+    vs_truth = {name: [] for name in methods}
+    vs_consistent = {name: [] for name in methods}
+
+    at_truth, at_consistent, fitted_E, moves = [], [], [], []
     unbounded, spread_cm = [], []
-    for q in queries:
+    for qi, q in enumerate(queries):
         truth = frames[q].cam_to_world
         K = frames[q].K
         K_inv = np.linalg.inv(K)
@@ -196,12 +247,14 @@ def main() -> None:
             keep = mask.ravel() > 0
             fitted_E.append(np.median(np.abs(sampson_px(K_inv.T @ E @ K_inv, xm[keep], xq[keep]))))
             views.append((frames[m].cam_to_world, xm[keep], xq[keep]))
-        consistent, r_truth, r_consistent, at_bound, std_m = image_consistent_pose(K, truth, views)
+        consistent, r_truth, r_consistent, at_bound, std_m = image_consistent_pose(
+            K, truth, views, a.max_move_cm / 100, np.radians(a.max_turn_deg)
+        )
         # The distances at the ground truth need no search: every query counts.
         at_truth.append(np.median(r_truth))
-        loc = model.localize(frames[q].image, K) if model is not None else None
-        if loc is not None and loc.cam_to_world is not None:
-            model_vs_truth.append(pose_errors_cm_deg(loc.cam_to_world, truth))
+        found = {name: poses[qi] for name, poses in methods.items() if poses[qi] is not None}
+        for name, pose in found.items():
+            vs_truth[name].append(pose_errors_cm_deg(pose, truth))
         if at_bound:
             # No minimum near the ground truth: named, not averaged in.
             unbounded.append(frames[q].name)
@@ -209,26 +262,28 @@ def main() -> None:
         spread_cm.append(100 * std_m)
         at_consistent.append(np.median(r_consistent))
         moves.append(pose_errors_cm_deg(consistent, truth))
-        if loc is not None and loc.cam_to_world is not None:
-            model_vs_consistent.append(pose_errors_cm_deg(loc.cam_to_world, consistent))
+        for name, pose in found.items():
+            vs_consistent[name].append(pose_errors_cm_deg(pose, consistent))
 
     out = {
         "data": a.folder or f"synthetic room {a.synthetic}",
+        "split": a.split,
+        "search_bounds": f"{a.max_move_cm:g} cm, {a.max_turn_deg:g} deg per axis",
         "queries": len(queries),
         "queries_without_a_minimum_within_bounds": unbounded,
         "sampson_px_median": {
             "at_ground_truth": round(float(np.median(at_truth)), 3),
             "pair_own_essential_matrix": round(float(np.median(fitted_E)), 3),
-            "at_image_consistent_pose": round(float(np.median(at_consistent)), 3),
+            "at_image_consistent_pose": median_or_none(at_consistent, 3),
         },
         "image_consistent_pose_vs_ground_truth": error_summary(moves),
-        "image_consistent_centre_std_cm_median": round(float(np.median(spread_cm)), 2),
+        "image_consistent_centre_std_cm_median": median_or_none(spread_cm, 2),
     }
-    if model is not None:
-        out["model_vs_ground_truth"] = error_summary(model_vs_truth)
-        out["model_vs_image_consistent_pose"] = error_summary(model_vs_consistent)
-        out["model_found"] = f"{len(model_vs_truth)}/{len(queries)}"
-        out["model_vs_image_consistent_pose_over"] = len(model_vs_consistent)
+    for name in methods:
+        out[f"{name}_vs_ground_truth"] = error_summary(vs_truth[name])
+        out[f"{name}_vs_image_consistent_pose"] = error_summary(vs_consistent[name])
+        out[f"{name}_found"] = f"{len(vs_truth[name])}/{len(queries)}"
+        out[f"{name}_vs_image_consistent_pose_over"] = len(vs_consistent[name])
     print(json.dumps(out, indent=1))
 
 

@@ -19,12 +19,16 @@ def demo_split(folder) -> tuple[list, list]:
 
 
 def error_summary(errs):
-    """Median and p90 centre error (cm) and median rotation error (°) of (cm, °) pairs."""
+    """Median and p90 centre error (cm), median rotation error (°) and the share within
+    5 cm / 5° of (cm, °) pairs; None for no pairs."""
     import numpy as np
 
+    if len(errs) == 0:
+        return None
     cm, deg = np.array(errs).T
     return {
         "median_cm": round(float(np.median(cm)), 2),
         "p90_cm": round(float(np.quantile(cm, 0.9)), 2),
         "median_deg": round(float(np.median(deg)), 3),
+        "within_5cm_5deg": round(float(np.mean((cm < 5) & (deg < 5))), 2),
     }
