@@ -179,7 +179,10 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("folder", nargs="?", help="a frames folder (SUN3D sample)")
     p.add_argument("--synthetic", type=int, metavar="SEED", help="the rendered control instead")
-    p.add_argument("--model", help="a model mapped from the same split (srcloc demo --data)")
+    p.add_argument(
+        "--model",
+        help="a model mapped from the same split (the demo split: srcloc demo --data; or --map)",
+    )
     p.add_argument(
         "--map",
         action="store_true",
