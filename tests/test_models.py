@@ -7,11 +7,13 @@ import torch
 import srcloc  # noqa: F401  (sets OMP_WAIT_POLICY before torch work)
 from srcloc.errors import InputError, SrclocError
 from srcloc.mapping import MapConfig, ScenePool, evaluate_pool, train_classifier
+from srcloc.models import classifier
 from srcloc.models.classifier import (
     ClassifierConfig,
     HierarchicalClassifier,
     leaf_accuracy,
     masked_hierarchical_loss,
+    native_bf16,
 )
 
 torch.set_num_threads(1)
@@ -97,6 +99,36 @@ def test_bad_inputs_are_input_errors():
         ClassifierConfig(branching=(64, 1)).validate()
     with pytest.raises(SrclocError, match="steps"):
         MapConfig(steps=-1).validate()
+
+
+# (machine, avx512_bf16, amx_tile, Arm "Features" flags, oneDNN bf16 at all) -> native?
+# The AVX-512 Xeon without bf16 instructions is the case oneDNN's own check got wrong: it
+# runs bf16 there, by emulation, slower than float32.
+CPUS = {
+    "avx512 xeon without bf16": (("x86_64", False, False, set(), True), False),
+    "avx2 only (zen 3)": (("x86_64", False, False, set(), False), False),
+    "avx512_bf16 (zen 4, cooper lake)": (("x86_64", True, False, set(), True), True),
+    "amx (sapphire rapids)": (("x86_64", True, True, set(), True), True),
+    "arm with bf16 (neoverse v1)": (("aarch64", False, False, {"asimd", "bf16"}, True), True),
+    "arm without bf16 (neoverse n1)": (("aarch64", False, False, {"asimd"}, True), False),
+    "other": (("riscv64", False, False, set(), True), False),
+}
+
+
+@pytest.mark.parametrize("cpu", sorted(CPUS))
+def test_native_bf16_only_where_the_cpu_has_bf16_instructions(cpu, monkeypatch):
+    (machine, avx512_bf16, amx, arm_flags, mkldnn), expected = CPUS[cpu]
+    monkeypatch.setattr(classifier.platform, "machine", lambda: machine)
+    monkeypatch.setattr(torch.cpu, "_is_avx512_bf16_supported", lambda: avx512_bf16)
+    monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: amx)
+    monkeypatch.setattr(classifier, "_arm_cpu_features", lambda: arm_flags)
+    monkeypatch.setattr(classifier, "_mkldnn_bf16", lambda: mkldnn)
+    native_bf16.cache_clear()
+    try:
+        assert native_bf16() is expected
+        assert MapConfig().use_bf16 is expected
+    finally:
+        native_bf16.cache_clear()
 
 
 def test_masked_loss_ignores_unlabelled_pixels():

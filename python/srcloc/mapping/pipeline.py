@@ -27,8 +27,6 @@ def map_scene(
     """
     from tqdm.auto import tqdm
 
-    from srcloc.scene_model import SceneModel
-
     cfg = (config or MapConfig()).validate(len(frames))
     # The model file records the precision this CPU trained in, not "whatever it had".
     cfg = dataclasses.replace(cfg, bf16=cfg.use_bf16)
@@ -46,6 +44,14 @@ def map_scene(
     timings["prepare_s"] = t1 - t0
     timings["train_s"] = t2 - t1
     timings["total_s"] = t2 - t0
+    return scene_model(frames, cfg, pool, net, log, timings)
+
+
+def scene_model(frames: Sequence, cfg: MapConfig, pool, net, log: dict, timings: dict):
+    """The :class:`srcloc.SceneModel` of a prepared ``pool`` and its trained ``net``
+    (``log`` from :func:`train_classifier`, ``timings`` in seconds)."""
+    from srcloc.scene_model import SceneModel
+
     return SceneModel(
         extractor_name=pool.extractor_name,
         extractor_digest=pool.extractor_digest,
@@ -71,4 +77,4 @@ def map_scene(
     )
 
 
-__all__ = ["map_scene"]
+__all__ = ["map_scene", "scene_model"]

@@ -14,6 +14,7 @@ Training feeds the ground-truth parents (teacher forcing, all levels in parallel
 from __future__ import annotations
 
 import functools
+import platform
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -137,10 +138,37 @@ class LevelNet(nn.Module):
 
 @functools.cache
 def native_bf16() -> bool:
-    """True when oneDNN has bf16 kernels for this CPU (AVX-512 or AMX on x86, BF16 on Arm).
-    Without them (AVX2-only CPUs) bf16 is emulated and slower than float32
-    (docs/measurements.md, "Mapping"), so ``MapConfig.bf16`` and ``LocalizeConfig.bf16``
-    default to this answer."""
+    """True when the CPU has bf16 instructions: AVX512_BF16 or AMX on x86, BF16 on Arm.
+
+    Only then do oneDNN's bf16 kernels beat float32. oneDNN *runs* bf16 on any AVX-512 CPU
+    (torch's ``_is_mkldnn_bf16_supported()`` is True there), but by emulation, slower than
+    float32 (docs/measurements.md, "Mapping"). ``MapConfig.bf16`` and ``LocalizeConfig.bf16``
+    default to this answer.
+    """
+    machine = platform.machine().lower()
+    if machine in ("x86_64", "amd64", "i386", "i686"):
+        cpu = getattr(torch, "cpu", None)
+        checks = ("_is_avx512_bf16_supported", "_is_amx_tile_supported")
+        return any(bool(getattr(cpu, name, lambda: False)()) for name in checks)
+    if machine in ("aarch64", "arm64"):
+        return "bf16" in _arm_cpu_features() and _mkldnn_bf16()
+    return False
+
+
+def _arm_cpu_features() -> set[str]:
+    """The Linux ``Features`` flags of an Arm CPU (empty where /proc/cpuinfo has none)."""
+    try:
+        with open("/proc/cpuinfo", encoding="ascii", errors="replace") as f:
+            for line in f:
+                if line.lower().startswith("features"):
+                    return set(line.split(":", 1)[1].split())
+    except OSError:
+        pass
+    return set()
+
+
+def _mkldnn_bf16() -> bool:
+    """Whether this torch build's oneDNN runs bf16 at all (by emulation or not)."""
     try:
         return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
     except (AttributeError, RuntimeError):
