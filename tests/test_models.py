@@ -122,7 +122,7 @@ def test_native_bf16_only_where_the_cpu_has_bf16_instructions(cpu, monkeypatch):
     monkeypatch.setattr(torch.cpu, "_is_avx512_bf16_supported", lambda: avx512_bf16)
     monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: amx)
     monkeypatch.setattr(classifier, "_arm_cpu_features", lambda: arm_flags)
-    monkeypatch.setattr(classifier, "_mkldnn_bf16", lambda: mkldnn)
+    monkeypatch.setattr(classifier, "onednn_runs_bf16", lambda: mkldnn)
     native_bf16.cache_clear()
     try:
         assert native_bf16() is expected

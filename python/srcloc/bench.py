@@ -11,6 +11,7 @@ import dataclasses
 import io
 import math
 import os
+import platform
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -24,6 +25,21 @@ from srcloc.threads import torch_threads
 SYNTHETIC_PROBLEM_SIZE_WH = (640, 480)
 # PoseLib runs as many RANSAC iterations as srcloc draws hypotheses, at srcloc's threshold.
 POSELIB_RANSAC = {"max_reproj_error": 10.0, "min_iterations": 256, "max_iterations": 256}
+
+
+def cpu_name() -> str:
+    """The CPU's model name and whether it has bf16 instructions, for the tables' headers."""
+    from srcloc.models.classifier import native_bf16
+
+    model = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo", encoding="ascii", errors="replace") as f:
+            model = next(
+                (ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name")), model
+            )
+    except OSError:
+        pass
+    return f"{model}, {'with' if native_bf16() else 'no'} bf16 instructions"
 
 
 def _accuracy(report: Report) -> str:
@@ -172,7 +188,9 @@ def run_bench(
     ransac_trials: int = 20,
     progress: bool = True,
 ) -> list[str]:
-    """Run every measurement and return the table's lines."""
+    """Run every measurement and return the table's lines. The scene is mapped once (at
+    the CPU's default precision, over ``map_config``); the model localizes the same queries
+    in each of :func:`precisions`."""
     import torch
 
     from srcloc.demo import demo_frames
@@ -183,7 +201,7 @@ def run_bench(
     query_frames = _spread(query_frames, queries)
     lines = [
         f"srcloc bench on {data or 'the synthetic room'}: {len(mapping)} mapping frames, "
-        f"{len(query_frames)} queries, {os.cpu_count()} CPUs, "
+        f"{len(query_frames)} queries, {os.cpu_count()} CPUs ({cpu_name()}), "
         f"load {os.getloadavg()[0]:.1f}",
         "| what | threads | result |",
         "|---|---|---|",
@@ -191,22 +209,23 @@ def run_bench(
     t0 = time.perf_counter()
     model = map_scene(mapping, map_config or MapConfig(progress=progress))
     lines.append(
-        f"| mapping | {torch.get_num_threads()} | {time.perf_counter() - t0:.1f} s, "
-        f"held-out leaf accuracy {model.info['holdout_leaf_accuracy']:.2f} |"
+        f"| mapping ({'bf16' if model.map_config['bf16'] else 'float32'}) | "
+        f"{torch.get_num_threads()} | {time.perf_counter() - t0:.1f} s, "
+        f"{model.info['steps_run']} steps, held-out leaf accuracy "
+        f"{model.info['holdout_leaf_accuracy']:.2f} |"
     )
     lines.append(_model_size_row(model))
     truths = [q.cam_to_world for q in query_frames]
     names = [q.name for q in query_frames]
     for n in threads:
-        # The float32 classifier is the path before issue #17; both run on the same model.
-        for label, bf16 in (("float32 classifier, before #17", False), ("bf16 classifier", True)):
+        for label, bf16 in precisions():
             cfg = LocalizeConfig(num_threads=n, bf16=bf16)
             report = _report(
                 names, truths, [model.localize(q.image, q.K, cfg) for q in query_frames]
             )
             stages = report.median_timings_ms()
             lines.append(
-                f"| srcloc localize ({label}) | {n} | "
+                f"| srcloc localize ({label} classifier) | {n} | "
                 + ", ".join(f"{s} {ms:.0f} ms" for s, ms in stages.items())
                 + f"; {_accuracy(report)} |"
             )
@@ -224,6 +243,20 @@ def run_bench(
     return lines
 
 
+def precisions() -> list[tuple[str, bool]]:
+    """(label, bf16) of the precisions the benches map and localize in: float32 always;
+    bf16 where the CPU has bf16 instructions (:func:`~srcloc.models.classifier.native_bf16`),
+    and also where oneDNN only emulates it but the default before issue #31 picked it
+    (AVX-512 without bf16), as that A/B."""
+    from srcloc.models.classifier import native_bf16, onednn_runs_bf16
+
+    if native_bf16():
+        return [("float32", False), ("bf16", True)]
+    if onednn_runs_bf16():
+        return [("float32", False), ("bf16 emulated, the default before #31", True)]
+    return [("float32", False)]
+
+
 def run_mapping_bench(
     datas: Sequence[str | None] = (None,),
     n_frames: int = 20,
@@ -233,19 +266,20 @@ def run_mapping_bench(
     progress: bool = True,
 ) -> list[str]:
     """`srcloc bench mapping`: wall time of map_scene on ``n_frames`` frames of each scene
-    (None = the synthetic room) at each thread count, the model file's size and the
-    accuracy the model then reaches on other frames."""
+    (None = the synthetic room) at each thread count and in each of :func:`precisions`,
+    the model file's size and the accuracy the model then reaches on other frames, over
+    ``map_config`` (default: the defaults)."""
     from srcloc.demo import demo_frames
     from srcloc.evaluation import evaluate
     from srcloc.localize import LocalizeConfig
     from srcloc.mapping import MapConfig, map_scene
 
     lines = [
-        f"srcloc bench mapping: {n_frames} mapping frames per scene, {os.cpu_count()} CPUs, "
-        f"load {os.getloadavg()[0]:.1f}",
-        "| scene | threads | mapping frames | wall time | held-out leaf accuracy | model file | "
-        "localization |",
-        "|---|---|---|---|---|---|---|",
+        f"srcloc bench mapping: {n_frames} mapping frames per scene, {os.cpu_count()} CPUs "
+        f"({cpu_name()}), load {os.getloadavg()[0]:.1f}",
+        "| scene | precision | threads | mapping frames | wall time (training) | steps | "
+        "held-out leaf accuracy | model file | localization |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     # Real folders are read first, so a bad one fails before any rendering or mapping.
     order = sorted(datas, key=lambda d: d is None)
@@ -256,20 +290,27 @@ def run_mapping_bench(
             for data in datas:
                 mapping, query_frames = splits[data]
                 query_frames = _spread(query_frames, queries)
-                config = map_config or MapConfig(num_threads=n, progress=progress)
-                t0 = time.perf_counter()
-                model = map_scene(mapping, config)
-                wall_s = time.perf_counter() - t0
-                report = evaluate(
-                    model, query_frames, LocalizeConfig(num_threads=n), progress=False
-                )
-                lines.append(
-                    f"| {data or 'synthetic room'} | {n} | {len(mapping)} | {wall_s:.0f} s | "
-                    f"{model.info['holdout_leaf_accuracy']:.2f} | "
-                    f"{_saved_bytes(model.to_dict()) / 1e6:.1f} MB (format 2: "
-                    f"{_format_2_bytes(model) / 1e6:.1f} MB) | {len(query_frames)} queries: "
-                    f"{_accuracy(report)} |"
-                )
+                for label, bf16 in precisions():
+                    base = map_config or MapConfig(num_threads=n, progress=progress)
+                    config = dataclasses.replace(base, bf16=bf16)
+                    t0 = time.perf_counter()
+                    model = map_scene(mapping, config)
+                    wall_s = time.perf_counter() - t0
+                    report = evaluate(
+                        model,
+                        query_frames,
+                        LocalizeConfig(num_threads=n, bf16=config.bf16),
+                        progress=False,
+                    )
+                    lines.append(
+                        f"| {data or 'synthetic room'} | {label} | {n} | {len(mapping)} | "
+                        f"{wall_s:.0f} s ({model.info['timings']['train_s']:.0f} s) | "
+                        f"{model.info['steps_run']} | "
+                        f"{model.info['holdout_leaf_accuracy']:.2f} | "
+                        f"{_saved_bytes(model.to_dict()) / 1e6:.1f} MB | {len(query_frames)} "
+                        f"queries: {_accuracy(report)}, "
+                        f"{report.median_timings_ms()['total']:.0f} ms/query |"
+                    )
     return lines
 
 

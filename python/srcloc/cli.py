@@ -306,7 +306,7 @@ def _cmd_pretrain(args: argparse.Namespace) -> int:
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
-    from srcloc.demo import DEMO_TIME_BUDGET_S, run_demo
+    from srcloc.demo import run_demo
     from srcloc.localize import LocalizeConfig
     from srcloc.mapping import MapConfig
 
@@ -314,12 +314,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     result = run_demo(
         args.data,
         args.output,
-        map_config=MapConfig(
-            seed=args.seed,
-            num_threads=args.threads,
-            progress=not args.json,
-            time_budget_s=DEMO_TIME_BUDGET_S,
-        ),
+        map_config=MapConfig(seed=args.seed, num_threads=args.threads, progress=not args.json),
         localize_config=LocalizeConfig(seed=args.seed, num_threads=args.threads),
         seed=args.seed,
         progress=not args.json,
@@ -346,7 +341,6 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         run_temporal_bench,
         run_viewpoints_bench,
     )
-    from srcloc.demo import DEMO_TIME_BUDGET_S
     from srcloc.localize import LocalizeConfig
     from srcloc.mapping import MapConfig
 
@@ -389,7 +383,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         args.data[0] if args.data else None,
         args.threads,
         args.queries or 20,
-        MapConfig(progress=not args.json, time_budget_s=DEMO_TIME_BUDGET_S),
+        MapConfig(progress=not args.json),
         progress=not args.json,
     )
     _emit(args, {"table": lines}, "\n".join(lines))

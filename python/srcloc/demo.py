@@ -17,8 +17,6 @@ SYNTHETIC_QUERY_FRAMES = 60
 # Query phases sit between mapping phases without coinciding with any of them.
 SYNTHETIC_QUERY_OFFSET = 0.37
 REAL_MAPPING_STRIDE = 5
-# Training stops after this many seconds even on a slow host (results then depend on speed).
-DEMO_TIME_BUDGET_S = 240.0
 
 
 @dataclass

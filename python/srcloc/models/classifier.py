@@ -151,7 +151,7 @@ def native_bf16() -> bool:
         checks = ("_is_avx512_bf16_supported", "_is_amx_tile_supported")
         return any(bool(getattr(cpu, name, lambda: False)()) for name in checks)
     if machine in ("aarch64", "arm64"):
-        return "bf16" in _arm_cpu_features() and _mkldnn_bf16()
+        return "bf16" in _arm_cpu_features() and onednn_runs_bf16()
     return False
 
 
@@ -167,7 +167,7 @@ def _arm_cpu_features() -> set[str]:
     return set()
 
 
-def _mkldnn_bf16() -> bool:
+def onednn_runs_bf16() -> bool:
     """Whether this torch build's oneDNN runs bf16 at all (by emulation or not)."""
     try:
         return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
