@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -12,10 +11,8 @@ import numpy as np
 
 import srcloc
 from srcloc.cli_many import cmd_eval_many, cmd_map_many, eval_many_args, map_many_args
+from srcloc.cli_output import EXIT_ERROR, EXIT_INTERRUPTED, emit
 from srcloc.errors import DataError, InputError, SrclocError
-
-EXIT_ERROR = 1
-EXIT_INTERRUPTED = 130
 
 # Subcommand name -> (one-line help, function adding its arguments).
 Builder = Callable[[argparse.ArgumentParser], None]
@@ -161,10 +158,6 @@ def _threads(args: argparse.Namespace) -> None:
         torch.set_num_threads(args.threads)
 
 
-def _emit(args: argparse.Namespace, payload: dict, text: str) -> None:
-    print(json.dumps(payload, indent=2) if args.json else text)
-
-
 def _cmd_map(args: argparse.Namespace) -> int:
     from srcloc.data import few_shot
     from srcloc.mapping import MapConfig, map_scene
@@ -190,7 +183,7 @@ def _cmd_map(args: argparse.Namespace) -> int:
         "holdout_leaf_accuracy": model.info.get("holdout_leaf_accuracy"),
         "seconds": model.info.get("timings", {}).get("total_s"),
     }
-    _emit(args, info, "\n".join(f"{k:24}{v}" for k, v in info.items()))
+    emit(args, info, "\n".join(f"{k:24}{v}" for k, v in info.items()))
     return 0
 
 
@@ -240,7 +233,7 @@ def _cmd_localize(args: argparse.Namespace) -> int:
                 "timings_ms": loc.timings_ms,
             }
         )
-    _emit(args, {"results": results}, "\n".join(_localized_line(r) for r in results))
+    emit(args, {"results": results}, "\n".join(_localized_line(r) for r in results))
     return 0
 
 
@@ -288,7 +281,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         report.to_csv(out / "report.csv")
         report.plot_cameras(out / "cameras.png", dataset.test, title=args.dataset)
         report.plot_coverage(out / "coverage.png", title=args.dataset)
-    _emit(args, report.summary(), report.table())
+    emit(args, report.summary(), report.table())
     return 0
 
 
@@ -301,7 +294,7 @@ def _cmd_pretrain(args: argparse.Namespace) -> int:
     scenes = [few_shot(open_dataset(spec).train, args.shots) for spec in args.datasets]
     config = MapConfig(seed=args.seed, num_threads=args.threads, progress=not args.json)
     reptile(scenes, config, outer_steps=args.outer_steps, out_path=args.output, seed=args.seed)
-    _emit(args, {"init": args.output, "scenes": len(scenes)}, f"wrote {args.output}")
+    emit(args, {"init": args.output, "scenes": len(scenes)}, f"wrote {args.output}")
     return 0
 
 
@@ -330,7 +323,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         f"\nmodel file          {result.model_bytes / 1e6:.1f} MB"
         f"\nwrote               {result.out_dir}/report.json, report.csv, cameras.png"
     )
-    _emit(args, summary, text)
+    emit(args, summary, text)
     return 0
 
 
@@ -357,13 +350,13 @@ def _cmd_bench(args: argparse.Namespace) -> int:
             localize_config=LocalizeConfig(num_threads=max(args.threads)),
             progress=not args.json,
         )
-        _emit(args, {"table": lines}, "\n".join(lines))
+        emit(args, {"table": lines}, "\n".join(lines))
         return 0
     if args.what == "temporal":
         if not args.data:
             raise InputError('--data: `bench temporal` needs one or more real "frames" folders')
         lines = run_temporal_bench(args.data, threads=max(args.threads), progress=not args.json)
-        _emit(args, {"table": lines}, "\n".join(lines))
+        emit(args, {"table": lines}, "\n".join(lines))
         return 0
     if args.what == "mapping":
         if args.frames < 2:
@@ -375,7 +368,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
             args.threads,
             progress=not args.json,
         )
-        _emit(args, {"table": lines}, "\n".join(lines))
+        emit(args, {"table": lines}, "\n".join(lines))
         return 0
     if args.data and len(args.data) > 1:
         raise InputError(f"--data: `bench` takes one folder, got {len(args.data)}")
@@ -386,7 +379,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         MapConfig(progress=not args.json),
         progress=not args.json,
     )
-    _emit(args, {"table": lines}, "\n".join(lines))
+    emit(args, {"table": lines}, "\n".join(lines))
     return 0
 
 
@@ -396,7 +389,7 @@ def _cmd_export(args: argparse.Namespace) -> int:
 
     manifest = export_model(SceneModel.load(args.model), args.output)
     size = sum(entry["bytes"] for entry in manifest["files"].values())
-    _emit(
+    emit(
         args,
         {"output": args.output, "manifest": manifest},
         f"{args.output}: {len(manifest['files'])} files, {size / 1e6:.1f} MB "
@@ -423,7 +416,7 @@ def _cmd_extractor_study(args: argparse.Namespace) -> int:
         f" {r['cells']:6d} {r['ms_per_image']:6.0f}"
         for r in rows
     ]
-    _emit(args, {"rows": rows}, "\n".join(lines))
+    emit(args, {"rows": rows}, "\n".join(lines))
     return 0
 
 

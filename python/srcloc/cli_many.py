@@ -6,6 +6,8 @@ from __future__ import annotations
 import argparse
 import sys
 
+from srcloc.cli_output import EXIT_ERROR, emit
+
 
 def _cluster_args(p: argparse.ArgumentParser) -> None:
     p.add_argument(
@@ -44,10 +46,9 @@ def eval_many_args(p: argparse.ArgumentParser) -> None:
 def _many_result(args: argparse.Namespace, rows: list) -> int:
     from dataclasses import asdict
 
-    from srcloc.cli import EXIT_ERROR, _emit
     from srcloc.distributed import table
 
-    _emit(args, {"scenes": [asdict(r) for r in rows]}, table(rows))
+    emit(args, {"scenes": [asdict(r) for r in rows]}, table(rows))
     failed = [r.scene for r in rows if r.status == "failed"]
     if failed:
         print(

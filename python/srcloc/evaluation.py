@@ -14,28 +14,10 @@ import numpy as np
 from srcloc.data.frame import camera_points
 from srcloc.errors import InputError
 from srcloc.fileio import atomic_write
+from srcloc.geometry import pose_errors_cm_deg
 
 # (translation cm, rotation degrees) thresholds of the recalls the field reports.
 RECALL_THRESHOLDS = ((2.0, 2.0), (5.0, 5.0), (10.0, 10.0))
-
-
-def pose_errors_cm_deg(
-    cam_to_world_est: np.ndarray | None, cam_to_world_gt: np.ndarray
-) -> tuple[float, float]:
-    """Errors of an estimated pose against the ground truth, both (4, 4) camera → world with
-    translations in metres: the distance between the camera centres (cm) and the angle of
-    ``R_estᵀ R_gt`` (degrees); (inf, inf) when there is no estimate (``None``)."""
-    if cam_to_world_est is None:
-        return math.inf, math.inf
-    est = np.asarray(cam_to_world_est, dtype=np.float64)
-    gt = np.asarray(cam_to_world_gt, dtype=np.float64)
-    for name, pose in (("cam_to_world_est", est), ("cam_to_world_gt", gt)):
-        if pose.shape != (4, 4):
-            raise InputError(f"{name}: must have shape (4, 4), got {pose.shape}")
-    t_err_cm = 100.0 * float(np.linalg.norm(est[:3, 3] - gt[:3, 3]))
-    r_delta = est[:3, :3].T @ gt[:3, :3]
-    cos_angle = np.clip((np.trace(r_delta) - 1.0) / 2.0, -1.0, 1.0)
-    return t_err_cm, math.degrees(math.acos(cos_angle))
 
 
 @dataclass

@@ -16,9 +16,8 @@ from srcloc.confidence import (
     projected_evidence,
 )
 from srcloc.errors import InputError
+from srcloc.geometry import GRID_STRIDE
 from srcloc.pnp import RANSAC_DEFAULTS
-
-GRID_STRIDE = 8
 
 
 @dataclass

@@ -22,7 +22,7 @@ import torch.nn.functional as F
 
 from srcloc import _core
 from srcloc.errors import InputError, ModelFileError
-from srcloc.localize import GRID_STRIDE
+from srcloc.geometry import GRID_STRIDE
 
 # The bank stores each descriptor as int8 codes of its coordinates in a basis of
 # BANK_DIMENSIONS directions, the scene's principal ones: ALIKED's 128 channels are nearly

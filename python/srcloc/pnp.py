@@ -18,6 +18,7 @@ import numpy as np
 import numpy.typing as npt
 
 from srcloc import _core
+from srcloc.geometry import pose_errors_cm_deg
 
 __all__ = [
     "RANSAC_DEFAULTS",
@@ -184,11 +185,9 @@ def pose_errors(
 ) -> tuple[float, float]:
     """Camera-centre distance (scene units) and rotation angle (degrees) between two
     ``cam_from_world`` poses; (inf, inf) when ``found`` is None (no pose)."""
-    from srcloc.evaluation import pose_errors_cm_deg as centre_cm_and_deg
-
     if found_cam_from_world is None:
         return np.inf, np.inf
-    t_cm, r_deg = centre_cm_and_deg(
+    t_cm, r_deg = pose_errors_cm_deg(
         np.linalg.inv(np.asarray(found_cam_from_world, dtype=np.float64)),
         np.linalg.inv(np.asarray(truth_cam_from_world, dtype=np.float64)),
     )

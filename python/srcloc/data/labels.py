@@ -10,9 +10,8 @@ import numpy as np
 
 from srcloc.data.frame import Frame
 from srcloc.errors import InputError
+from srcloc.geometry import GRID_OFFSET, GRID_STRIDE
 
-GRID_STRIDE = 8
-GRID_OFFSET = 4  # grid pixel i sits at pixel 4 + 8 i (the centre of its 8x8 cell)
 _CACHE_MAX = 512
 
 
