@@ -50,17 +50,13 @@ def parse_variant(text: str) -> tuple[str, dict]:
     return name, overrides
 
 
-def forward_mflop_per_cell(cfg) -> float:
+def forward_mflop_per_cell(cfg, in_channels: int) -> float:
     """Multiply-adds ×2 of one grid cell through every level net (convs, hidden, logits)."""
-    c = cfg.classifier_config(128, cfg.branching)
-    k2 = c.kernel_size**2
-    per_level = []
-    for m in c.branching:
-        widths = [c.in_channels] + [c.width] * c.n_convs
-        macs = sum(k2 * a * b for a, b in zip(widths[:-1], widths[1:], strict=True))
-        macs += c.width * c.mlp_width + c.mlp_width * m
-        per_level.append(macs)
-    return 2 * sum(per_level) / 1e6
+    c = cfg.classifier_config(in_channels, cfg.branching)
+    widths = [c.in_channels] + [c.width] * c.n_convs
+    conv_macs = sum(c.kernel_size**2 * a * b for a, b in zip(widths[:-1], widths[1:], strict=True))
+    head_macs = sum(c.width * c.mlp_width + c.mlp_width * m for m in c.branching)
+    return 2 * (len(c.branching) * conv_macs + head_macs) / 1e6
 
 
 def main() -> None:
@@ -112,8 +108,9 @@ def main() -> None:
         leaf_acc = query_leaf_accuracy(model, queries, loc_cfg)
         steps = len(log["step"])
         classifier_ms = report.median_timings_ms().get("classifier", float("nan"))
+        mflop = forward_mflop_per_cell(cfg, pool.in_channels)
         print(
-            f"| {name} | {forward_mflop_per_cell(cfg):.2f} | {steps} | {train_s:.0f} | "
+            f"| {name} | {mflop:.2f} | {steps} | {train_s:.0f} | "
             f"{1e3 * log['time_s'][-1] / max(steps, 1):.0f} | "
             f"{model.info['holdout_leaf_accuracy']:.3f} | {leaf_acc:.3f} | "
             f"{report.median_t_cm:.3f} | {100 * report.recall(5, 5):.0f} % | "

@@ -29,16 +29,9 @@ POSELIB_RANSAC = {"max_reproj_error": 10.0, "min_iterations": 256, "max_iteratio
 
 def cpu_name() -> str:
     """The CPU's model name and whether it has bf16 instructions, for the tables' headers."""
-    from srcloc.models.classifier import native_bf16
+    from srcloc.models.classifier import cpuinfo_field, native_bf16
 
-    model = platform.processor() or platform.machine()
-    try:
-        with open("/proc/cpuinfo", encoding="ascii", errors="replace") as f:
-            model = next(
-                (ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name")), model
-            )
-    except OSError:
-        pass
+    model = cpuinfo_field("model name") or platform.processor() or platform.machine()
     return f"{model}, {'with' if native_bf16() else 'no'} bf16 instructions"
 
 
@@ -286,12 +279,12 @@ def run_mapping_bench(
     splits = {data: demo_frames(data, n_mapping=n_frames) for data in order}
     for n in threads:
         # map_config may leave num_threads unset: torch then runs on `n` all the same.
+        base = map_config or MapConfig(num_threads=n, progress=progress)
         with torch_threads(n):
             for data in datas:
                 mapping, query_frames = splits[data]
                 query_frames = _spread(query_frames, queries)
                 for label, bf16 in precisions():
-                    base = map_config or MapConfig(num_threads=n, progress=progress)
                     config = dataclasses.replace(base, bf16=bf16)
                     t0 = time.perf_counter()
                     model = map_scene(mapping, config)

@@ -155,16 +155,23 @@ def native_bf16() -> bool:
     return False
 
 
-def _arm_cpu_features() -> set[str]:
-    """The Linux ``Features`` flags of an Arm CPU (empty where /proc/cpuinfo has none)."""
+def cpuinfo_field(key: str) -> str | None:
+    """The value of the first ``key`` line of Linux's /proc/cpuinfo (the key matched without
+    case), or None where there is no such line or no such file."""
     try:
         with open("/proc/cpuinfo", encoding="ascii", errors="replace") as f:
             for line in f:
-                if line.lower().startswith("features"):
-                    return set(line.split(":", 1)[1].split())
+                name, sep, value = line.partition(":")
+                if sep and name.strip().lower() == key.lower():
+                    return value.strip()
     except OSError:
         pass
-    return set()
+    return None
+
+
+def _arm_cpu_features() -> set[str]:
+    """The Linux ``Features`` flags of an Arm CPU (empty where /proc/cpuinfo has none)."""
+    return set((cpuinfo_field("Features") or "").split())
 
 
 def onednn_runs_bf16() -> bool:
