@@ -13,7 +13,7 @@ use std::io::Write;
 use std::path::Path;
 
 use crate::error::KmeansError;
-use crate::kmeans::Point;
+use crate::points::Point;
 use crate::tree::{PartitionTree, slot_counts};
 
 const MAGIC: &[u8; 8] = b"SRCLKMT\0";

@@ -8,9 +8,8 @@
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 
+use crate::points::{BLOCK, Point, bounding_box, dist2, weight};
 use crate::seeding::kmeans_pp;
-
-pub type Point = [f64; 3];
 
 /// Points per unit of parallel work (and of deterministic partial sums).
 pub(crate) const CHUNK: usize = 4096;
@@ -30,14 +29,6 @@ pub(crate) struct Clustering {
     pub centres: Vec<Point>,
     pub labels: Vec<u32>,
     pub inertia: f64,
-}
-
-#[inline]
-pub(crate) fn dist2(a: &Point, b: &Point) -> f64 {
-    let dx = a[0] - b[0];
-    let dy = a[1] - b[1];
-    let dz = a[2] - b[2];
-    dx * dx + dy * dy + dz * dz
 }
 
 /// Centres in structure-of-arrays layout: the distance loop over centres vectorises.
@@ -112,10 +103,6 @@ pub(crate) fn nearest(p: &Point, xs: &[f64], ys: &[f64], zs: &[f64]) -> (u32, f6
     (best_j as u32, best)
 }
 
-/// Points per block of the candidate filter: with spatially sorted points (see
-/// `tree::spatial_order`) a block is compact and only a few centres can be nearest to it.
-pub(crate) const BLOCK: usize = 64;
-
 /// The centres that can be the nearest or second-nearest of some point of `block`: those
 /// whose distance to the block's bounding box is at most the second-smallest farthest
 /// distance of a centre from the box (with a margin for rounding), in index order.
@@ -168,35 +155,6 @@ fn nearest2_among(p: &Point, soa: &Soa, candidates: &[u32]) -> (u32, f64, f64) {
         }
     }
     (best_j, best, second)
-}
-
-#[inline]
-pub(crate) fn weight(weights: Option<&[f64]>, i: usize) -> f64 {
-    weights.map_or(1.0, |w| w[i])
-}
-
-/// Bounding box of a block of points.
-pub(crate) fn bounding_box(block: &[Point]) -> (Point, Point) {
-    let mut lo = [f64::INFINITY; 3];
-    let mut hi = [f64::NEG_INFINITY; 3];
-    for p in block {
-        for a in 0..3 {
-            lo[a] = lo[a].min(p[a]);
-            hi[a] = hi[a].max(p[a]);
-        }
-    }
-    (lo, hi)
-}
-
-/// Squared distance from `p` to the box (0 inside).
-#[inline]
-pub(crate) fn box_dist2(p: &Point, (lo, hi): &(Point, Point)) -> f64 {
-    (0..3)
-        .map(|a| {
-            let gap = (lo[a] - p[a]).max(p[a] - hi[a]).max(0.0);
-            gap * gap
-        })
-        .sum()
 }
 
 /// Per-chunk result of an assignment step: weighted coordinate sums and weight per centre.

@@ -43,6 +43,7 @@
 mod error;
 mod io;
 mod kmeans;
+mod points;
 mod seeding;
 mod tree;
 mod voxel;
@@ -52,4 +53,4 @@ pub use io::FORMAT_VERSION;
 pub use tree::{BuildOptions, PartitionTree};
 
 /// A 3-D point (metres, world frame).
-pub type Point = kmeans::Point;
+pub type Point = points::Point;

@@ -4,7 +4,7 @@ use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 
-use crate::kmeans::{BLOCK, Point, bounding_box, box_dist2, dist2, weight};
+use crate::points::{BLOCK, Point, bounding_box, box_dist2, dist2, weight};
 
 /// Draws an index with probability proportional to `contrib(i)`, given the per-block sums
 /// of `contrib` and their total. Only an index with a positive contribution is returned.

@@ -14,7 +14,8 @@ use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 
 use crate::error::KmeansError;
-use crate::kmeans::{CHUNK, Point, Soa, StopRule, kmeans};
+use crate::kmeans::{CHUNK, Soa, StopRule, kmeans};
+use crate::points::Point;
 use crate::voxel::voxel_downsample;
 
 /// Options of [`PartitionTree::build`].
@@ -263,7 +264,7 @@ impl PartitionTree {
             Some(v) => voxel_downsample(points, weights, v),
             None => (points.to_vec(), weights.map(<[f64]>::to_vec)),
         };
-        // Clustering works on spatially sorted points (`kmeans::BLOCK` filtering relies on it).
+        // Clustering works on spatially sorted points (`points::BLOCK` filtering relies on it).
         let order = spatial_order(&points);
         let points: Vec<Point> = order.iter().map(|&i| points[i as usize]).collect();
         let weights = weights.map(|w| order.iter().map(|&i| w[i as usize]).collect::<Vec<_>>());

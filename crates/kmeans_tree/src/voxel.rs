@@ -1,6 +1,6 @@
 //! Voxel-grid down-sampling before clustering.
 
-use crate::kmeans::Point;
+use crate::points::Point;
 
 /// One point per occupied voxel of edge `voxel_m`: the (weighted) mean of its points, in
 /// voxel-key order. Without weights every voxel then counts once, which evens out the
