@@ -12,9 +12,10 @@ mirrored left-right. Every query runs the projected match too (``match_projected
 so that each row holds the evidence of both stages.
 
 It fits two logistic models of the correctness on the fit scenes' evidence and prints
-their coefficients: over :data:`srcloc.confidence.FEATURES` (the match refinement's, for
-``COEFFICIENTS``) and over :data:`srcloc.confidence.PROJECTED_FEATURES` (the projected
-match's, for ``PROJECTED_COEFFICIENTS``). It prints the accept rates at a few thresholds on
+their coefficients, as the Rust constants they replace in
+``crates/query_core/src/confidence.rs``: over :data:`srcloc.confidence.FEATURES` (the match
+refinement's, ``FITTED``) and over :data:`srcloc.confidence.PROJECTED_FEATURES` (the
+projected match's, ``PROJECTED_FITTED``). It prints the accept rates at a few thresholds on
 both sets, of the fitted models and of ``srcloc.confidence`` as shipped (the larger of the
 two stages' confidences, as a query that runs both is judged), and writes every row to
 OUT/evidence.json. A synthetic room's views off its mapping walk (``OFF_PATH``: moved and
@@ -151,10 +152,11 @@ def logistic_fit(x: np.ndarray, labels: np.ndarray, c: float) -> tuple[np.ndarra
 
 
 def print_coefficients(title: str, names: tuple[str, ...], weights, intercept: float) -> None:
-    print(f"{title} = {{")
+    """The fit as the Rust constant it replaces in crates/query_core/src/confidence.rs."""
+    print(f"pub const {title}: [(&str, f64); {len(names) + 1}] = [")
     for name, w in zip(names, weights, strict=True):
-        print(f'    "{name}": {w:.4f},')
-    print(f'    "intercept": {intercept:.4f},\n}}')
+        print(f'    ("{name}", {w:.4f}),')
+    print(f'    ("intercept", {intercept:.4f}),\n];')
 
 
 def rates(rows: list[dict], probability: np.ndarray) -> str:
@@ -208,8 +210,8 @@ def main() -> None:
     leaf_fit = logistic_fit(leaf_x, np.array([correct[i] for i in leaf_rows]), args.c)
     projected_x = np.array([projected_feature_vector(r) for r in fit_rows])
     projected_fit = logistic_fit(projected_x, np.array(correct), args.c)
-    print_coefficients("COEFFICIENTS", FEATURES, *leaf_fit)
-    print_coefficients("PROJECTED_COEFFICIENTS", PROJECTED_FEATURES, *projected_fit)
+    print_coefficients("FITTED", FEATURES, *leaf_fit)
+    print_coefficients("PROJECTED_FITTED", PROJECTED_FEATURES, *projected_fit)
 
     def fitted(rows: list[dict]) -> np.ndarray:
         def p(x: np.ndarray, fit: tuple[np.ndarray, float]) -> np.ndarray:

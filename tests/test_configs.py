@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 import torch
 
+from srcloc import _core
 from srcloc.baselines.pnp_peers import import_poselib, poselib_camera
 from srcloc.data import Frame
 from srcloc.data.frame import check_frames
@@ -147,8 +148,7 @@ def test_localize_runs_torch_on_num_threads_and_restores_the_callers_count():
     loc = Localizer.__new__(Localizer)
     loc.extractor = loc.classifier = probe
     loc.leaf_id_table = np.arange(24).reshape(4, 6)
-    loc.leaf_candidates = rng.uniform([-1, -1, 1], [1, 1, 3], size=(24, 2, 3))
-    loc.bank = None
+    loc.scene = _core.QueryScene(rng.uniform([-1, -1, 1], [1, 1, 3], size=(24, 2, 3)))
     loc.image_size = (32, 48)
     K = np.array([[40.0, 0, 24], [0, 40.0, 16], [0, 0, 1]])
     before = torch.get_num_threads()

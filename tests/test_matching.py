@@ -11,7 +11,6 @@ from srcloc.matching import (
     CODE_MAX,
     DescriptorBank,
     quantize_rows,
-    subcell_shift_cells,
 )
 from srcloc.partition import PartitionTree
 
@@ -102,48 +101,6 @@ def test_the_core_search_names_a_bad_argument(args, fragment):
 
     with pytest.raises(ValueError, match=fragment):
         _core.match_in_leaves(*args)
-
-
-def _circle_features(height, width, a, b):
-    """(4, H, W) cells whose cosine similarity with the cell at a fractional position
-    (y0, x0) is (cos(a (c − x0)) + cos(b (r − y0))) / 2."""
-    r, c = np.mgrid[0:height, 0:width].astype(np.float64)
-    return np.stack([np.cos(a * c), np.sin(a * c), np.cos(b * r), np.sin(b * r)]) / np.sqrt(2)
-
-
-def test_subcell_shift_matches_the_closed_form_peak():
-    # For s(k) = cos(a (k − δ)), the parabola through k = −1, 0, 1 peaks at
-    # tan(a δ) / (2 tan(a / 2)), which is δ to first order.
-    a, b, height, width = 0.2, 0.3, 6, 8
-    feats = torch.from_numpy(_circle_features(height, width, a, b)).float()
-    cells, descs, expect = [], [], []
-    for r0, c0, dy, dx in [(2, 3, 0.25, -0.4), (3, 5, -0.3, 0.0), (1, 1, 0.0, 0.45)]:
-        y, x = r0 + dy, c0 + dx
-        at = np.array([np.cos(a * x), np.sin(a * x), np.cos(b * y), np.sin(b * y)]) / np.sqrt(2)
-        cells.append(r0 * width + c0)
-        descs.append(at)
-        expect.append([np.tan(a * dx) / (2 * np.tan(a / 2)), np.tan(b * dy) / (2 * np.tan(b / 2))])
-    got = subcell_shift_cells(feats, np.array(cells), np.array(descs, dtype=np.float32))
-    np.testing.assert_allclose(got, expect, atol=1e-4)
-    np.testing.assert_allclose(got, [[-0.4, 0.25], [0.0, -0.3], [0.45, 0.0]], atol=3e-3)
-
-
-def test_subcell_shift_is_zero_on_flat_maps_and_clamped_at_borders():
-    flat = torch.ones(4, 5, 5)
-    desc = np.ones((3, 4), dtype=np.float32) / 2
-    np.testing.assert_array_equal(subcell_shift_cells(flat, np.array([0, 12, 24]), desc), 0)
-    feats = torch.from_numpy(_circle_features(5, 5, 0.3, 0.3)).float()
-    # Matched to a point 3 cells left of the first column: the clamped left neighbour
-    # equals the centre, so the parabola peaks exactly half a cell left, at the image edge.
-    x, y = -3.0, 2.0
-    far = np.array([[np.cos(0.3 * x), np.sin(0.3 * x), np.cos(0.3 * y), np.sin(0.3 * y)]])
-    got = subcell_shift_cells(feats, np.array([2 * 5 + 0]), (far / np.sqrt(2)).astype(np.float32))
-    np.testing.assert_allclose(got, [[-0.5, 0.0]], atol=1e-6)
-
-
-def test_subcell_shift_names_a_bad_descriptor_shape():
-    with pytest.raises(InputError, match="descriptors_NC"):
-        subcell_shift_cells(torch.zeros(4, 3, 3), np.array([0, 1]), np.zeros((2, 5), np.float32))
 
 
 def test_codes_keep_each_rows_direction():

@@ -79,6 +79,8 @@ def native(sun3d_mapped, tmp_path_factory):
 
 
 def _localize_native(native, names, *args):
+    """The native example's JSON lines for the queries `names` (PPM files of the query
+    folder) after its arguments `args`, which may name inputs of their own."""
     _, _, export, queries, binary, env = native
     result = subprocess.run(
         [str(binary), str(export), *args, *(str(queries / f"{n}.ppm") for n in names)],
@@ -187,6 +189,53 @@ def test_native_poses_equal_the_python_float32_path(native, projected):
         assert all(ran), ran
     else:
         assert any(ran), "the rescue ran on no query"
+
+
+@pytest.mark.parametrize("projected", list(PROJECTED_MODES))
+def test_the_same_network_outputs_give_the_same_pose_bit_for_bit(native, projected, tmp_path):
+    # Python's torch outputs fed to both query paths: the Python `_core.localize_grid` on the
+    # SceneModel's arrays, and the native `Localizer::localize_outputs` on the export's.
+    # One query core, so that the poses, inliers, evidence and confidence are equal exactly.
+    from srcloc import _core
+
+    frames, model, _, _, _, _ = native
+    localizer = model.localizer()
+    cfg = LocalizeConfig(num_threads=2, bf16=False, match_projected=PROJECTED_MODES[projected])
+    queries = [f for i, f in enumerate(frames) if i % 5][::13]
+    pythons = []
+    for frame in queries:
+        features = localizer.extractor.extract(np.asarray(frame.image))
+        leaf, prob = localizer.leaves(features, cfg)
+        prefix = tmp_path / frame.name
+        features.numpy().astype("<f4").tofile(f"{prefix}.features_CHW.f32")
+        leaf.astype("<i8").tofile(f"{prefix}.leaf_N.i64")
+        prob.astype("<f4").tofile(f"{prefix}.prob_N.f32")
+        pythons.append(
+            _core.localize_grid(localizer.scene, features.numpy(), leaf, prob, frame.K, cfg)
+        )
+    (tmp_path / "K.txt").write_text(" ".join(repr(float(v)) for v in queries[0].K.ravel()))
+    natives = _localize_native(
+        native,
+        [],
+        "--network-outputs",
+        "--intrinsics",
+        str(tmp_path / "K.txt"),
+        "--threads",
+        "2",
+        "--projected",
+        projected,
+        *(str(tmp_path / f.name) for f in queries),
+    )
+    for frame, python, rust in zip(queries, pythons, natives, strict=True):
+        np.testing.assert_array_equal(frame.K, queries[0].K)
+        assert python["estimated_cam_to_world"] is not None, frame.name
+        np.testing.assert_array_equal(
+            rust["estimated_cam_to_world"], python["estimated_cam_to_world"]
+        )
+        np.testing.assert_array_equal(np.array(rust["inliers"], bool), python["inliers"])
+        assert rust["evidence"] == python["evidence"], frame.name
+        assert rust["confidence"] == python["confidence"], frame.name
+        assert rust["score"] == python["score"], frame.name
 
 
 def test_a_query_of_another_size_is_resized_as_python_does(native, tmp_path):

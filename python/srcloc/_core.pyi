@@ -64,39 +64,87 @@ def pnp_ransac(
     pixels_N2: npt.ArrayLike,
     candidates: npt.ArrayLike,
     K_33: npt.ArrayLike,
-    hypotheses: int,
-    threshold_px: float,
-    refine_iters: int,
-    seed: int,
-    num_threads: int | None,
-    soft_px: float,
-    max_sample_tries: int,
-    local_optimization: int,
-    cauchy_px: float,
+    options: dict[str, object],
 ) -> dict[str, object]:
-    """One-to-many PnP-RANSAC; see srcloc.pnp.ransac."""
+    """One-to-many PnP-RANSAC; ``options``: every keyword of srcloc.pnp.ransac."""
 
 def pnp_refine(
     pixels_N2: npt.ArrayLike,
     candidates: npt.ArrayLike,
     K_33: npt.ArrayLike,
     cam_from_world: npt.ArrayLike,
-    threshold_px: float,
-    refine_iters: int,
-    soft_px: float,
-    num_threads: int | None,
-    cauchy_px: float,
+    options: dict[str, object],
 ) -> dict[str, object]:
-    """Pose refinement; see srcloc.pnp.refine."""
+    """Pose refinement; ``options``: every keyword of srcloc.pnp.refine."""
 
-def pnp_synthetic_problem(
-    seed: int, inlier_ratio: float, q: int, scene_seed: int, noise_px: float
-) -> dict[str, np.ndarray]:
-    """Synthetic room problem; see srcloc.pnp.synthetic_problem."""
+def pnp_synthetic_problem(options: dict[str, object]) -> dict[str, np.ndarray]:
+    """Synthetic room problem; ``options``: every keyword of srcloc.pnp.synthetic_problem."""
+
+# --- matching (crates/srcloc_py/src/matching.rs over crates/descriptor_bank) ---
 
 def match_in_leaves(
     query_NC: npt.ArrayLike,
     leaf_N: npt.ArrayLike,
     bank_MC: npt.ArrayLike,
     leaf_starts: npt.ArrayLike,
-) -> npt.NDArray[np.int64]: ...
+) -> npt.NDArray[np.int64]:
+    """(N,) bank row of the largest dot product in each pixel's leaf, -1 for none."""
+
+def match_projected(
+    query_HWC: npt.ArrayLike,
+    bank_MC: npt.ArrayLike,
+    points_M3: npt.ArrayLike,
+    K_33: npt.ArrayLike,
+    cam_from_world: npt.ArrayLike,
+    stride_px: float,
+    radius_cells: int,
+) -> npt.NDArray[np.int64]:
+    """(H * W,) bank row matched to each query cell among those the pose projects near it."""
+
+# --- the query after the networks (crates/srcloc_py/src/{options,query}.rs over
+# crates/query_core); wrapped by srcloc.localize and srcloc.confidence ---
+
+GRID_STRIDE: int
+MIN_QUERY_SIDE_PX: int
+
+def localize_defaults() -> dict[str, object]:
+    """``query_core::LocalizeOptions::default()`` under LocalizeConfig's field names."""
+
+def check_localize_config(config: object) -> None:
+    """Raise the InputError of a LocalizeConfig's first bad field (bf16 aside)."""
+
+class QueryScene:
+    """The arrays a model's queries are localized against, converted once."""
+
+    def __init__(
+        self,
+        leaf_candidates_LQ3: npt.ArrayLike,
+        bank_codes_MK: npt.ArrayLike | None = None,
+        bank_basis_CK: npt.ArrayLike | None = None,
+        bank_points_M3: npt.ArrayLike | None = None,
+        bank_leaf_starts: npt.ArrayLike | None = None,
+    ) -> None: ...
+    @property
+    def n_leaves(self) -> int: ...
+
+def localize_grid(
+    scene: QueryScene,
+    features_CHW: npt.ArrayLike,
+    leaf_N: npt.ArrayLike,
+    prob_N: npt.ArrayLike,
+    K_33: npt.ArrayLike,
+    config: object,
+) -> dict[str, object]:
+    """The pose of one query from its network outputs; keys as srcloc.localize.Localization."""
+
+def decode_bank_rows(codes_MK: npt.ArrayLike, basis_CK: npt.ArrayLike) -> npt.NDArray[np.float32]:
+    """(M, C) unit descriptors of a bank's int8 codes in its orthonormal basis."""
+
+def confidence_calibration() -> dict[str, object]:
+    """The fitted calibrations: features, coefficients, projected_*, spread_blocks."""
+
+def confidence_features(evidence: dict[str, float]) -> tuple[list[float], list[float]]:
+    """FEATURES and PROJECTED_FEATURES of an evidence dict, in order."""
+
+def confidence_of(evidence: dict[str, float]) -> tuple[float, float]:
+    """The match refinement's and the projected match's probabilities of an evidence dict."""

@@ -1,5 +1,6 @@
-"""Constants and pose arithmetic that every stage shares, with no srcloc imports of its own,
-so that any module may import it: the 1/8 grid's stride and the error between two poses."""
+"""Constants and pose arithmetic that every stage shares, importing only the Rust core and
+the errors, so that any module may import it: the 1/8 grid's stride, the smallest query, and
+the error between two poses."""
 
 from __future__ import annotations
 
@@ -7,12 +8,17 @@ import math
 
 import numpy as np
 
+from srcloc import _core
 from srcloc.errors import InputError
 
 # Dense features, labels and the descriptor bank live on a 1/8 grid: cell (i, j) describes
-# pixel (GRID_OFFSET + GRID_STRIDE * j, GRID_OFFSET + GRID_STRIDE * i).
-GRID_STRIDE = 8
+# pixel (GRID_OFFSET + GRID_STRIDE * j, GRID_OFFSET + GRID_STRIDE * i). Both constants are
+# the Rust query core's (query_core::GRID_STRIDE, MIN_QUERY_SIDE_PX), their one source.
+GRID_STRIDE: int = _core.GRID_STRIDE
 GRID_OFFSET = GRID_STRIDE // 2
+# Each side of a query must be at least this many pixels: up-sampling a thumbnail to the
+# working size invents the detail the networks read.
+MIN_QUERY_SIDE_PX: int = _core.MIN_QUERY_SIDE_PX
 
 
 def pose_errors_cm_deg(
@@ -34,4 +40,4 @@ def pose_errors_cm_deg(
     return t_err_cm, math.degrees(math.acos(cos_angle))
 
 
-__all__ = ["GRID_OFFSET", "GRID_STRIDE", "pose_errors_cm_deg"]
+__all__ = ["GRID_OFFSET", "GRID_STRIDE", "MIN_QUERY_SIDE_PX", "pose_errors_cm_deg"]

@@ -1,23 +1,25 @@
-"""Localization: query image → dense features → leaf per grid pixel → one-to-many RANSAC pose."""
+"""Localization: query image → dense features → leaf per grid pixel → pose.
+
+This module runs the two torch networks; everything after them — the pixel choice, the
+one-to-many RANSAC, the descriptor match and its refinements, the evidence, the confidence
+and the rejection — is the Rust query core (``crates/query_core``), called once per query
+through ``srcloc._core.localize_grid``: the same code the native and C paths run.
+"""
 
 from __future__ import annotations
 
-import math
 import time
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from srcloc.confidence import (
-    DEFAULT_MIN_CONFIDENCE,
-    confidence_of,
-    evidence,
-    projected_confidence_of,
-    projected_evidence,
-)
+from srcloc import _core
 from srcloc.errors import InputError
-from srcloc.geometry import GRID_STRIDE
-from srcloc.pnp import RANSAC_DEFAULTS
+from srcloc.geometry import MIN_QUERY_SIDE_PX
+
+# The defaults of every LocalizeConfig field but bf16, from the Rust LocalizeOptions, their
+# one source (crates/query_core/src/options.rs).
+_D = _core.localize_defaults()
 
 
 @dataclass
@@ -32,17 +34,18 @@ class LocalizeConfig:
     ``match_refine``: refine the RANSAC pose on one-to-one matches of each pixel to the most
     similar mapping cell of its predicted leaf (:mod:`srcloc.matching`), with inliers within
     ``match_threshold_px`` (px); models without a descriptor bank skip it. ``match_subcell``
-    moves each matched pixel to the sub-cell peak of its similarity first
-    (:func:`srcloc.matching.subcell_shift_cells`), which is what makes a gate tighter than
-    the 8 px grid pay. ``match_cauchy_px``: both match refinements fit a Cauchy loss of this
-    scale (px) to the reprojection errors, not their squares (0: the squares), because the
+    moves each matched pixel to the sub-cell peak of its similarity first (a parabola
+    through the similarity at the cell and its neighbours, ``query_core::subcell``), which
+    is what makes a gate tighter than the 8 px grid pay. ``match_cauchy_px``: both match
+    refinements fit a Cauchy loss of this scale (px) to the reprojection errors, not their
+    squares (0: the squares), because the
     sub-cell positions' errors are correlated over image regions and a robust fit lets the
     regions that disagree pull the pose less (docs/measurements.md, "Cauchy loss").
 
     ``match_projected``: match every grid pixel once more, whatever its leaf, to the most
     similar bank cell whose point the refined pose projects within ``projected_radius_cells``
     cells of it and that no nearer bank point hides
-    (:meth:`srcloc.matching.DescriptorBank.projected_cells`), and refine on those matches
+    (``descriptor_bank::best_projected_cells``), and refine on those matches
     with inliers within ``projected_threshold_px`` (px). It recovers the pixels whose leaf
     was wrong, the common case on views far from the mapping frames, and its evidence judges
     the pose it refines (:func:`srcloc.confidence.projected_confidence_of`); the
@@ -68,76 +71,29 @@ class LocalizeConfig:
     rejected: ``cam_to_world`` is None and ``rejected`` is True. 0 returns every pose found.
     """
 
-    hypotheses: int = RANSAC_DEFAULTS["hypotheses"]
-    threshold_px: float = RANSAC_DEFAULTS["threshold_px"]
-    refine_iters: int = RANSAC_DEFAULTS["refine_iters"]
-    max_pixels: int | None = 2000
-    match_refine: bool = True
-    match_threshold_px: float = 4.0
-    match_subcell: bool = True
-    match_cauchy_px: float = 2.0
-    match_projected: bool | None = None
-    projected_radius_cells: int = 1
-    projected_threshold_px: float = 2.0
+    hypotheses: int = _D["hypotheses"]
+    threshold_px: float = _D["threshold_px"]
+    refine_iters: int = _D["refine_iters"]
+    max_pixels: int | None = _D["max_pixels"]
+    match_refine: bool = _D["match_refine"]
+    match_threshold_px: float = _D["match_threshold_px"]
+    match_subcell: bool = _D["match_subcell"]
+    match_cauchy_px: float = _D["match_cauchy_px"]
+    match_projected: bool | None = _D["match_projected"]
+    projected_radius_cells: int = _D["projected_radius_cells"]
+    projected_threshold_px: float = _D["projected_threshold_px"]
     bf16: bool | None = None
-    min_confidence: float = DEFAULT_MIN_CONFIDENCE
-    seed: int = RANSAC_DEFAULTS["seed"]
-    num_threads: int | None = None
+    min_confidence: float = _D["min_confidence"]
+    seed: int = _D["seed"]
+    num_threads: int | None = _D["num_threads"]
 
     def validate(self) -> LocalizeConfig:
-        """Return self, or raise :class:`InputError` naming the first bad field."""
-
-        def integer(value: object) -> bool:
-            return isinstance(value, int | np.integer) and not isinstance(value, bool)
-
-        def number(value: object) -> bool:
-            return isinstance(value, int | float | np.number) and not isinstance(value, bool)
-
-        def need(ok: bool, name: str, what: str) -> None:
-            if not ok:
-                raise InputError(f"LocalizeConfig.{name}: {what}, got {getattr(self, name)!r}")
-
-        need(integer(self.hypotheses) and self.hypotheses >= 1, "hypotheses", "an int >= 1")
-        for name in ("threshold_px", "match_threshold_px", "projected_threshold_px"):
-            value = getattr(self, name)
-            need(number(value) and math.isfinite(value) and value > 0, name, "a number > 0")
-        need(
-            number(self.match_cauchy_px)
-            and math.isfinite(self.match_cauchy_px)
-            and self.match_cauchy_px >= 0,
-            "match_cauchy_px",
-            "a number >= 0",
-        )
-        need(integer(self.refine_iters) and self.refine_iters >= 0, "refine_iters", "an int >= 0")
-        need(
-            self.max_pixels is None or (integer(self.max_pixels) and self.max_pixels >= 4),
-            "max_pixels",
-            "an int >= 4 or None",
-        )
-        need(
-            integer(self.projected_radius_cells) and 0 <= self.projected_radius_cells <= 4,
-            "projected_radius_cells",
-            "an int in [0, 4]",
-        )
-        for name in ("match_refine", "match_subcell"):
-            need(isinstance(getattr(self, name), bool), name, "True or False")
-        need(
-            self.match_projected is None or isinstance(self.match_projected, bool),
-            "match_projected",
-            "True, False or None",
-        )
-        need(self.bf16 is None or isinstance(self.bf16, bool), "bf16", "True, False or None")
-        need(
-            number(self.min_confidence) and 0.0 <= self.min_confidence <= 1.0,
-            "min_confidence",
-            "a number in [0, 1]",
-        )
-        need(integer(self.seed) and self.seed >= 0, "seed", "an int >= 0")
-        need(
-            self.num_threads is None or (integer(self.num_threads) and self.num_threads >= 1),
-            "num_threads",
-            "an int >= 1 or None",
-        )
+        """Return self, or raise :class:`InputError` naming the first bad field. The bounds
+        are the Rust options' (``LocalizeOptions::validate``); ``bf16``, the torch
+        classifier's precision, is checked here."""
+        if not (self.bf16 is None or isinstance(self.bf16, bool)):
+            raise InputError(f"LocalizeConfig.bf16: True, False or None, got {self.bf16!r}")
+        _core.check_localize_config(self)
         return self
 
 
@@ -171,19 +127,6 @@ class Localization:
         return self.estimated_cam_to_world is not None and self.cam_to_world is None
 
 
-def grid_pixels(height: int, width: int) -> np.ndarray:
-    """(H/8 · W/8, 2) pixel centres of the 1/8 grid, x = 4 + 8j, y = 4 + 8i, row-major."""
-    ys, xs = np.meshgrid(
-        np.arange(height // GRID_STRIDE) * GRID_STRIDE + GRID_STRIDE / 2,
-        np.arange(width // GRID_STRIDE) * GRID_STRIDE + GRID_STRIDE / 2,
-        indexing="ij",
-    )
-    return np.stack([xs.ravel(), ys.ravel()], axis=1)
-
-
-MIN_QUERY_SIDE_PX = 32
-
-
 def to_working_size(
     image_HW3: np.ndarray, K_33: np.ndarray, size_hw: tuple[int, int]
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -213,7 +156,8 @@ def to_working_size(
 
 
 class Localizer:
-    """The networks of one SceneModel, built once and reused for every query."""
+    """The networks of one SceneModel, built once and reused for every query, and the
+    arrays the Rust query core localizes against (``_core.QueryScene``)."""
 
     def __init__(self, model) -> None:
         self.extractor = model.extractor()
@@ -222,9 +166,17 @@ class Localizer:
         self.classifier = model.classifier()
         self._fast_classifier = None
         self.leaf_id_table = model.leaf_id_table
-        self.leaf_candidates = model.leaf_candidates
-        self.bank = model.bank
         self.image_size = tuple(int(v) for v in model.info["image_size"])
+        bank = model.bank
+        arrays = {}
+        if bank is not None:
+            arrays = dict(
+                bank_codes_MK=bank.codes_MK.numpy(),
+                bank_basis_CK=bank.basis_CK.float().numpy(),
+                bank_points_M3=bank.points_M3,
+                bank_leaf_starts=bank.leaf_starts,
+            )
+        self.scene = _core.QueryScene(np.asarray(model.leaf_candidates, np.float64), **arrays)
 
     def localize(
         self, image_HW3: np.ndarray, K_33: np.ndarray, config: LocalizeConfig | None = None
@@ -255,159 +207,25 @@ class Localizer:
     def localize_features(
         self, features, K: np.ndarray, cfg: LocalizeConfig, extractor_ms: float
     ) -> Localization:
-        """:meth:`localize` from the query's (C, H/8, W/8) features at the working size, K
-        scaled to it; torch runs on the threads the caller set."""
-        import torch
-
-        from srcloc import pnp
-
+        """:meth:`localize` from the query's (C, H/8, W/8) float32 features at the working
+        size, K scaled to it; torch runs on the threads the caller set."""
         t1 = time.perf_counter()
         leaf, prob = self.leaves(features, cfg)
         t2 = time.perf_counter()
-        grid_hw = tuple(features.shape[1:])
-        pixels = grid_pixels(GRID_STRIDE * grid_hw[0], GRID_STRIDE * grid_hw[1])
-        valid = np.flatnonzero(leaf >= 0)
-        keep = valid
-        if cfg.max_pixels is not None and keep.size > cfg.max_pixels:
-            keep = np.sort(keep[np.argsort(-prob[keep], kind="stable")[: cfg.max_pixels]])
-        estimate = pnp.ransac(
-            pixels[keep],
-            self.leaf_candidates[leaf[keep]],
-            K,
-            hypotheses=cfg.hypotheses,
-            threshold_px=cfg.threshold_px,
-            refine_iters=cfg.refine_iters,
-            seed=cfg.seed,
-            num_threads=cfg.num_threads,
-        )
-        t3 = time.perf_counter()
-        cam_from_world = estimate.cam_from_world
-        inliers = np.zeros(len(pixels), dtype=bool)
-        inliers[keep] = estimate.inliers
-        match_inliers = match_pixels = 0
-        inlier_pairs = None  # (grid cells, bank rows) of the match inliers, for the confidence
-        query_CM = features.reshape(features.shape[0], -1)
-        if cfg.match_refine and self.bank is not None and cam_from_world is not None:
-            # Every pixel with a leaf: a wrong leaf gives a far match, which the gate drops.
-            best = self.bank.best_cells(query_CM[:, torch.from_numpy(valid)], leaf[valid])
-            have = best >= 0
-            refined = self._refine_on_matches(
-                features, K, cam_from_world, valid[have], best[have], cfg.match_threshold_px, cfg
-            )
-            if refined is not None:
-                cam_from_world, cells, rows, matched_inliers = refined
-                inliers[:] = False
-                inliers[cells] = matched_inliers
-                match_pixels, match_inliers = len(cells), int(matched_inliers.sum())
-                inlier_pairs = (cells[matched_inliers], rows[matched_inliers])
-        # The confidence is calibrated on the evidence up to here (docs/design.md §1 step 6).
-        t_evidence = time.perf_counter()
-        ev = evidence(
-            ransac_inliers=estimate.n_inliers if cam_from_world is not None else 0,
-            ransac_pixels=len(keep),
-            match_inliers=match_inliers,
-            match_pixels=match_pixels,
-            match_similarity=(
-                0.0 if inlier_pairs is None else self._mean_similarity(query_CM, *inlier_pairs)
-            ),
-            inliers_HW=inliers.reshape(grid_hw),
-        )
-        confidence = confidence_of(ev) if cam_from_world is not None else 0.0
-        confidence_s = time.perf_counter() - t_evidence
-        projected = (
-            confidence < cfg.min_confidence if cfg.match_projected is None else cfg.match_projected
-        )
-        if projected and self.bank is not None and cam_from_world is not None:
-            best = self.bank.projected_cells(
-                features, K, cam_from_world, cfg.projected_radius_cells
-            )
-            cells = np.flatnonzero(best >= 0)
-            refined = self._refine_on_matches(
-                features, K, cam_from_world, cells, best[cells], cfg.projected_threshold_px, cfg
-            )
-            if refined is not None:
-                cam_from_world, cells, rows, matched_inliers = refined
-                inliers[:] = False
-                inliers[cells] = matched_inliers
-                t_evidence = time.perf_counter()
-                ev |= projected_evidence(
-                    inliers=int(matched_inliers.sum()),
-                    pixels=len(cells),
-                    similarity=self._mean_similarity(
-                        query_CM, cells[matched_inliers], rows[matched_inliers]
-                    ),
-                    inliers_HW=inliers.reshape(grid_hw),
-                )
-                confidence = max(confidence, projected_confidence_of(ev))
-                confidence_s += time.perf_counter() - t_evidence
-        t4 = time.perf_counter()
-        estimated = None if cam_from_world is None else np.linalg.inv(cam_from_world)
-        accepted = estimated is not None and confidence >= cfg.min_confidence
-        t5 = time.perf_counter()
+        found = _core.localize_grid(self.scene, features.numpy(), leaf, prob, K, cfg)
         timings = {
             "extractor": extractor_ms,
             "classifier": 1e3 * (t2 - t1),
-            "ransac": 1e3 * (t3 - t2),
-            "match": 1e3 * (t4 - t3 - confidence_s),
-            "confidence": 1e3 * (t5 - t4 + confidence_s),
-            "total": extractor_ms + 1e3 * (time.perf_counter() - t1),
+            **found["timings_ms"],
         }
+        timings["total"] = extractor_ms + 1e3 * (time.perf_counter() - t1)
         return Localization(
-            estimated if accepted else None,
-            inliers,
-            int(inliers.sum()),
-            float(estimate.score),
+            found["cam_to_world"],
+            found["inliers"],
+            found["n_inliers"],
+            found["score"],
             timings,
-            confidence=confidence,
-            estimated_cam_to_world=estimated,
-            evidence=ev,
+            confidence=found["confidence"],
+            estimated_cam_to_world=found["estimated_cam_to_world"],
+            evidence=found["evidence"],
         )
-
-    def _refine_on_matches(
-        self,
-        features,
-        K: np.ndarray,
-        cam_from_world: np.ndarray,
-        cells: np.ndarray,
-        rows: np.ndarray,
-        threshold_px: float,
-        cfg: LocalizeConfig,
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
-        """Refine ``cam_from_world`` on one-to-one matches of grid ``cells`` to bank
-        ``rows`` (each pixel moved to its sub-cell peak first with ``cfg.match_subcell``):
-        (pose, cells, rows, inliers), or None with fewer than 4 matches or inliers."""
-        from srcloc import pnp
-        from srcloc.matching import subcell_shift_cells
-
-        if len(cells) < 4:
-            return None
-        pixels = grid_pixels(GRID_STRIDE * features.shape[1], GRID_STRIDE * features.shape[2])
-        matched_pixels = pixels[cells]
-        if cfg.match_subcell:
-            shift = subcell_shift_cells(features, cells, self.bank.descriptors_of(rows))
-            matched_pixels = matched_pixels + GRID_STRIDE * shift
-        refined = pnp.refine(
-            matched_pixels,
-            self.bank.points_M3[rows, None],
-            K,
-            cam_from_world,
-            threshold_px=threshold_px,
-            refine_iters=cfg.refine_iters,
-            num_threads=cfg.num_threads,
-            cauchy_px=cfg.match_cauchy_px,
-        )
-        if refined.cam_from_world is None:
-            return None
-        return refined.cam_from_world, cells, rows, refined.inliers
-
-    def _mean_similarity(self, query_CM, cells: np.ndarray, rows: np.ndarray) -> float:
-        """Mean cosine similarity of the query descriptors (columns of ``query_CM``, any
-        scale) of grid ``cells`` to their matched unit bank ``rows``; 0 without any."""
-        import torch
-
-        if len(cells) == 0:
-            return 0.0
-        query_NC = query_CM[:, torch.from_numpy(cells)].float().T.numpy()
-        bank_NC = self.bank.descriptors_of(rows)
-        norms = np.maximum(np.linalg.norm(query_NC, axis=1), 1e-12)
-        return float(np.mean(np.einsum("nc,nc->n", query_NC, bank_NC) / norms))

@@ -6,7 +6,7 @@ than the leaf boundaries allow (docs/design.md §1). The mapping frames know mor
 cell with depth has an exact 3D point and a descriptor. The bank keeps those cells grouped
 by leaf; a query pixel is matched to the most similar cell (cosine) of the leaf the
 classifier predicted for it, which gives one 3D point per pixel at grid precision, and the
-final refinement of :mod:`srcloc.localize` runs on these one-to-one matches
+final refinement of the query (the Rust query core) runs on these one-to-one matches
 (``docs/measurements.md``, "Descriptor matching", has what it gains).
 """
 
@@ -149,9 +149,9 @@ class DescriptorBank:
 
     @cached_property
     def _rows_MC(self) -> np.ndarray:
-        """The unit descriptors as float32, decoded once: the Rust search reads them in
-        place."""
-        return F.normalize(self.codes_MK.float() @ self.basis_CK.float().T, dim=1).numpy()
+        """The unit descriptors as float32, decoded once by the Rust query core (the
+        decoding every query uses): the Rust search reads them in place."""
+        return _core.decode_bank_rows(self.codes_MK.numpy(), self.basis_CK.float().numpy())
 
     @cached_property
     def _rows_MK(self) -> np.ndarray:
@@ -205,45 +205,3 @@ class DescriptorBank:
         out = np.full((len(best), 3), np.nan)
         out[best >= 0] = self.points_M3[best[best >= 0]]
         return out
-
-
-def subcell_shift_cells(
-    features_CHW: torch.Tensor, cells_N: np.ndarray, descriptors_NC: np.ndarray
-) -> np.ndarray:
-    """(N, 2) shift (x, y), in cells, from each query cell to the sub-cell peak of its
-    cosine similarity with the bank descriptor it was matched to.
-
-    A match pairs two cell centres, but the surface point the bank cell holds is seen
-    anywhere within ±half a cell of the query cell's centre. A parabola through the
-    similarity at the cell and its two neighbours, per axis, puts the peak there (the
-    classical sub-pixel step of correlation matching); a flat or convex triple gives no
-    shift, and the shift is clamped to half a cell. ``features_CHW``: the query's descriptor
-    map; ``cells_N``: row-major indices into its (H, W) grid; ``descriptors_NC``: the bank
-    descriptor each cell was matched to. What it gains: ``docs/measurements.md``.
-    """
-    channels, height, width = features_CHW.shape
-    # Unit cells as contiguous rows, in numpy: its row gathers and row dots are an order of
-    # magnitude faster than torch's here (docs/measurements.md).
-    table = np.ascontiguousarray(features_CHW.float().numpy().reshape(channels, -1).T)
-    table /= np.maximum(np.linalg.norm(table, axis=1, keepdims=True), 1e-12)
-    rows, cols = np.divmod(np.asarray(cells_N, dtype=np.int64), width)
-    desc = np.ascontiguousarray(descriptors_NC, dtype=np.float32)
-    if desc.shape != (len(rows), channels):
-        raise InputError(f"descriptors_NC: expected ({len(rows)}, {channels}), got {desc.shape}")
-
-    def similarity(dr: int, dc: int) -> np.ndarray:
-        # Clamping at the border repeats the edge cell: no shift out of the image.
-        r = np.clip(rows + dr, 0, height - 1)
-        c = np.clip(cols + dc, 0, width - 1)
-        return np.einsum("nc,nc->n", table[r * width + c], desc).astype(np.float64)
-
-    centre = similarity(0, 0)
-    left, right, up, down = similarity(0, -1), similarity(0, 1), similarity(-1, 0), similarity(1, 0)
-    shift = np.zeros((len(rows), 2))
-    for axis, (s_minus, s_plus) in enumerate([(left, right), (up, down)]):
-        curvature = s_minus - 2 * centre + s_plus
-        peaked = curvature < -1e-6
-        offset = np.zeros(len(rows))
-        offset[peaked] = 0.5 * (s_minus - s_plus)[peaked] / curvature[peaked]
-        shift[:, axis] = np.clip(offset, -0.5, 0.5)
-    return shift

@@ -98,22 +98,18 @@ def ransac(
     ``num_threads`` (None: all cores). The GIL is released. The defaults are
     :data:`RANSAC_DEFAULTS`; bad options raise :class:`srcloc.InputError` naming them.
     """
-    return Estimate._from_core(
-        _core.pnp_ransac(
-            pixels_N2,
-            candidates_NQ3,
-            K_33,
-            hypotheses,
-            threshold_px,
-            refine_iters,
-            seed,
-            num_threads,
-            soft_px,
-            max_sample_tries,
-            local_optimization,
-            cauchy_px,
-        )
+    options = dict(
+        hypotheses=hypotheses,
+        threshold_px=threshold_px,
+        refine_iters=refine_iters,
+        seed=seed,
+        num_threads=num_threads,
+        soft_px=soft_px,
+        max_sample_tries=max_sample_tries,
+        local_optimization=local_optimization,
+        cauchy_px=cauchy_px,
     )
+    return Estimate._from_core(_core.pnp_ransac(pixels_N2, candidates_NQ3, K_33, options))
 
 
 def refine(
@@ -132,18 +128,15 @@ def refine(
 
     ``Estimate.cam_from_world`` is None when fewer than 4 pixels are inliers of it.
     """
+    options = dict(
+        threshold_px=threshold_px,
+        refine_iters=refine_iters,
+        soft_px=soft_px,
+        num_threads=num_threads,
+        cauchy_px=cauchy_px,
+    )
     return Estimate._from_core(
-        _core.pnp_refine(
-            pixels_N2,
-            candidates_NQ3,
-            K_33,
-            cam_from_world,
-            threshold_px,
-            refine_iters,
-            soft_px,
-            num_threads,
-            cauchy_px,
-        )
+        _core.pnp_refine(pixels_N2, candidates_NQ3, K_33, cam_from_world, options)
     )
 
 
@@ -165,7 +158,10 @@ def synthetic_problem(
     ``K_33``, ``cam_from_world`` (ground truth), ``is_inlier`` and ``points_N3`` (the true
     surface point of each pixel).
     """
-    return dict(_core.pnp_synthetic_problem(seed, inlier_ratio, q, scene_seed, noise_px))
+    options = dict(
+        seed=seed, inlier_ratio=inlier_ratio, q=q, scene_seed=scene_seed, noise_px=noise_px
+    )
+    return dict(_core.pnp_synthetic_problem(options))
 
 
 def oracle_candidates(problem: dict[str, np.ndarray]) -> np.ndarray:

@@ -23,9 +23,7 @@ impl From<NativeError> for Failure {
             NativeError::BadExport { .. } => SRCLOC_ERR_BAD_FILE,
             NativeError::Io { .. } => SRCLOC_ERR_IO,
             NativeError::Runtime(_) => SRCLOC_ERR_RUNTIME,
-            NativeError::InvalidInput { .. } | NativeError::Ransac(_) | NativeError::Bank(_) => {
-                SRCLOC_ERR_INVALID_INPUT
-            }
+            NativeError::InvalidInput { .. } | NativeError::Query(_) => SRCLOC_ERR_INVALID_INPUT,
         };
         Self::new(status, e.to_string())
     }

@@ -1,9 +1,13 @@
 //! Localizes binary PPM (P6) images with an export, one JSON line per image on stdout:
 //! `{"image", "found", "rejected", "cam_to_world", "estimated_cam_to_world", "confidence",
-//! "n_inliers", "evidence", "timings_ms"}` (poses 4 × 4 row-major, null when absent).
+//! "n_inliers", "inliers", "score", "evidence", "timings_ms"}` (poses 4 × 4 row-major, null
+//! when absent; `inliers` 0/1 per grid cell).
 //!
 //! `localize_images EXPORT --intrinsics K.txt [--threads N] [--warmup N]
-//! [--projected never|rescue|always] [--min-confidence X] [--stdin] IMAGE.ppm...` (`K.txt`:
+//! [--projected never|rescue|always] [--min-confidence X] [--stdin] [--network-outputs]
+//! INPUT...` (each INPUT an image, or with `--network-outputs` the prefix of the networks'
+//! raw outputs, see `localize_one`, so that a test can feed Python's and this path the
+//! same arrays; `K.txt`:
 //! the 9 values of K, row-major, whitespace-separated; `--warmup` localizes the first image
 //! N times first, unreported; `--projected` sets `LocalizeOptions::match_projected` and
 //! `--min-confidence` its `min_confidence`, both else their defaults; `--stdin`: then one
@@ -19,7 +23,10 @@ use std::process::ExitCode;
 
 use nalgebra::{Matrix3, Matrix4};
 use serde_json::{Value, json};
-use srcloc_native::{LocalizeOptions, Localizer, OpenOptions, ProjectedMatch, RgbImage};
+use srcloc_native::{
+    GRID_STRIDE, Localization, LocalizeOptions, Localizer, NativeError, NetworkOutputs,
+    OpenOptions, ProjectedMatch, RgbImage,
+};
 
 fn read_ppm(path: &Path) -> Result<(Vec<u8>, usize, usize), String> {
     let bytes = std::fs::read(path).map_err(|e| format!("{}: {e}", path.display()))?;
@@ -70,133 +77,211 @@ fn projected_json(mode: ProjectedMatch) -> Value {
     }
 }
 
-fn run(args: &[String]) -> Result<(), String> {
-    if args.first().map(String::as_str) == Some("--defaults") {
-        let d = LocalizeOptions::default();
-        let out = json!({
-            "hypotheses": d.hypotheses, "threshold_px": d.threshold_px,
-            "refine_iters": d.refine_iters, "max_pixels": d.max_pixels,
-            "match_refine": d.match_refine, "match_threshold_px": d.match_threshold_px,
-            "match_subcell": d.match_subcell, "match_cauchy_px": d.match_cauchy_px,
-            "match_projected": projected_json(d.match_projected),
-            "projected_radius_cells": d.projected_radius_cells,
-            "projected_threshold_px": d.projected_threshold_px,
-            "min_confidence": d.min_confidence,
-            "seed": d.seed, "num_threads": d.num_threads,
-        });
-        println!("{out}");
-        return Ok(());
+fn print_defaults() {
+    let d = LocalizeOptions::default();
+    let out = json!({
+        "hypotheses": d.hypotheses, "threshold_px": d.threshold_px,
+        "refine_iters": d.refine_iters, "max_pixels": d.max_pixels,
+        "match_refine": d.match_refine, "match_threshold_px": d.match_threshold_px,
+        "match_subcell": d.match_subcell, "match_cauchy_px": d.match_cauchy_px,
+        "match_projected": projected_json(d.match_projected),
+        "projected_radius_cells": d.projected_radius_cells,
+        "projected_threshold_px": d.projected_threshold_px,
+        "min_confidence": d.min_confidence,
+        "seed": d.seed, "num_threads": d.num_threads,
+    });
+    println!("{out}");
+}
+
+const USAGE: &str = "usage: localize_images EXPORT --intrinsics K.txt [--threads N] [--warmup N] \
+                     [--projected never|rescue|always] [--min-confidence X] [--stdin] \
+                     [--network-outputs] INPUT...";
+
+/// The command line: the export, K, the options and the inputs.
+struct Args {
+    export: PathBuf,
+    k: Matrix3<f64>,
+    threads: Option<usize>,
+    warmup: usize,
+    from_stdin: bool,
+    network_outputs: bool,
+    options: LocalizeOptions,
+    inputs: Vec<PathBuf>,
+}
+
+fn parse_number<T: std::str::FromStr>(flag: &str, value: &str) -> Result<T, String>
+where
+    T::Err: std::fmt::Display,
+{
+    value.parse::<T>().map_err(|e| format!("{flag}: {e}"))
+}
+
+fn parse_projected(value: &str) -> Result<ProjectedMatch, String> {
+    match value {
+        "never" => Ok(ProjectedMatch::Never),
+        "rescue" => Ok(ProjectedMatch::Rescue),
+        "always" => Ok(ProjectedMatch::Always),
+        other => Err(format!(
+            "--projected: {other:?} is not never, rescue or always"
+        )),
     }
-    let usage = "usage: localize_images EXPORT --intrinsics K.txt [--threads N] [--warmup N] \
-                 [--projected never|rescue|always] [--min-confidence X] [--stdin] IMAGE.ppm...";
-    let (mut export, mut k_path, mut threads, mut warmup, mut images) =
-        (None, None, None, 0, Vec::new());
-    let mut from_stdin = false;
+}
+
+fn read_intrinsics(path: &Path) -> Result<Matrix3<f64>, String> {
+    let text = std::fs::read_to_string(path).map_err(|e| format!("{}: {e}", path.display()))?;
+    let values: Vec<f64> = text
+        .split_whitespace()
+        .map(|v| {
+            v.parse::<f64>()
+                .map_err(|e| format!("{}: {e}", path.display()))
+        })
+        .collect::<Result<_, _>>()?;
+    if values.len() != 9 {
+        return Err(format!("{}: expected the 9 values of K", path.display()));
+    }
+    Ok(Matrix3::from_row_slice(&values))
+}
+
+fn parse_args(args: &[String]) -> Result<Args, String> {
+    let (mut export, mut k_path, mut inputs) = (None, None, Vec::new());
+    let (mut threads, mut warmup, mut from_stdin, mut network_outputs) = (None, 0, false, false);
     let mut options = LocalizeOptions::default();
     let mut it = args.iter();
     while let Some(arg) = it.next() {
         let mut value = || it.next().ok_or_else(|| format!("{arg}: needs a value"));
         match arg.as_str() {
             "--intrinsics" => k_path = Some(PathBuf::from(value()?)),
-            "--threads" => {
-                threads = Some(
-                    value()?
-                        .parse::<usize>()
-                        .map_err(|e| format!("--threads: {e}"))?,
-                )
-            }
-            "--warmup" => {
-                warmup = value()?
-                    .parse::<usize>()
-                    .map_err(|e| format!("--warmup: {e}"))?
-            }
+            "--threads" => threads = Some(parse_number(arg, value()?)?),
+            "--warmup" => warmup = parse_number(arg, value()?)?,
             "--stdin" => from_stdin = true,
-            "--projected" => {
-                options.match_projected = match value()?.as_str() {
-                    "never" => ProjectedMatch::Never,
-                    "rescue" => ProjectedMatch::Rescue,
-                    "always" => ProjectedMatch::Always,
-                    other => {
-                        return Err(format!(
-                            "--projected: {other:?} is not never, rescue or always"
-                        ));
-                    }
-                }
-            }
-            "--min-confidence" => {
-                options.min_confidence = value()?
-                    .parse::<f64>()
-                    .map_err(|e| format!("--min-confidence: {e}"))?
-            }
+            "--network-outputs" => network_outputs = true,
+            "--projected" => options.match_projected = parse_projected(value()?)?,
+            "--min-confidence" => options.min_confidence = parse_number(arg, value()?)?,
             _ if export.is_none() => export = Some(PathBuf::from(arg)),
-            _ => images.push(PathBuf::from(arg)),
+            _ => inputs.push(PathBuf::from(arg)),
         }
     }
     let (Some(export), Some(k_path)) = (export, k_path) else {
-        return Err(usage.into());
+        return Err(USAGE.into());
     };
-    let text =
-        std::fs::read_to_string(&k_path).map_err(|e| format!("{}: {e}", k_path.display()))?;
-    let values: Vec<f64> = text
-        .split_whitespace()
-        .map(|v| {
-            v.parse::<f64>()
-                .map_err(|e| format!("{}: {e}", k_path.display()))
-        })
-        .collect::<Result<_, _>>()?;
-    if values.len() != 9 {
-        return Err(format!("{}: expected the 9 values of K", k_path.display()));
+    options.num_threads = threads;
+    Ok(Args {
+        export,
+        k: read_intrinsics(&k_path)?,
+        threads,
+        warmup,
+        from_stdin,
+        network_outputs,
+        options,
+        inputs,
+    })
+}
+
+/// The little-endian values of `{prefix}.{name}`, as `T::from_le_bytes` reads `N` bytes.
+fn read_raw<T, const N: usize>(
+    prefix: &Path,
+    name: &str,
+    from: fn([u8; N]) -> T,
+) -> Result<Vec<T>, String> {
+    let path = PathBuf::from(format!("{}.{name}", prefix.display()));
+    let bytes = std::fs::read(&path).map_err(|e| format!("{}: {e}", path.display()))?;
+    if bytes.len() % N != 0 {
+        return Err(format!("{}: not whole {N}-byte values", path.display()));
     }
-    let k = Matrix3::from_row_slice(&values);
+    Ok(bytes
+        .chunks_exact(N)
+        .map(|c| from(c.try_into().expect("chunks of N")))
+        .collect())
+}
+
+/// The pose of one input: a PPM image, or with `--network-outputs` the prefix of the
+/// networks' raw outputs at the export's working size (`PREFIX.features_CHW.f32`,
+/// `PREFIX.leaf_N.i64`, `PREFIX.prob_N.f32`), K then at the working size too.
+fn localize_one(
+    localizer: &Localizer,
+    args: &Args,
+    path: &Path,
+    warmup: usize,
+) -> Result<Localization, String> {
+    let at = |e: NativeError| format!("{}: {e}", path.display());
+    if args.network_outputs {
+        let export = localizer.export();
+        let [h, w] = export.image_size;
+        let features = read_raw(path, "features_CHW.f32", f32::from_le_bytes)?;
+        let leaf = read_raw(path, "leaf_N.i64", i64::from_le_bytes)?;
+        let prob = read_raw(path, "prob_N.f32", f32::from_le_bytes)?;
+        let outputs = NetworkOutputs {
+            features_chw: &features,
+            grid_chw: [export.channels, h / GRID_STRIDE, w / GRID_STRIDE],
+            leaf: &leaf,
+            prob: &prob,
+        };
+        return localizer
+            .localize_outputs(&outputs, &args.k, &args.options)
+            .map_err(at);
+    }
+    let (data, h, w) = read_ppm(path)?;
+    let image = RgbImage::new(&data, h, w).map_err(at)?;
+    for _ in 0..warmup {
+        localizer
+            .localize_with(&image, &args.k, &args.options)
+            .map_err(at)?;
+    }
+    localizer
+        .localize_with(&image, &args.k, &args.options)
+        .map_err(at)
+}
+
+fn json_line(path: &Path, found: &Localization) -> Value {
+    let (e, t) = (&found.evidence, &found.timings);
+    json!({
+        "image": path.display().to_string(),
+        "found": found.cam_to_world.is_some(),
+        "rejected": found.rejected(),
+        "cam_to_world": pose(&found.cam_to_world),
+        "estimated_cam_to_world": pose(&found.estimated_cam_to_world),
+        "confidence": found.confidence,
+        "n_inliers": found.n_inliers,
+        "inliers": found.inliers.iter().map(|&v| u8::from(v)).collect::<Vec<_>>(),
+        "score": found.score,
+        "evidence": {
+            "ransac_inliers": e.ransac_inliers, "ransac_pixels": e.ransac_pixels,
+            "match_inliers": e.match_inliers, "match_pixels": e.match_pixels,
+            "match_similarity": e.match_similarity, "inlier_spread": e.inlier_spread,
+            "projected_inliers": e.projected_inliers,
+            "projected_pixels": e.projected_pixels,
+            "projected_similarity": e.projected_similarity,
+            "projected_spread": e.projected_spread,
+        },
+        "timings_ms": {
+            "extractor": t.extractor_ms, "classifier": t.classifier_ms,
+            "ransac": t.ransac_ms, "match": t.match_ms,
+            "confidence": t.confidence_ms, "total": t.total_ms,
+        },
+    })
+}
+
+fn run(args: &[String]) -> Result<(), String> {
+    if args.first().map(String::as_str) == Some("--defaults") {
+        print_defaults();
+        return Ok(());
+    }
+    let args = parse_args(args)?;
     let open = OpenOptions {
-        num_threads: threads,
+        num_threads: args.threads,
         onnxruntime_path: None,
     };
-    let localizer = Localizer::open_with(&export, &open).map_err(|e| e.to_string())?;
-    options.num_threads = threads;
-    let stdin_images = std::io::stdin()
+    let localizer = Localizer::open_with(&args.export, &open).map_err(|e| e.to_string())?;
+    let stdin_inputs = std::io::stdin()
         .lines()
-        .take_while(|_| from_stdin)
+        .take_while(|_| args.from_stdin)
         .map_while(Result::ok)
         .map(PathBuf::from);
-    for (n, path) in images.into_iter().chain(stdin_images).enumerate() {
-        let path = path.as_path();
-        let (data, h, w) = read_ppm(path)?;
-        let image = RgbImage::new(&data, h, w).map_err(|e| format!("{}: {e}", path.display()))?;
-        for _ in 0..if n == 0 { warmup } else { 0 } {
-            localizer
-                .localize_with(&image, &k, &options)
-                .map_err(|e| e.to_string())?;
-        }
-        let found = localizer
-            .localize_with(&image, &k, &options)
-            .map_err(|e| e.to_string())?;
-        let (e, t) = (&found.evidence, &found.timings);
-        let line = json!({
-            "image": path.display().to_string(),
-            "found": found.cam_to_world.is_some(),
-            "rejected": found.rejected(),
-            "cam_to_world": pose(&found.cam_to_world),
-            "estimated_cam_to_world": pose(&found.estimated_cam_to_world),
-            "confidence": found.confidence,
-            "n_inliers": found.n_inliers,
-            "evidence": {
-                "ransac_inliers": e.ransac_inliers, "ransac_pixels": e.ransac_pixels,
-                "match_inliers": e.match_inliers, "match_pixels": e.match_pixels,
-                "match_similarity": e.match_similarity, "inlier_spread": e.inlier_spread,
-                "projected_inliers": e.projected_inliers,
-                "projected_pixels": e.projected_pixels,
-                "projected_similarity": e.projected_similarity,
-                "projected_spread": e.projected_spread,
-            },
-            "timings_ms": {
-                "extractor": t.extractor_ms, "classifier": t.classifier_ms,
-                "ransac": t.ransac_ms, "match": t.match_ms,
-                "confidence": t.confidence_ms, "total": t.total_ms,
-            },
-        });
+    for (n, path) in args.inputs.iter().cloned().chain(stdin_inputs).enumerate() {
+        let warmup = if n == 0 { args.warmup } else { 0 };
+        let found = localize_one(&localizer, &args, &path, warmup)?;
         let mut out = std::io::stdout().lock();
-        writeln!(out, "{line}")
+        writeln!(out, "{}", json_line(&path, &found))
             .and_then(|()| out.flush())
             .map_err(|e| e.to_string())?;
     }

@@ -34,12 +34,9 @@ pub enum NativeError {
     /// ONNX Runtime could not be loaded, or failed to load or run a network.
     #[error("ONNX Runtime: {0}")]
     Runtime(String),
-    /// The RANSAC or the refinement refused its input.
+    /// An option, or the networks' outputs, refused by the query after the networks.
     #[error(transparent)]
-    Ransac(#[from] ransac_core::RansacError),
-    /// The descriptor bank refused its input.
-    #[error(transparent)]
-    Bank(#[from] descriptor_bank::BankError),
+    Query(#[from] query_core::QueryError),
 }
 
 impl NativeError {

@@ -8,8 +8,9 @@ use std::path::{Path, PathBuf};
 use serde::Deserialize;
 use sha2::{Digest, Sha256};
 
+use query_core::{Bank, Calibration, ProjectedCalibration, QueryError, Scene};
+
 use crate::NativeError;
-use crate::confidence::{FEATURES, PROJECTED_FEATURES};
 
 /// The newest export format this crate reads (`srcloc.export.EXPORT_FORMAT_VERSION`); it
 /// reads every older one too. 2 added the projected match's calibration,
@@ -32,26 +33,19 @@ struct ArrayEntry {
     shape: Vec<usize>,
 }
 
-/// The confidence calibration of `srcloc.confidence`: a logistic model over named features.
-#[derive(Debug, Clone, Deserialize)]
-pub struct Calibration {
-    /// The feature names, in `srcloc.confidence.FEATURES` order.
-    pub features: Vec<String>,
-    /// One weight per feature, and `intercept`.
-    pub coefficients: BTreeMap<String, f64>,
-    /// Image blocks (rows, columns) whose coverage by inliers is the spread.
-    pub spread_blocks: [usize; 2],
+/// The manifest's `confidence`: `query_core::Calibration` as `srcloc export` wrote it.
+#[derive(Debug, Deserialize)]
+struct ManifestCalibration {
+    features: Vec<String>,
+    coefficients: BTreeMap<String, f64>,
+    spread_blocks: [usize; 2],
 }
 
-/// The projected match's calibration (`srcloc.confidence.PROJECTED_FEATURES` and
-/// `PROJECTED_COEFFICIENTS`): a logistic model over that stage's evidence, whose spread is
-/// over the [`Calibration`]'s `spread_blocks`.
-#[derive(Debug, Clone, Deserialize)]
-pub struct ProjectedCalibration {
-    /// The feature names, in `srcloc.confidence.PROJECTED_FEATURES` order.
-    pub features: Vec<String>,
-    /// One weight per feature, and `intercept`.
-    pub coefficients: BTreeMap<String, f64>,
+/// The manifest's `projected_confidence` (from format 2 on).
+#[derive(Debug, Deserialize)]
+struct ManifestProjectedCalibration {
+    features: Vec<String>,
+    coefficients: BTreeMap<String, f64>,
 }
 
 #[derive(Debug, Deserialize)]
@@ -62,9 +56,9 @@ struct Manifest {
     image_size: [usize; 2],
     channels: usize,
     arrays: BTreeMap<String, ArrayEntry>,
-    confidence: Calibration,
+    confidence: ManifestCalibration,
     // Absent before format 2.
-    projected_confidence: Option<ProjectedCalibration>,
+    projected_confidence: Option<ManifestProjectedCalibration>,
     files: BTreeMap<String, FileEntry>,
 }
 
@@ -88,34 +82,13 @@ pub struct Export {
     pub image_size: [usize; 2],
     /// Descriptor channels C.
     pub channels: usize,
-    /// The confidence calibration of the match refinement.
-    pub calibration: Calibration,
-    /// The projected match's calibration; `None` in a format-1 export, whose projected
-    /// match can then rescue no pose (its confidence is 0).
-    pub projected_calibration: Option<ProjectedCalibration>,
-    /// `(n_leaves, q, 3)` candidate world points per leaf, NaN-padded.
-    pub leaf_candidates: Array<f64>,
-    /// The descriptor bank, when the model has one.
-    pub bank: Option<Bank>,
+    /// What a query is localized against: the leaves' candidates (`(n_leaves, q, 3)`,
+    /// NaN-padded), the descriptor bank when the model has one, and the calibrations (no
+    /// projected one in a format-1 export, whose projected match can then rescue no pose).
+    pub scene: Scene,
     arrays: BTreeMap<String, ArrayEntry>,
     /// Every file's bytes, as verified against the manifest.
     files: BTreeMap<String, Vec<u8>>,
-}
-
-/// The descriptor bank (`srcloc.matching.DescriptorBank`), rows decoded to unit float32.
-#[derive(Debug)]
-pub struct Bank {
-    /// `(M, C)` unit descriptors, row-major: `basis_CK @ codes_MK[i]`, normalised.
-    pub rows_mc: Vec<f32>,
-    /// `(M, K)` the same rows in the basis' coordinates: `codes_MK[i]`, normalised.
-    pub rows_mk: Vec<f32>,
-    /// `(C, K)` the orthonormal basis, row-major: a query's `basisᵀ q` dotted with a row of
-    /// `rows_mk` is its dot with the row of `rows_mc`, at the basis' width.
-    pub basis_ck: Vec<f32>,
-    /// `(M, 3)` world points.
-    pub points_m3: Vec<[f64; 3]>,
-    /// Cells `leaf_starts[l]..leaf_starts[l + 1]` lie in leaf `l`.
-    pub leaf_starts: Vec<usize>,
 }
 
 /// Element types an export stores, read little-endian.
@@ -198,17 +171,16 @@ impl Export {
             srcloc_version: manifest.srcloc_version,
             image_size: manifest.image_size,
             channels: manifest.channels,
-            calibration: manifest.confidence,
-            projected_calibration: manifest.projected_confidence,
-            leaf_candidates: Array {
-                shape: vec![],
-                data: vec![],
+            scene: Scene {
+                leaf_candidates: Vec::new(),
+                candidates_per_leaf: 1,
+                bank: None,
+                calibration: Calibration::default(),
+                projected_calibration: None,
             },
-            bank: None,
             arrays: manifest.arrays,
             files,
         };
-        export.check_calibration()?;
         let [h, w] = export.image_size;
         if h < 32 || w < 32 || h % 8 != 0 || w % 8 != 0 || export.channels == 0 {
             return Err(bad(format!(
@@ -216,22 +188,44 @@ impl Export {
                 export.channels
             )));
         }
-        export.leaf_candidates = export.array::<f64>("leaf_candidates")?;
-        let shape = &export.leaf_candidates.shape;
-        if shape.len() != 3 || shape[2] != 3 || shape[1] == 0 {
+        let candidates = export.array::<f64>("leaf_candidates")?;
+        let shape = &candidates.shape;
+        if shape.len() != 3 || shape[2] != 3 || shape[1] == 0 || shape[0] == 0 {
             return Err(bad(format!(
                 "leaf_candidates has shape {shape:?}, not (n_leaves, q, 3)"
             )));
         }
-        if export.arrays.contains_key("bank_codes") {
-            export.bank = Some(export.read_bank()?);
-        }
+        let (n_leaves, q) = (shape[0], shape[1]);
+        let leaf_candidates = candidates.data.chunks_exact(3).map(|p| [p[0], p[1], p[2]]);
+        let bank = if export.arrays.contains_key("bank_codes") {
+            Some(export.read_bank(n_leaves)?)
+        } else {
+            None
+        };
+        let c = manifest.confidence;
+        let calibration = Calibration {
+            features: c.features,
+            coefficients: c.coefficients,
+            spread_blocks: c.spread_blocks,
+        };
+        let projected_calibration = manifest.projected_confidence.map(|p| ProjectedCalibration {
+            features: p.features,
+            coefficients: p.coefficients,
+        });
+        export.scene = Scene::new(
+            leaf_candidates.collect(),
+            q,
+            bank,
+            calibration,
+            projected_calibration,
+        )
+        .map_err(|e| export.bad_scene(e))?;
         Ok(export)
     }
 
     /// Number of leaves.
     pub fn n_leaves(&self) -> usize {
-        self.leaf_candidates.shape[0]
+        self.scene.n_leaves()
     }
 
     /// The bytes of a network file of the export (`extractor.onnx`, `classifier.onnx`).
@@ -249,39 +243,9 @@ impl Export {
         NativeError::bad_export(&self.path, reason)
     }
 
-    fn check_calibration(&self) -> Result<(), NativeError> {
-        let c = &self.calibration;
-        self.check_logistic("confidence", &c.features, &c.coefficients, &FEATURES)?;
-        if c.spread_blocks.contains(&0) {
-            return Err(self.bad("confidence: spread_blocks must be positive".into()));
-        }
-        if let Some(p) = &self.projected_calibration {
-            let known = &PROJECTED_FEATURES;
-            self.check_logistic("projected_confidence", &p.features, &p.coefficients, known)?;
-        }
-        Ok(())
-    }
-
-    /// The manifest's `block` weighs only `known` features, each with a coefficient, and has
-    /// an intercept.
-    fn check_logistic(
-        &self,
-        block: &str,
-        features: &[String],
-        coefficients: &BTreeMap<String, f64>,
-        known: &[&str],
-    ) -> Result<(), NativeError> {
-        for name in features.iter().map(String::as_str).chain(["intercept"]) {
-            if !coefficients.contains_key(name) {
-                return Err(self.bad(format!("{block}: no coefficient for {name}")));
-            }
-        }
-        for name in features {
-            if !known.contains(&name.as_str()) {
-                return Err(self.bad(format!("{block}: unknown feature {name}")));
-            }
-        }
-        Ok(())
+    /// The scene's refusal as the export's: the arrays and calibrations are its content.
+    fn bad_scene(&self, e: QueryError) -> NativeError {
+        self.bad(e.to_string())
     }
 
     fn array<T: Element>(&self, name: &str) -> Result<Array<T>, NativeError> {
@@ -318,7 +282,7 @@ impl Export {
         })
     }
 
-    fn read_bank(&self) -> Result<Bank, NativeError> {
+    fn read_bank(&self, n_leaves: usize) -> Result<Bank, NativeError> {
         let codes = self.array::<i8>("bank_codes")?;
         let basis = self.array::<f32>("bank_basis")?;
         let points = self.array::<f32>("bank_points")?;
@@ -336,51 +300,18 @@ impl Export {
             .iter()
             .map(|&s| usize::try_from(s).unwrap_or(usize::MAX))
             .collect();
-        if leaf_starts.len() != self.n_leaves() + 1
-            || leaf_starts.first() != Some(&0)
-            || leaf_starts.last() != Some(&m)
-            || leaf_starts.windows(2).any(|w| w[0] > w[1])
-        {
+        if leaf_starts.len() != n_leaves + 1 {
             return Err(self.bad(format!(
-                "bank leaf_starts does not cover {m} cells of {} leaves in order",
-                self.n_leaves()
+                "bank leaf_starts does not cover {m} cells of {n_leaves} leaves in order"
             )));
-        }
-        // Decoded as `srcloc.matching.DescriptorBank._rows_MC`: basis @ codes, normalised
-        // (accumulated in f64, so a row equals torch's float32 one to rounding).
-        let mut rows_mc = vec![0f32; m * c];
-        for (row, code) in rows_mc.chunks_exact_mut(c).zip(codes.data.chunks_exact(k)) {
-            let mut decoded = vec![0f64; c];
-            for (ch, value) in decoded.iter_mut().enumerate() {
-                let b = &basis.data[ch * k..(ch + 1) * k];
-                *value = b
-                    .iter()
-                    .zip(code)
-                    .map(|(&x, &y)| f64::from(x) * f64::from(y))
-                    .sum();
-            }
-            let norm = decoded.iter().map(|v| v * v).sum::<f64>().sqrt().max(1e-12);
-            for (out, v) in row.iter_mut().zip(&decoded) {
-                *out = (v / norm) as f32;
-            }
-        }
-        let mut rows_mk: Vec<f32> = codes.data.iter().map(|&v| f32::from(v)).collect();
-        for row in rows_mk.chunks_exact_mut(k.max(1)) {
-            let norm = row.iter().map(|v| v * v).sum::<f32>().sqrt().max(1e-12);
-            row.iter_mut().for_each(|v| *v /= norm);
         }
         let points_m3 = points
             .data
             .chunks_exact(3)
             .map(|p| [f64::from(p[0]), f64::from(p[1]), f64::from(p[2])])
             .collect();
-        Ok(Bank {
-            rows_mc,
-            rows_mk,
-            basis_ck: basis.data,
-            points_m3,
-            leaf_starts,
-        })
+        Bank::decode(&codes.data, basis.data, c, points_m3, leaf_starts)
+            .map_err(|e| self.bad_scene(e))
     }
 }
 

@@ -91,16 +91,16 @@ fn a_well_formed_export_opens_with_its_bank_decoded() {
     let export = Export::open(tmp.path()).unwrap();
     assert_eq!(export.image_size, [32, 48]);
     assert_eq!(export.n_leaves(), 2);
-    assert_eq!(export.leaf_candidates.shape, [2, 2, 3]);
-    assert!(export.leaf_candidates.data[9].is_nan());
-    let bank = export.bank.as_ref().unwrap();
+    assert_eq!(export.scene.candidates_per_leaf, 2);
+    assert!(export.scene.leaf_candidates[3][0].is_nan());
+    let bank = export.scene.bank.as_ref().unwrap();
     assert_eq!(bank.leaf_starts, [0, 2, 3]);
     // Codes (90, 90) in the identity basis decode to the unit diagonal.
     let s = std::f32::consts::FRAC_1_SQRT_2;
     assert_eq!(bank.rows_mc, [1.0, 0.0, 0.0, 1.0, s, s]);
     assert_eq!(bank.points_m3[1], [f64::from(0.1f32), 0.0, 1.0]);
     assert_eq!(export.network("classifier.onnx"), b"nor this");
-    let projected = export.projected_calibration.as_ref().unwrap();
+    let projected = export.scene.projected_calibration.as_ref().unwrap();
     assert_eq!(
         projected.features,
         ["log_projected_inliers", "projected_spread"]
@@ -119,7 +119,7 @@ fn a_format_1_export_opens_without_a_projected_calibration() {
         .remove("projected_confidence");
     fs::write(tmp.path().join("manifest.json"), manifest.to_string()).unwrap();
     let export = Export::open(tmp.path()).unwrap();
-    assert!(export.projected_calibration.is_none());
+    assert!(export.scene.projected_calibration.is_none());
     // From format 2 on it is required.
     manifest["format_version"] = json!(2);
     fs::write(tmp.path().join("manifest.json"), manifest.to_string()).unwrap();

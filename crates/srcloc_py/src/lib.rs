@@ -11,8 +11,10 @@ mod arrays;
 mod camera;
 mod errors;
 mod matching;
+mod options;
 mod partition;
 mod pnp;
+mod query;
 
 #[pymodule]
 fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
@@ -21,5 +23,7 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     pnp::register(m)?;
     partition::register(m)?;
     matching::register(m)?;
+    options::register(m)?;
+    query::register(m)?;
     Ok(())
 }

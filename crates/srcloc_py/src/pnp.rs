@@ -12,6 +12,7 @@ use ransac_core::{
 
 use crate::arrays::{as_f64_array, isometry, matrix3, rows};
 use crate::errors::{from_ransac, input_error};
+use crate::options::Fields;
 
 /// Candidates as `(N, 3)` (one per pixel) or `(N, q, 3)`: flat rows and q.
 fn candidate_rows(
@@ -67,47 +68,23 @@ fn problem(
     Ok((corr, k))
 }
 
-/// A Python integer as a `u64`, naming `arg` when it is not one: pyo3's own extraction
-/// raises TypeError/OverflowError without the argument's name, and srcloc promises an
-/// `InputError` that names it. Bounds are the cores' `validate()`'s job.
-fn int_arg(obj: &Bound<'_, PyAny>, arg: &str) -> PyResult<u64> {
-    obj.extract::<u64>().map_err(|_| {
-        input_error(
-            arg,
-            format!("must be an integer in 0..={}, got {obj}", u64::MAX),
-        )
-    })
+/// What a RANSAC option must be, before its bounds (`RansacOptions::validate` checks those).
+fn ransac_expected(field: &str) -> String {
+    match field {
+        "threshold_px" | "soft_px" | "cauchy_px" => "must be a number",
+        "num_threads" => "must be an integer >= 1 or None",
+        _ => "must be an integer >= 0",
+    }
+    .into()
 }
 
-/// [`int_arg`] as a count: the cores bound counts far below `usize::MAX`, so saturating
-/// leaves them to say so.
-fn count_arg(obj: &Bound<'_, PyAny>, arg: &str) -> PyResult<usize> {
-    Ok(usize::try_from(int_arg(obj, arg)?).unwrap_or(usize::MAX))
-}
-
-fn float_arg(obj: &Bound<'_, PyAny>, arg: &str) -> PyResult<f64> {
-    obj.extract()
-        .map_err(|_| input_error(arg, format!("must be a number, got {obj}")))
-}
-
-fn threads(num_threads: Option<&Bound<'_, PyAny>>) -> PyResult<Option<usize>> {
-    num_threads
-        .filter(|n| !n.is_none())
-        .map(|n| count_arg(n, "num_threads"))
-        .transpose()
-}
-
-fn refine_options(
-    threshold_px: &Bound<'_, PyAny>,
-    refine_iters: &Bound<'_, PyAny>,
-    soft_px: &Bound<'_, PyAny>,
-    cauchy_px: &Bound<'_, PyAny>,
-) -> PyResult<RefineOptions> {
+/// The refinement options of an options dict (keys of `srcloc.pnp.refine`).
+fn refine_options(f: &Fields<'_, '_>) -> PyResult<RefineOptions> {
     Ok(RefineOptions {
-        threshold_px: float_arg(threshold_px, "threshold_px")?,
-        refine_iters: count_arg(refine_iters, "refine_iters")?,
-        soft_px: float_arg(soft_px, "soft_px")?,
-        cauchy_px: float_arg(cauchy_px, "cauchy_px")?,
+        threshold_px: f.number("threshold_px")?,
+        refine_iters: f.count("refine_iters")?,
+        soft_px: f.number("soft_px")?,
+        cauchy_px: f.number("cauchy_px")?,
     })
 }
 
@@ -161,34 +138,25 @@ fn ransac_defaults(py: Python<'_>) -> PyResult<Bound<'_, PyDict>> {
     Ok(out)
 }
 
-/// `_core.pnp_ransac(pixels_N2, candidates, K_33, ...) -> dict` (see `srcloc.pnp.ransac`).
+/// `_core.pnp_ransac(pixels_N2, candidates, K_33, options) -> dict` (see
+/// `srcloc.pnp.ransac`; `options`: a dict of its keyword arguments, every one).
 #[pyfunction]
-#[pyo3(signature = (pixels_N2, candidates, K_33, hypotheses, threshold_px, refine_iters,
-                    seed, num_threads, soft_px, max_sample_tries, local_optimization,
-                    cauchy_px))]
-#[allow(clippy::too_many_arguments)] // mirrors the keyword arguments of srcloc.pnp.ransac
+#[pyo3(signature = (pixels_N2, candidates, K_33, options))]
 fn pnp_ransac<'py>(
     py: Python<'py>,
     pixels_N2: &Bound<'py, PyAny>,
     candidates: &Bound<'py, PyAny>,
     K_33: &Bound<'py, PyAny>,
-    hypotheses: &Bound<'py, PyAny>,
-    threshold_px: &Bound<'py, PyAny>,
-    refine_iters: &Bound<'py, PyAny>,
-    seed: &Bound<'py, PyAny>,
-    num_threads: Option<&Bound<'py, PyAny>>,
-    soft_px: &Bound<'py, PyAny>,
-    max_sample_tries: &Bound<'py, PyAny>,
-    local_optimization: &Bound<'py, PyAny>,
-    cauchy_px: &Bound<'py, PyAny>,
+    options: &Bound<'py, PyAny>,
 ) -> PyResult<Bound<'py, PyDict>> {
+    let f = Fields::new(options, "", ransac_expected);
     let options = RansacOptions {
-        hypotheses: count_arg(hypotheses, "hypotheses")?,
-        seed: int_arg(seed, "seed")?,
-        max_sample_tries: count_arg(max_sample_tries, "max_sample_tries")?,
-        local_optimization: count_arg(local_optimization, "local_optimization")?,
-        num_threads: threads(num_threads)?,
-        refine: refine_options(threshold_px, refine_iters, soft_px, cauchy_px)?,
+        hypotheses: f.count("hypotheses")?,
+        seed: f.uint("seed")?,
+        max_sample_tries: f.count("max_sample_tries")?,
+        local_optimization: f.count("local_optimization")?,
+        num_threads: f.optional_count("num_threads")?,
+        refine: refine_options(&f)?,
     };
     let (corr, k) = problem(py, pixels_N2, candidates, K_33)?;
     let est = py
@@ -197,50 +165,46 @@ fn pnp_ransac<'py>(
     estimate_dict(py, est)
 }
 
-/// `_core.pnp_refine(pixels_N2, candidates, K_33, cam_from_world, ...) -> dict`.
+/// `_core.pnp_refine(pixels_N2, candidates, K_33, cam_from_world, options) -> dict` (see
+/// `srcloc.pnp.refine`; `options`: a dict of its keyword arguments, every one).
 #[pyfunction]
-#[pyo3(signature = (pixels_N2, candidates, K_33, cam_from_world, threshold_px, refine_iters,
-                    soft_px, num_threads, cauchy_px))]
-#[allow(clippy::too_many_arguments)] // mirrors the keyword arguments of srcloc.pnp.refine
+#[pyo3(signature = (pixels_N2, candidates, K_33, cam_from_world, options))]
 fn pnp_refine<'py>(
     py: Python<'py>,
     pixels_N2: &Bound<'py, PyAny>,
     candidates: &Bound<'py, PyAny>,
     K_33: &Bound<'py, PyAny>,
     cam_from_world: &Bound<'py, PyAny>,
-    threshold_px: &Bound<'py, PyAny>,
-    refine_iters: &Bound<'py, PyAny>,
-    soft_px: &Bound<'py, PyAny>,
-    num_threads: Option<&Bound<'py, PyAny>>,
-    cauchy_px: &Bound<'py, PyAny>,
+    options: &Bound<'py, PyAny>,
 ) -> PyResult<Bound<'py, PyDict>> {
-    let options = refine_options(threshold_px, refine_iters, soft_px, cauchy_px)?;
-    let num_threads = threads(num_threads)?;
+    let f = Fields::new(options, "", ransac_expected);
+    let refine = refine_options(&f)?;
+    let num_threads = f.optional_count("num_threads")?;
     let init = isometry(py, cam_from_world, "cam_from_world")?;
     let (corr, k) = problem(py, pixels_N2, candidates, K_33)?;
     let est = py
-        .detach(|| ransac_core::refine(&corr, &k, &init, &options, num_threads))
+        .detach(|| ransac_core::refine(&corr, &k, &init, &refine, num_threads))
         .map_err(from_ransac)?;
     estimate_dict(py, est)
 }
 
-/// `_core.pnp_synthetic_problem(seed, inlier_ratio, q, scene_seed, noise_px) -> dict`.
+/// `_core.pnp_synthetic_problem(options) -> dict` (`options`: the keyword arguments of
+/// `srcloc.pnp.synthetic_problem`, every one).
 #[pyfunction]
-#[pyo3(signature = (seed, inlier_ratio, q, scene_seed, noise_px))]
 fn pnp_synthetic_problem<'py>(
     py: Python<'py>,
-    seed: &Bound<'py, PyAny>,
-    inlier_ratio: &Bound<'py, PyAny>,
-    q: &Bound<'py, PyAny>,
-    scene_seed: &Bound<'py, PyAny>,
-    noise_px: &Bound<'py, PyAny>,
+    options: &Bound<'py, PyAny>,
 ) -> PyResult<Bound<'py, PyDict>> {
+    let f = Fields::new(options, "", |field| match field {
+        "inlier_ratio" | "noise_px" => "must be a number".into(),
+        _ => "must be an integer >= 0".into(),
+    });
     let options = SyntheticOptions {
-        seed: int_arg(seed, "seed")?,
-        inlier_ratio: float_arg(inlier_ratio, "inlier_ratio")?,
-        q: count_arg(q, "q")?,
-        scene_seed: int_arg(scene_seed, "scene_seed")?,
-        noise_px: float_arg(noise_px, "noise_px")?,
+        seed: f.uint("seed")?,
+        inlier_ratio: f.number("inlier_ratio")?,
+        q: f.count("q")?,
+        scene_seed: f.uint("scene_seed")?,
+        noise_px: f.number("noise_px")?,
     };
     let p = py
         .detach(|| synthetic_problem(&options))

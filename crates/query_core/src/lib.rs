@@ -1,0 +1,44 @@
+//! The srcloc query after the networks, written once for Python (`srcloc._core`), Rust
+//! (`srcloc_native`) and C (`srcloc_capi`): the networks' dense features and per-pixel leaf
+//! predictions, the scene's leaf candidates and descriptor bank, K at the working size and
+//! one [`LocalizeOptions`] give a [`Localization`] — the pose, its inliers, its evidence and
+//! its calibrated confidence.
+//!
+//! ```no_run
+//! # use nalgebra::Matrix3;
+//! # use query_core::{LocalizeOptions, NetworkOutputs, Scene, localize};
+//! # fn run(scene: &Scene, features: &[f32], leaf: &[i64], prob: &[f32]) -> Result<(), query_core::QueryError> {
+//! let k = Matrix3::new(585.0, 0.0, 320.0, 0.0, 585.0, 240.0, 0.0, 0.0, 1.0);
+//! let outputs = NetworkOutputs { features_chw: features, grid_chw: [128, 60, 80], leaf, prob };
+//! let found = localize(scene, &outputs, &k, &LocalizeOptions::default())?;
+//! if let Some(cam_to_world) = found.cam_to_world {
+//!     println!("{cam_to_world}");
+//! }
+//! # Ok(()) }
+//! ```
+//!
+//! Modules: [`options`] (the defaults and bounds every binding reads), [`scene`] (the
+//! arrays a query reads, checked once), [`pipeline`] (the stages), [`confidence`] (the
+//! evidence and its fitted calibrations), [`subcell`] (the sub-cell step). No Python, no
+//! ONNX Runtime: the bindings run the networks and hand their outputs over.
+#![warn(missing_docs)]
+
+pub mod confidence;
+mod error;
+pub mod options;
+pub mod pipeline;
+pub mod scene;
+pub mod subcell;
+
+pub use confidence::{Calibration, Evidence, ProjectedCalibration};
+pub use error::QueryError;
+pub use options::{LocalizeOptions, OptionError, ProjectedMatch};
+pub use pipeline::{Localization, NetworkOutputs, Timings, localize};
+pub use scene::{Bank, Scene};
+
+/// The networks' output grid is 1/8 of the image: cell `(i, j)` is the pixel centre
+/// `(4 + 8j, 4 + 8i)`.
+pub const GRID_STRIDE: usize = 8;
+/// Each side of a query image must be at least this many pixels: up-sampling a thumbnail
+/// to the working size invents the detail the networks read.
+pub const MIN_QUERY_SIDE_PX: usize = 32;

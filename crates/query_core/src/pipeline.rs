@@ -1,0 +1,505 @@
+//! One query after the networks (docs/design.md §1 "Localization"): the `max_pixels` most
+//! confident grid pixels, the one-to-many RANSAC over their leaves' candidates, the
+//! descriptor match of every pixel in its leaf with the sub-cell step and the refinement on
+//! those matches, its calibrated confidence, the projected match and its refinement (by
+//! default only to rescue a pose below `min_confidence`) with that stage's confidence, the
+//! larger of the two kept, and the `min_confidence` rejection.
+
+use std::time::{Duration, Instant};
+
+use descriptor_bank::{LeafBank, PosedCamera, ProjectedOptions, QueryGrid, best_projected_cells};
+use nalgebra::{Isometry3, Matrix3, Matrix4};
+use ransac_core::{Correspondences, Estimate, Intrinsics};
+
+use crate::confidence::{self, Evidence};
+use crate::options::{LocalizeOptions, ProjectedMatch};
+use crate::scene::{Bank, Scene};
+use crate::subcell::subcell_shift_cells;
+use crate::{GRID_STRIDE, QueryError};
+
+/// The networks' outputs for one query at the working size.
+#[derive(Debug, Clone, Copy)]
+pub struct NetworkOutputs<'a> {
+    /// `(C, H/8, W/8)` dense descriptors, row-major, of any scale (matching is by cosine).
+    pub features_chw: &'a [f32],
+    /// `[C, H/8, W/8]`.
+    pub grid_chw: [usize; 3],
+    /// `(H/8 · W/8)` leaf of each grid pixel, row-major; negative: none.
+    pub leaf: &'a [i64],
+    /// `(H/8 · W/8)` the classifier's probability of that leaf.
+    pub prob: &'a [f32],
+}
+
+impl NetworkOutputs<'_> {
+    fn check(&self, scene: &Scene) -> Result<(), QueryError> {
+        let [c, gh, gw] = self.grid_chw;
+        let cells = gh * gw;
+        if c == 0 || cells == 0 || self.features_chw.len() != c * cells {
+            return Err(QueryError::invalid(
+                "features",
+                format!(
+                    "{} values are not {:?}",
+                    self.features_chw.len(),
+                    self.grid_chw
+                ),
+            ));
+        }
+        for (arg, len) in [("leaf", self.leaf.len()), ("prob", self.prob.len())] {
+            if len != cells {
+                let reason = format!("has {len} values, the {gh}x{gw} grid {cells}");
+                return Err(QueryError::invalid(arg, reason));
+            }
+        }
+        let n_leaves = scene.n_leaves() as i64;
+        if let Some(bad) = self.leaf.iter().find(|&&l| l >= n_leaves) {
+            let reason = format!("leaf {bad} is not below the scene's {n_leaves} leaves");
+            return Err(QueryError::invalid("leaf", reason));
+        }
+        if let Some(bank) = scene.bank.as_ref().filter(|b| b.channels != c) {
+            let reason = format!("{c} channels, the bank's descriptors {}", bank.channels);
+            return Err(QueryError::invalid("features", reason));
+        }
+        Ok(())
+    }
+}
+
+/// Milliseconds of each stage of one query. [`localize`] fills the stages after the
+/// networks and their `total_ms`; the networks' caller adds its own.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct Timings {
+    /// Resize and extractor (the caller's).
+    pub extractor_ms: f64,
+    /// Classifier decoding (the caller's).
+    pub classifier_ms: f64,
+    /// Pixel selection and RANSAC.
+    pub ransac_ms: f64,
+    /// Both match stages: descriptor matching, sub-cell steps and refinements.
+    pub match_ms: f64,
+    /// Evidence and confidence of both stages, and the rejection.
+    pub confidence_ms: f64,
+    /// The whole query.
+    pub total_ms: f64,
+}
+
+/// The pose of one query (`srcloc.localize.Localization`).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Localization {
+    /// camera → world, 4 × 4; `None` when no pose was found or it was rejected.
+    pub cam_to_world: Option<Matrix4<f64>>,
+    /// The pose found, accepted or not.
+    pub estimated_cam_to_world: Option<Matrix4<f64>>,
+    /// `(H/8 · W/8)` final inliers over the grid pixels, row-major.
+    pub inliers: Vec<bool>,
+    /// Number of final inliers.
+    pub n_inliers: usize,
+    /// The RANSAC's soft outlier score at its pose (NaN without one).
+    pub score: f64,
+    /// Probability in [0, 1] that the pose is within 5 cm / 5° (0 without a pose).
+    pub confidence: f64,
+    /// What the confidence was computed from.
+    pub evidence: Evidence,
+    /// Time per stage.
+    pub timings: Timings,
+}
+
+impl Localization {
+    /// A pose was found but its confidence was below `min_confidence`.
+    pub fn rejected(&self) -> bool {
+        self.estimated_cam_to_world.is_some() && self.cam_to_world.is_none()
+    }
+}
+
+/// The pose of one query from its network `outputs` and `k_33`, the intrinsics at the
+/// working size (pixels); poses are `cam_from_world` inside (`x ≃ K (R X + t)`), reported as
+/// `cam_to_world`. Deterministic for `options.seed` whatever the thread count.
+pub fn localize(
+    scene: &Scene,
+    outputs: &NetworkOutputs<'_>,
+    k_33: &Matrix3<f64>,
+    options: &LocalizeOptions,
+) -> Result<Localization, QueryError> {
+    options.validate()?;
+    outputs.check(scene)?;
+    if k_33.iter().any(|v| !v.is_finite()) {
+        return Err(QueryError::invalid("K", "must be finite"));
+    }
+    let started = Instant::now();
+    let query = Query {
+        scene,
+        outputs,
+        k: Intrinsics::new(*k_33)?,
+        k_33: *k_33,
+        options,
+    };
+    let valid: Vec<usize> = (0..outputs.leaf.len())
+        .filter(|&i| outputs.leaf[i] >= 0)
+        .collect();
+    let keep = query.most_confident(&valid);
+    let estimate = query.ransac(&keep)?;
+    let ransac_done = Instant::now();
+    let mut state = State::after_ransac(&estimate, &keep, outputs.leaf.len());
+    let (evidence, confidence, evidence_time) =
+        query.match_stages(&estimate, &keep, &valid, &mut state)?;
+    let matched = Instant::now();
+    let estimated = state.pose.map(|pose| pose.inverse().to_homogeneous());
+    let accepted = estimated.is_some() && confidence >= options.min_confidence;
+    let done = Instant::now();
+    let ms = |a: Instant, b: Instant| 1e3 * (b - a).as_secs_f64();
+    let evidence_ms = 1e3 * evidence_time.as_secs_f64();
+    Ok(Localization {
+        cam_to_world: if accepted { estimated } else { None },
+        estimated_cam_to_world: estimated,
+        n_inliers: state.inliers.iter().filter(|v| **v).count(),
+        inliers: state.inliers,
+        score: estimate.score,
+        confidence,
+        evidence,
+        timings: Timings {
+            ransac_ms: ms(started, ransac_done),
+            match_ms: ms(ransac_done, matched) - evidence_ms,
+            confidence_ms: ms(matched, done) + evidence_ms,
+            total_ms: ms(started, done),
+            ..Timings::default()
+        },
+    })
+}
+
+/// One query's inputs, borrowed by its stages.
+struct Query<'a> {
+    scene: &'a Scene,
+    outputs: &'a NetworkOutputs<'a>,
+    k: Intrinsics,
+    k_33: Matrix3<f64>,
+    options: &'a LocalizeOptions,
+}
+
+/// A refinement on matches of grid `cells` to bank `rows`: its pose and which matches are
+/// its inliers.
+struct Stage {
+    pose: Isometry3<f64>,
+    cells: Vec<usize>,
+    rows: Vec<usize>,
+    inliers: Vec<bool>,
+}
+
+impl Stage {
+    fn n_inliers(&self) -> usize {
+        self.inliers.iter().filter(|v| **v).count()
+    }
+
+    /// The `(cell, row)` pairs of its inliers.
+    fn inlier_pairs(&self) -> (Vec<usize>, Vec<usize>) {
+        (0..self.cells.len())
+            .filter(|&j| self.inliers[j])
+            .map(|j| (self.cells[j], self.rows[j]))
+            .unzip()
+    }
+}
+
+/// The pose so far and its inliers over the grid.
+struct State {
+    pose: Option<Isometry3<f64>>,
+    inliers: Vec<bool>,
+}
+
+impl State {
+    fn after_ransac(estimate: &Estimate, keep: &[usize], cells: usize) -> Self {
+        let mut inliers = vec![false; cells];
+        for (&i, &inlier) in keep.iter().zip(&estimate.inliers) {
+            inliers[i] = inlier;
+        }
+        Self {
+            pose: estimate.cam_from_world,
+            inliers,
+        }
+    }
+
+    /// The stage's pose, and its inliers as the grid's.
+    fn adopt(&mut self, stage: &Stage) {
+        self.pose = Some(stage.pose);
+        self.inliers.iter_mut().for_each(|v| *v = false);
+        for (&cell, &inlier) in stage.cells.iter().zip(&stage.inliers) {
+            self.inliers[cell] = inlier;
+        }
+    }
+}
+
+impl Query<'_> {
+    /// The match refinement and, where it runs, the projected match after the RANSAC's
+    /// `estimate` over the `keep` pixels, moving `state` to each stage's pose: the evidence,
+    /// the confidence, and the time spent on the evidence (reported as `confidence_ms`).
+    fn match_stages(
+        &self,
+        estimate: &Estimate,
+        keep: &[usize],
+        valid: &[usize],
+        state: &mut State,
+    ) -> Result<(Evidence, f64, Duration), QueryError> {
+        let mut evidence = Evidence {
+            ransac_pixels: keep.len(),
+            ..Evidence::default()
+        };
+        let mut evidence_time = Duration::ZERO;
+        let bank = self.scene.bank.as_ref();
+        if let (true, Some(bank), Some(pose)) = (self.options.match_refine, bank, state.pose) {
+            if let Some(stage) = self.match_in_leaves(bank, &pose, valid)? {
+                state.adopt(&stage);
+                let t = Instant::now();
+                evidence.match_pixels = stage.cells.len();
+                evidence.match_inliers = stage.n_inliers();
+                evidence.match_similarity = self.inlier_similarity(bank, &stage);
+                evidence_time += t.elapsed();
+            }
+        }
+        // The match refinement's confidence is calibrated on the evidence up to here (docs/
+        // design.md §1 step 6); the projected match, if it runs, adds its own.
+        let t = Instant::now();
+        let found = state.pose.is_some();
+        evidence.ransac_inliers = if found { estimate.n_inliers } else { 0 };
+        evidence.inlier_spread = self.spread(&state.inliers);
+        let mut confidence = if found {
+            confidence::confidence(&self.scene.calibration, &evidence)
+        } else {
+            0.0
+        };
+        evidence_time += t.elapsed();
+        if let (true, Some(bank), Some(pose)) = (self.run_projected(confidence), bank, state.pose) {
+            if let Some(stage) = self.match_projected(bank, &pose)? {
+                state.adopt(&stage);
+                let t = Instant::now();
+                let projected = self.projected_evidence(bank, &stage, state, &mut evidence);
+                confidence = confidence.max(projected);
+                evidence_time += t.elapsed();
+            }
+        }
+        Ok((evidence, confidence, evidence_time))
+    }
+
+    /// The pixel centre of row-major grid cell `cell`.
+    fn grid_pixel(&self, cell: usize) -> [f64; 2] {
+        let gw = self.outputs.grid_chw[2];
+        let (i, j) = (cell / gw, cell % gw);
+        let half = GRID_STRIDE as f64 / 2.0;
+        [
+            (GRID_STRIDE * j) as f64 + half,
+            (GRID_STRIDE * i) as f64 + half,
+        ]
+    }
+
+    /// The `max_pixels` cells of `valid` of highest probability, in grid order.
+    fn most_confident(&self, valid: &[usize]) -> Vec<usize> {
+        let mut keep = valid.to_vec();
+        let prob = self.outputs.prob;
+        if let Some(max_pixels) = self.options.max_pixels.filter(|&m| keep.len() > m) {
+            // A stable sort of −prob: ties keep their grid order.
+            keep.sort_by(|&a, &b| {
+                prob[b]
+                    .partial_cmp(&prob[a])
+                    .unwrap_or(std::cmp::Ordering::Equal)
+            });
+            keep.truncate(max_pixels);
+            keep.sort_unstable();
+        }
+        keep
+    }
+
+    /// The one-to-many RANSAC over the `keep` pixels' leaf candidates.
+    fn ransac(&self, keep: &[usize]) -> Result<Estimate, QueryError> {
+        let pixels: Vec<[f64; 2]> = keep.iter().map(|&i| self.grid_pixel(i)).collect();
+        let candidates: Vec<[f64; 3]> = keep
+            .iter()
+            .flat_map(|&i| self.scene.candidates(self.outputs.leaf[i] as usize))
+            .copied()
+            .collect();
+        let q = self.scene.candidates_per_leaf;
+        let corr = Correspondences::new(&pixels, &candidates, q)?;
+        Ok(ransac_core::ransac(&corr, &self.k, &self.options.ransac())?)
+    }
+
+    /// Every `valid` pixel matched to the most similar bank cell of its leaf — a wrong leaf
+    /// gives a far match, which the gate drops — and `pose` refined on those matches.
+    fn match_in_leaves(
+        &self,
+        bank: &Bank,
+        pose: &Isometry3<f64>,
+        valid: &[usize],
+    ) -> Result<Option<Stage>, QueryError> {
+        let query = self.cell_descriptors(valid);
+        let leaves: Vec<i64> = valid.iter().map(|&i| self.outputs.leaf[i]).collect();
+        let best = LeafBank::new(&bank.rows_mc, &bank.leaf_starts, bank.channels)?
+            .best_cells(&query, &leaves)?;
+        let (cells, rows): (Vec<usize>, Vec<usize>) = best
+            .iter()
+            .zip(valid)
+            .filter_map(|(b, &cell)| b.map(|row| (cell, row)))
+            .unzip();
+        self.refine_on_matches(bank, pose, cells, rows, self.options.match_threshold_px)
+    }
+
+    /// Whether the projected match runs after a match-refinement `confidence`.
+    fn run_projected(&self, confidence: f64) -> bool {
+        match self.options.match_projected {
+            ProjectedMatch::Never => false,
+            ProjectedMatch::Rescue => {
+                self.scene.projected_calibration.is_some()
+                    && confidence < self.options.min_confidence
+            }
+            ProjectedMatch::Always => true,
+        }
+    }
+
+    /// Every grid pixel matched to the most similar bank cell that `pose` projects near it,
+    /// whatever its leaf (`descriptor_bank::best_projected_cells`), and `pose` refined on
+    /// those matches.
+    fn match_projected(
+        &self,
+        bank: &Bank,
+        pose: &Isometry3<f64>,
+    ) -> Result<Option<Stage>, QueryError> {
+        let [_, gh, gw] = self.outputs.grid_chw;
+        let query_hwk = self.in_bank_basis(bank);
+        let pose_44 = pose.to_homogeneous();
+        let camera = PosedCamera {
+            k_33: std::array::from_fn(|i| self.k_33[(i / 3, i % 3)]),
+            cam_from_world_34: std::array::from_fn(|i| pose_44[(i / 4, i % 4)]),
+        };
+        let projected = ProjectedOptions {
+            radius_cells: self.options.projected_radius_cells,
+            ..ProjectedOptions::default()
+        };
+        let grid = QueryGrid {
+            descriptors: &query_hwk,
+            grid_hw: [gh, gw],
+            stride_px: GRID_STRIDE as f64,
+        };
+        let k = bank.basis_width();
+        let best = best_projected_cells(
+            &bank.rows_mk,
+            &bank.points_m3,
+            k,
+            &grid,
+            &camera,
+            &projected,
+        )?;
+        let (cells, rows): (Vec<usize>, Vec<usize>) = best
+            .iter()
+            .enumerate()
+            .filter_map(|(cell, b)| b.map(|row| (cell, row)))
+            .unzip();
+        self.refine_on_matches(bank, pose, cells, rows, self.options.projected_threshold_px)
+    }
+
+    /// `(H/8 · W/8, K)` each cell's descriptor in the bank's basis, `basisᵀ q`.
+    fn in_bank_basis(&self, bank: &Bank) -> Vec<f32> {
+        let features = self.outputs.features_chw;
+        let (c, k) = (bank.channels, bank.basis_width());
+        let hw = features.len() / c;
+        let mut query_hwk = vec![0f32; hw * k];
+        for ch in 0..c {
+            let basis_row = &bank.basis_ck[ch * k..(ch + 1) * k];
+            for (cell, out) in query_hwk.chunks_exact_mut(k).enumerate() {
+                let v = features[ch * hw + cell];
+                for (o, &b) in out.iter_mut().zip(basis_row) {
+                    *o += v * b;
+                }
+            }
+        }
+        query_hwk
+    }
+
+    /// `pose` refined on one-to-one matches of grid `cells` to bank `rows` (each pixel moved
+    /// to its sub-cell peak first with `match_subcell`); `None` with fewer than 4 matches or
+    /// inliers.
+    fn refine_on_matches(
+        &self,
+        bank: &Bank,
+        pose: &Isometry3<f64>,
+        cells: Vec<usize>,
+        rows: Vec<usize>,
+        threshold_px: f64,
+    ) -> Result<Option<Stage>, QueryError> {
+        if cells.len() < 4 {
+            return Ok(None);
+        }
+        let mut pixels: Vec<[f64; 2]> = cells.iter().map(|&i| self.grid_pixel(i)).collect();
+        if self.options.match_subcell {
+            let bank_nc: Vec<f32> = rows
+                .iter()
+                .flat_map(|&row| bank.row(row))
+                .copied()
+                .collect();
+            let outputs = self.outputs;
+            let shift =
+                subcell_shift_cells(outputs.features_chw, outputs.grid_chw, &cells, &bank_nc);
+            for (p, s) in pixels.iter_mut().zip(&shift) {
+                p[0] += GRID_STRIDE as f64 * s[0];
+                p[1] += GRID_STRIDE as f64 * s[1];
+            }
+        }
+        let points: Vec<[f64; 3]> = rows.iter().map(|&row| bank.points_m3[row]).collect();
+        let corr = Correspondences::new(&pixels, &points, 1)?;
+        let refine = self.options.match_refine(threshold_px);
+        let refined = ransac_core::refine(&corr, &self.k, pose, &refine, self.options.num_threads)?;
+        Ok(refined.cam_from_world.map(|pose| Stage {
+            pose,
+            cells,
+            rows,
+            inliers: refined.inliers,
+        }))
+    }
+
+    /// The projected stage's evidence into `evidence`, and its confidence.
+    fn projected_evidence(
+        &self,
+        bank: &Bank,
+        stage: &Stage,
+        state: &State,
+        evidence: &mut Evidence,
+    ) -> f64 {
+        evidence.projected_inliers = stage.n_inliers();
+        evidence.projected_pixels = stage.cells.len();
+        evidence.projected_similarity = self.inlier_similarity(bank, stage);
+        evidence.projected_spread = self.spread(&state.inliers);
+        self.scene
+            .projected_calibration
+            .as_ref()
+            .map_or(0.0, |calibration| {
+                confidence::projected_confidence(calibration, evidence)
+            })
+    }
+
+    /// The fraction of the calibration's image blocks that hold an inlier.
+    fn spread(&self, inliers: &[bool]) -> f64 {
+        let [_, gh, gw] = self.outputs.grid_chw;
+        confidence::spread(inliers, gh, gw, self.scene.calibration.spread_blocks)
+    }
+
+    /// Mean cosine similarity of the stage's inlier cells to their bank rows; 0 without any.
+    fn inlier_similarity(&self, bank: &Bank, stage: &Stage) -> f64 {
+        let (cells, rows) = stage.inlier_pairs();
+        let query = self.cell_descriptors(&cells);
+        let c = bank.channels;
+        let (mut sum, mut n) = (0f64, 0usize);
+        for (q, &row) in query.chunks_exact(c).zip(&rows) {
+            let norm = q.iter().map(|v| v * v).sum::<f32>().sqrt().max(1e-12);
+            let dot = q.iter().zip(bank.row(row)).map(|(x, y)| x * y).sum::<f32>();
+            sum += f64::from(dot / norm);
+            n += 1;
+        }
+        if n == 0 { 0.0 } else { sum / n as f64 }
+    }
+
+    /// The `(cells.len(), C)` descriptors of grid `cells`, row-major.
+    fn cell_descriptors(&self, cells: &[usize]) -> Vec<f32> {
+        let features = self.outputs.features_chw;
+        let c = self.outputs.grid_chw[0];
+        let hw = features.len() / c;
+        let mut out = vec![0f32; cells.len() * c];
+        for (row, &cell) in out.chunks_exact_mut(c).zip(cells) {
+            for (ch, v) in row.iter_mut().enumerate() {
+                *v = features[ch * hw + cell];
+            }
+        }
+        out
+    }
+}

@@ -1,0 +1,339 @@
+//! `srcloc.localize` glue: everything after the networks (`query_core`), once per query.
+//! A `QueryScene` holds a model's arrays, converted once; `localize_grid` takes one query's
+//! network outputs as they are (contiguous arrays, read in place) and its options as one
+//! `LocalizeConfig`.
+
+use numpy::ndarray::{Array1, Array2};
+use numpy::{
+    IntoPyArray, PyReadonlyArray1, PyReadonlyArray2, PyReadonlyArray3, PyUntypedArrayMethods,
+};
+use pyo3::prelude::*;
+use pyo3::types::PyDict;
+use query_core::confidence::{self, FEATURES, PROJECTED_FEATURES};
+use query_core::{
+    Bank, Calibration, Evidence, Localization, NetworkOutputs, ProjectedCalibration, QueryError,
+    Scene,
+};
+
+use crate::arrays::{as_contiguous, matrix3, rows};
+use crate::errors::{from_bank, from_ransac, input_error};
+use crate::options::localize_options;
+
+pub fn from_query(e: QueryError) -> PyErr {
+    match e {
+        QueryError::Option(e) => input_error(
+            e.field,
+            format!("must be {}", query_core::options::expected(e.field)),
+        ),
+        QueryError::InvalidInput { arg, reason } => input_error(arg, reason),
+        QueryError::Ransac(e) => from_ransac(e),
+        QueryError::Bank(e) => from_bank(e),
+    }
+}
+
+/// The argument as a read-only contiguous array of `$ty`, or an error naming it.
+macro_rules! array {
+    ($py:expr, $obj:expr, $ty:ty, $dtype:literal, $arg:literal) => {
+        as_contiguous($py, $obj, $dtype, $arg)?
+            .extract::<$ty>()
+            .map_err(|_| input_error($arg, concat!("must be a ", $dtype, " array of its rank")))?
+    };
+}
+
+/// `_core.QueryScene(leaf_candidates_LQ3, bank_codes_MK=None, bank_basis_CK=None,
+/// bank_points_M3=None, bank_leaf_starts=None)`: what a model's queries are localized
+/// against — the leaves' candidates (NaN-padded), the descriptor bank (all four arrays, or
+/// none) and the fitted confidence calibrations.
+#[pyclass(frozen, module = "srcloc._core")]
+pub struct QueryScene {
+    scene: Scene,
+}
+
+#[pymethods]
+impl QueryScene {
+    #[new]
+    #[pyo3(signature = (leaf_candidates_LQ3, bank_codes_MK=None, bank_basis_CK=None,
+                        bank_points_M3=None, bank_leaf_starts=None))]
+    fn new(
+        py: Python<'_>,
+        leaf_candidates_LQ3: &Bound<'_, PyAny>,
+        bank_codes_MK: Option<&Bound<'_, PyAny>>,
+        bank_basis_CK: Option<&Bound<'_, PyAny>>,
+        bank_points_M3: Option<&Bound<'_, PyAny>>,
+        bank_leaf_starts: Option<&Bound<'_, PyAny>>,
+    ) -> PyResult<Self> {
+        let candidates = array!(
+            py,
+            leaf_candidates_LQ3,
+            PyReadonlyArray3<f64>,
+            "float64",
+            "leaf_candidates"
+        );
+        let [_, q, three] = [
+            candidates.shape()[0],
+            candidates.shape()[1],
+            candidates.shape()[2],
+        ];
+        if three != 3 {
+            let shape = candidates.shape().to_vec();
+            return Err(input_error(
+                "leaf_candidates",
+                format!("must have shape (L, q, 3), got {shape:?}"),
+            ));
+        }
+        let points = candidates
+            .as_slice()?
+            .chunks_exact(3)
+            .map(|p| [p[0], p[1], p[2]])
+            .collect();
+        let bank = match (
+            bank_codes_MK,
+            bank_basis_CK,
+            bank_points_M3,
+            bank_leaf_starts,
+        ) {
+            (Some(codes), Some(basis), Some(points), Some(starts)) => {
+                Some(bank(py, codes, basis, points, starts)?)
+            }
+            (None, None, None, None) => None,
+            _ => return Err(input_error("bank", "needs all four arrays or none")),
+        };
+        let projected = Some(ProjectedCalibration::default());
+        let scene =
+            Scene::new(points, q, bank, Calibration::default(), projected).map_err(from_query)?;
+        Ok(Self { scene })
+    }
+
+    /// Number of leaves.
+    #[getter]
+    fn n_leaves(&self) -> usize {
+        self.scene.n_leaves()
+    }
+}
+
+fn bank(
+    py: Python<'_>,
+    codes: &Bound<'_, PyAny>,
+    basis: &Bound<'_, PyAny>,
+    points: &Bound<'_, PyAny>,
+    starts: &Bound<'_, PyAny>,
+) -> PyResult<Bank> {
+    let codes = array!(py, codes, PyReadonlyArray2<i8>, "int8", "bank_codes");
+    let basis = array!(py, basis, PyReadonlyArray2<f32>, "float32", "bank_basis");
+    let starts = array!(
+        py,
+        starts,
+        PyReadonlyArray1<i64>,
+        "int64",
+        "bank_leaf_starts"
+    );
+    let points = rows::<3>(py, points, "bank_points")?;
+    let channels = basis.shape()[0];
+    if codes.shape()[1] != basis.shape()[1] {
+        return Err(input_error(
+            "bank_codes",
+            format!(
+                "has {} columns, the basis {}",
+                codes.shape()[1],
+                basis.shape()[1]
+            ),
+        ));
+    }
+    let starts = starts
+        .as_slice()?
+        .iter()
+        .map(|&s| usize::try_from(s).unwrap_or(usize::MAX))
+        .collect();
+    Bank::decode(
+        codes.as_slice()?,
+        basis.as_slice()?.to_vec(),
+        channels,
+        points,
+        starts,
+    )
+    .map_err(from_query)
+}
+
+/// `_core.decode_bank_rows(codes_MK, basis_CK) -> (M, C) float32`: the unit descriptors
+/// of a bank's int8 codes in its orthonormal basis (`query_core::scene::decode_rows`, the
+/// decoding every query uses).
+#[pyfunction]
+#[pyo3(signature = (codes_MK, basis_CK))]
+fn decode_bank_rows<'py>(
+    py: Python<'py>,
+    codes_MK: &Bound<'py, PyAny>,
+    basis_CK: &Bound<'py, PyAny>,
+) -> PyResult<Bound<'py, PyAny>> {
+    let codes = array!(py, codes_MK, PyReadonlyArray2<i8>, "int8", "codes_MK");
+    let basis = array!(py, basis_CK, PyReadonlyArray2<f32>, "float32", "basis_CK");
+    let (m, k, c) = (codes.shape()[0], codes.shape()[1], basis.shape()[0]);
+    if basis.shape()[1] != k || k == 0 || c == 0 {
+        return Err(input_error(
+            "basis_CK",
+            format!("must have shape (C, {k}), got {:?}", basis.shape()),
+        ));
+    }
+    let (codes, basis) = (codes.as_slice()?, basis.as_slice()?);
+    let rows = py.detach(|| query_core::scene::decode_rows(codes, basis, c));
+    let out = Array2::from_shape_vec((m, c), rows).expect("M rows of C");
+    Ok(out.into_pyarray(py).into_any())
+}
+
+/// `_core.localize_grid(scene, features_CHW, leaf_N, prob_N, K_33, config) -> dict`: the
+/// pose of one query from its network outputs at the working size (float32 features,
+/// int64 leaves, float32 probabilities, read in place when contiguous) and K scaled to it,
+/// with the options of `config` (a `LocalizeConfig`). The keys are those of
+/// `srcloc.localize.Localization`; `timings_ms` holds the stages after the networks.
+#[pyfunction]
+#[pyo3(signature = (scene, features_CHW, leaf_N, prob_N, K_33, config))]
+fn localize_grid<'py>(
+    py: Python<'py>,
+    scene: &QueryScene,
+    features_CHW: &Bound<'py, PyAny>,
+    leaf_N: &Bound<'py, PyAny>,
+    prob_N: &Bound<'py, PyAny>,
+    K_33: &Bound<'py, PyAny>,
+    config: &Bound<'py, PyAny>,
+) -> PyResult<Bound<'py, PyDict>> {
+    let options = localize_options(config)?;
+    let features = array!(
+        py,
+        features_CHW,
+        PyReadonlyArray3<f32>,
+        "float32",
+        "features"
+    );
+    let leaf = array!(py, leaf_N, PyReadonlyArray1<i64>, "int64", "leaf");
+    let prob = array!(py, prob_N, PyReadonlyArray1<f32>, "float32", "prob");
+    let k = matrix3(py, K_33, "K")?;
+    let shape = features.shape();
+    let outputs = NetworkOutputs {
+        features_chw: features.as_slice()?,
+        grid_chw: [shape[0], shape[1], shape[2]],
+        leaf: leaf.as_slice()?,
+        prob: prob.as_slice()?,
+    };
+    let found = py
+        .detach(|| query_core::localize(&scene.scene, &outputs, &k, &options))
+        .map_err(from_query)?;
+    localization_dict(py, found)
+}
+
+fn pose<'py>(py: Python<'py>, m: Option<nalgebra::Matrix4<f64>>) -> Py<PyAny> {
+    m.map_or_else(
+        || py.None(),
+        |m| {
+            Array2::from_shape_fn((4, 4), |(r, c)| m[(r, c)])
+                .into_pyarray(py)
+                .into_any()
+                .unbind()
+        },
+    )
+}
+
+fn localization_dict(py: Python<'_>, found: Localization) -> PyResult<Bound<'_, PyDict>> {
+    let out = PyDict::new(py);
+    out.set_item("cam_to_world", pose(py, found.cam_to_world))?;
+    out.set_item(
+        "estimated_cam_to_world",
+        pose(py, found.estimated_cam_to_world),
+    )?;
+    out.set_item("n_inliers", found.n_inliers)?;
+    out.set_item("inliers", Array1::from(found.inliers).into_pyarray(py))?;
+    out.set_item("score", found.score)?;
+    out.set_item("confidence", found.confidence)?;
+    out.set_item("evidence", evidence_dict(py, &found.evidence)?)?;
+    let t = found.timings;
+    let timings = PyDict::new(py);
+    timings.set_item("ransac", t.ransac_ms)?;
+    timings.set_item("match", t.match_ms)?;
+    timings.set_item("confidence", t.confidence_ms)?;
+    timings.set_item("total", t.total_ms)?;
+    out.set_item("timings_ms", timings)?;
+    Ok(out)
+}
+
+fn evidence_dict<'py>(py: Python<'py>, e: &Evidence) -> PyResult<Bound<'py, PyDict>> {
+    let out = PyDict::new(py);
+    out.set_item("ransac_inliers", e.ransac_inliers)?;
+    out.set_item("ransac_pixels", e.ransac_pixels)?;
+    out.set_item("match_inliers", e.match_inliers)?;
+    out.set_item("match_pixels", e.match_pixels)?;
+    out.set_item("match_similarity", e.match_similarity)?;
+    out.set_item("inlier_spread", e.inlier_spread)?;
+    out.set_item("projected_inliers", e.projected_inliers)?;
+    out.set_item("projected_pixels", e.projected_pixels)?;
+    out.set_item("projected_similarity", e.projected_similarity)?;
+    out.set_item("projected_spread", e.projected_spread)?;
+    Ok(out)
+}
+
+fn evidence_of(evidence: &Bound<'_, PyAny>) -> PyResult<Evidence> {
+    let f = crate::options::Fields::new(evidence, "evidence.", |_| "a number".into());
+    Ok(Evidence {
+        ransac_inliers: f.count("ransac_inliers")?,
+        ransac_pixels: f.count("ransac_pixels")?,
+        match_inliers: f.count("match_inliers")?,
+        match_pixels: f.count("match_pixels")?,
+        match_similarity: f.number("match_similarity")?,
+        inlier_spread: f.number("inlier_spread")?,
+        projected_inliers: f.count("projected_inliers")?,
+        projected_pixels: f.count("projected_pixels")?,
+        projected_similarity: f.number("projected_similarity")?,
+        projected_spread: f.number("projected_spread")?,
+    })
+}
+
+/// `_core.confidence_calibration() -> dict`: the fitted calibrations
+/// (`query_core::confidence`): `features`, `coefficients`, `projected_features`,
+/// `projected_coefficients`, `spread_blocks`.
+#[pyfunction]
+fn confidence_calibration(py: Python<'_>) -> PyResult<Bound<'_, PyDict>> {
+    let out = PyDict::new(py);
+    out.set_item("features", FEATURES.to_vec())?;
+    out.set_item(
+        "coefficients",
+        PyDict::from_sequence(&confidence::FITTED.to_vec().into_pyobject(py)?)?,
+    )?;
+    out.set_item("projected_features", PROJECTED_FEATURES.to_vec())?;
+    let projected = confidence::PROJECTED_FITTED.to_vec().into_pyobject(py)?;
+    out.set_item("projected_coefficients", PyDict::from_sequence(&projected)?)?;
+    out.set_item("spread_blocks", confidence::SPREAD_BLOCKS.to_vec())?;
+    Ok(out)
+}
+
+/// `_core.confidence_features(evidence) -> (list, list)`: the values of `FEATURES` and of
+/// `PROJECTED_FEATURES` of an evidence dict (`Localization.evidence`), in order.
+#[pyfunction]
+fn confidence_features(evidence: &Bound<'_, PyAny>) -> PyResult<(Vec<f64>, Vec<f64>)> {
+    let ev = evidence_of(evidence)?;
+    let values = |names: &[&str]| {
+        names
+            .iter()
+            .map(|n| confidence::feature(&ev, n).expect("a known feature"))
+            .collect()
+    };
+    Ok((values(&FEATURES), values(&PROJECTED_FEATURES)))
+}
+
+/// `_core.confidence_of(evidence) -> (float, float)`: the fitted calibrations'
+/// probabilities of an evidence dict, the match refinement's and the projected match's.
+#[pyfunction]
+fn confidence_of(evidence: &Bound<'_, PyAny>) -> PyResult<(f64, f64)> {
+    let ev = evidence_of(evidence)?;
+    Ok((
+        confidence::confidence(&Calibration::default(), &ev),
+        confidence::projected_confidence(&ProjectedCalibration::default(), &ev),
+    ))
+}
+
+pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add_class::<QueryScene>()?;
+    m.add("GRID_STRIDE", query_core::GRID_STRIDE)?;
+    m.add("MIN_QUERY_SIDE_PX", query_core::MIN_QUERY_SIDE_PX)?;
+    m.add_function(wrap_pyfunction!(decode_bank_rows, m)?)?;
+    m.add_function(wrap_pyfunction!(localize_grid, m)?)?;
+    m.add_function(wrap_pyfunction!(confidence_calibration, m)?)?;
+    m.add_function(wrap_pyfunction!(confidence_features, m)?)?;
+    m.add_function(wrap_pyfunction!(confidence_of, m)?)
+}
