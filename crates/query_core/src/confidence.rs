@@ -5,6 +5,8 @@
 
 use std::collections::BTreeMap;
 
+use serde::{Deserialize, Serialize};
+
 /// The features the match refinement's calibration may weigh.
 pub const FEATURES: [&str; 6] = [
     "log_match_inliers",
@@ -133,8 +135,10 @@ fn coefficients(fitted: &[(&str, f64)]) -> BTreeMap<String, f64> {
         .collect()
 }
 
-/// What the confidence of one localization is computed from (`Localization.evidence`).
-#[derive(Debug, Clone, Copy, PartialEq, Default)]
+/// What the confidence of one localization is computed from (`Localization.evidence`, whose
+/// keys are these field names).
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct Evidence {
     /// Inliers of the RANSAC pose among the pixels it saw (0 without a pose).
     pub ransac_inliers: usize,

@@ -3,6 +3,7 @@
 
 use ransac_core::options::{MAX_HYPOTHESES, MAX_REFINE_ITERS, MAX_THREADS};
 use ransac_core::{RansacOptions, RefineOptions};
+use serde::{Serialize, Serializer};
 use thiserror::Error;
 
 /// When the projected match runs (`LocalizeConfig.match_projected`).
@@ -19,9 +20,21 @@ pub enum ProjectedMatch {
     Always,
 }
 
+/// As Python spells it: None (rescue), True (always), False (never).
+impl Serialize for ProjectedMatch {
+    fn serialize<S: Serializer>(&self, serializer: S) -> Result<S::Ok, S::Error> {
+        match self {
+            Self::Rescue => serializer.serialize_none(),
+            Self::Always => serializer.serialize_bool(true),
+            Self::Never => serializer.serialize_bool(false),
+        }
+    }
+}
+
 /// Options of one query: those of `srcloc.localize.LocalizeConfig` but `bf16` (the
-/// classifier's precision, which the networks' caller chooses).
-#[derive(Debug, Clone, Copy, PartialEq)]
+/// classifier's precision, which the networks' caller chooses). Serialized under these
+/// field names, `LocalizeConfig`'s.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct LocalizeOptions {
     /// Minimal sets the RANSAC scores.
     pub hypotheses: usize,

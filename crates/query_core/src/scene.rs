@@ -2,6 +2,8 @@
 //! the confidence calibrations — the arrays of a `SceneModel` or of an export, checked once
 //! when they are read so that every query can trust them.
 
+use descriptor_bank::LeafBank;
+
 use crate::QueryError;
 use crate::confidence::{Calibration, ProjectedCalibration};
 
@@ -100,8 +102,8 @@ pub struct Bank {
 
 impl Bank {
     /// The bank of int8 `codes_mk` (M, K) in the orthonormal `basis_ck` (C, K), with the
-    /// cells' `points_m3` and `leaf_starts` (non-decreasing from 0 to M); the error names
-    /// the array that does not fit.
+    /// cells' `points_m3` and `leaf_starts` (non-decreasing from 0 to M, as
+    /// `descriptor_bank::LeafBank` checks them); the error names the array that does not fit.
     pub fn decode(
         codes_mk: &[i8],
         basis_ck: Vec<f32>,
@@ -121,17 +123,11 @@ impl Bank {
                 ),
             ));
         }
-        if leaf_starts.first() != Some(&0)
-            || leaf_starts.last() != Some(&m)
-            || leaf_starts.windows(2).any(|w| w[0] > w[1])
-        {
-            return Err(QueryError::invalid(
-                "bank",
-                format!("leaf_starts does not cover {m} cells in order"),
-            ));
-        }
+        let rows_mc = decode_rows(codes_mk, &basis_ck, c);
+        // The search's own check of the leaf ranges, so that there is one.
+        LeafBank::new(&rows_mc, &leaf_starts, c)?;
         Ok(Self {
-            rows_mc: decode_rows(codes_mk, &basis_ck, c),
+            rows_mc,
             rows_mk: unit_rows(codes_mk, k),
             basis_ck,
             points_m3,
@@ -218,7 +214,7 @@ mod tests {
             unsorted
                 .unwrap_err()
                 .to_string()
-                .starts_with("bank: leaf_starts")
+                .starts_with("leaf_starts: must run from 0")
         );
         let short = Bank::decode(&[1, 0], basis, 3, vec![[0.0; 3]; 2], vec![0, 2]);
         assert!(short.unwrap_err().to_string().starts_with("bank: 2 points"));

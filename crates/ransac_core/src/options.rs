@@ -1,6 +1,8 @@
 //! Options of [`crate::refine()`] and [`crate::ransac()`], their defaults and their bounds:
 //! the one place every binding (Python, C) reads them from.
 
+use serde::Serialize;
+
 use crate::RansacError;
 
 /// Most hypotheses accepted.
@@ -12,8 +14,9 @@ pub const MAX_THREADS: usize = 1024;
 /// Most refinement rounds accepted.
 pub const MAX_REFINE_ITERS: usize = 10_000;
 
-/// Options of [`crate::refine()`], and the refinement part of [`RansacOptions`].
-#[derive(Debug, Clone, Copy, PartialEq)]
+/// Options of [`crate::refine()`], and the refinement part of [`RansacOptions`]. Serialized
+/// under these field names, those of `srcloc.pnp`'s keyword arguments.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct RefineOptions {
     /// τ in pixels: a pixel is an inlier when its best candidate reprojects closer than
     /// this. RANSAC uses the same τ for its 4-point check and its score.
@@ -62,8 +65,9 @@ impl RefineOptions {
     }
 }
 
-/// Options of [`crate::ransac()`].
-#[derive(Debug, Clone, Copy, PartialEq)]
+/// Options of [`crate::ransac()`]; serialized flat (the refinement's fields beside the
+/// others), as `srcloc.pnp.ransac` takes them.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct RansacOptions {
     /// h: minimal sets that pass the 4-point check and get scored.
     pub hypotheses: usize,
@@ -81,6 +85,7 @@ pub struct RansacOptions {
     pub num_threads: Option<usize>,
     /// τ for the 4-point check, the score and the inlier set, and the refinement of the
     /// winner (`refine.refine_iters == 0`: none).
+    #[serde(flatten)]
     pub refine: RefineOptions,
 }
 

@@ -68,29 +68,9 @@ fn pose(m: &Option<Matrix4<f64>>) -> Value {
     })
 }
 
-/// `LocalizeConfig.match_projected` of a mode: None, True or False.
-fn projected_json(mode: ProjectedMatch) -> Value {
-    match mode {
-        ProjectedMatch::Never => json!(false),
-        ProjectedMatch::Rescue => Value::Null,
-        ProjectedMatch::Always => json!(true),
-    }
-}
-
 fn print_defaults() {
-    let d = LocalizeOptions::default();
-    let out = json!({
-        "hypotheses": d.hypotheses, "threshold_px": d.threshold_px,
-        "refine_iters": d.refine_iters, "max_pixels": d.max_pixels,
-        "match_refine": d.match_refine, "match_threshold_px": d.match_threshold_px,
-        "match_subcell": d.match_subcell, "match_cauchy_px": d.match_cauchy_px,
-        "match_projected": projected_json(d.match_projected),
-        "projected_radius_cells": d.projected_radius_cells,
-        "projected_threshold_px": d.projected_threshold_px,
-        "min_confidence": d.min_confidence,
-        "seed": d.seed, "num_threads": d.num_threads,
-    });
-    println!("{out}");
+    let defaults = serde_json::to_value(LocalizeOptions::default()).expect("plain fields");
+    println!("{defaults}");
 }
 
 const USAGE: &str = "usage: localize_images EXPORT --intrinsics K.txt [--threads N] [--warmup N] \
@@ -233,7 +213,7 @@ fn localize_one(
 }
 
 fn json_line(path: &Path, found: &Localization) -> Value {
-    let (e, t) = (&found.evidence, &found.timings);
+    let t = &found.timings;
     json!({
         "image": path.display().to_string(),
         "found": found.cam_to_world.is_some(),
@@ -244,15 +224,7 @@ fn json_line(path: &Path, found: &Localization) -> Value {
         "n_inliers": found.n_inliers,
         "inliers": found.inliers.iter().map(|&v| u8::from(v)).collect::<Vec<_>>(),
         "score": found.score,
-        "evidence": {
-            "ransac_inliers": e.ransac_inliers, "ransac_pixels": e.ransac_pixels,
-            "match_inliers": e.match_inliers, "match_pixels": e.match_pixels,
-            "match_similarity": e.match_similarity, "inlier_spread": e.inlier_spread,
-            "projected_inliers": e.projected_inliers,
-            "projected_pixels": e.projected_pixels,
-            "projected_similarity": e.projected_similarity,
-            "projected_spread": e.projected_spread,
-        },
+        "evidence": serde_json::to_value(found.evidence).expect("plain fields"),
         "timings_ms": {
             "extractor": t.extractor_ms, "classifier": t.classifier_ms,
             "ransac": t.ransac_ms, "match": t.match_ms,

@@ -19,6 +19,22 @@ pub fn as_contiguous<'py>(
         .map_err(|e| input_error(arg, format!("cannot be read as a {dtype} array ({e})")))
 }
 
+/// `obj` as a read-only contiguous numpy array of `dtype` and of `T`'s rank (a
+/// `PyReadonlyArray1<i64>`, …), or an error naming `arg`.
+pub fn typed<'py, T>(
+    py: Python<'py>,
+    obj: &Bound<'py, PyAny>,
+    dtype: &str,
+    arg: &str,
+) -> PyResult<T>
+where
+    T: for<'a> FromPyObject<'a, 'py>,
+{
+    as_contiguous(py, obj, dtype, arg)?
+        .extract::<T>()
+        .map_err(|_| input_error(arg, format!("must be a {dtype} array of its rank")))
+}
+
 /// Accepts any float array convertible to contiguous float64 (float32, non-contiguous).
 pub fn as_f64_array<'py>(
     py: Python<'py>,

@@ -7,17 +7,8 @@ use numpy::{
 };
 use pyo3::prelude::*;
 
-use crate::arrays::{as_contiguous, isometry, matrix3, rows};
+use crate::arrays::{isometry, matrix3, rows, typed};
 use crate::errors::{from_bank, input_error};
-
-/// The argument as a read-only contiguous array of `$ty`, or an error naming it.
-macro_rules! array {
-    ($py:expr, $obj:expr, $ty:ty, $dtype:literal, $arg:literal) => {
-        as_contiguous($py, $obj, $dtype, $arg)?
-            .extract::<$ty>()
-            .map_err(|_| input_error($arg, concat!("must be a ", $dtype, " array of its rank")))?
-    };
-}
 
 /// `_core.match_in_leaves(query_NC, leaf_N, bank_MC, leaf_starts) -> (N,) int64`: the bank
 /// row of the largest dot product within each pixel's leaf, −1 for a negative or empty leaf.
@@ -30,16 +21,10 @@ fn match_in_leaves<'py>(
     bank_MC: &Bound<'py, PyAny>,
     leaf_starts: &Bound<'py, PyAny>,
 ) -> PyResult<Bound<'py, PyAny>> {
-    let query = array!(py, query_NC, PyReadonlyArray2<f32>, "float32", "query_NC");
-    let leaf = array!(py, leaf_N, PyReadonlyArray1<i64>, "int64", "leaf_N");
-    let bank = array!(py, bank_MC, PyReadonlyArray2<f32>, "float32", "bank_MC");
-    let starts = array!(
-        py,
-        leaf_starts,
-        PyReadonlyArray1<i64>,
-        "int64",
-        "leaf_starts"
-    );
+    let query = typed::<PyReadonlyArray2<f32>>(py, query_NC, "float32", "query_NC")?;
+    let leaf = typed::<PyReadonlyArray1<i64>>(py, leaf_N, "int64", "leaf_N")?;
+    let bank = typed::<PyReadonlyArray2<f32>>(py, bank_MC, "float32", "bank_MC")?;
+    let starts = typed::<PyReadonlyArray1<i64>>(py, leaf_starts, "int64", "leaf_starts")?;
     let (c, m) = (bank.shape()[1], bank.shape()[0]);
     if query.shape()[1] != c || query.shape()[0] != leaf.shape()[0] {
         return Err(input_error(
@@ -82,8 +67,8 @@ fn match_projected<'py>(
     stride_px: f64,
     radius_cells: usize,
 ) -> PyResult<Bound<'py, PyAny>> {
-    let query = array!(py, query_HWC, PyReadonlyArray3<f32>, "float32", "query_HWC");
-    let bank = array!(py, bank_MC, PyReadonlyArray2<f32>, "float32", "bank_MC");
+    let query = typed::<PyReadonlyArray3<f32>>(py, query_HWC, "float32", "query_HWC")?;
+    let bank = typed::<PyReadonlyArray2<f32>>(py, bank_MC, "float32", "bank_MC")?;
     let points = rows::<3>(py, points_M3, "points_M3")?;
     let (m, c) = (bank.shape()[0], bank.shape()[1]);
     if points.len() != m {

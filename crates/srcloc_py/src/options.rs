@@ -50,13 +50,18 @@ impl<'a, 'py> Fields<'a, 'py> {
         )
     }
 
-    /// A Python int (numpy's too), not a bool.
-    pub fn uint(&self, name: &str) -> PyResult<u64> {
+    /// The field as a Rust number `T`, refusing a bool (Python's `True` is an int).
+    fn scalar<T: for<'b> FromPyObject<'b, 'py>>(&self, name: &str) -> PyResult<T> {
         let value = self.get(name)?;
         if value.is_instance_of::<PyBool>() {
             return Err(self.error(name));
         }
-        value.extract::<u64>().map_err(|_| self.error(name))
+        value.extract::<T>().map_err(|_| self.error(name))
+    }
+
+    /// A Python int (numpy's too), not a bool.
+    pub fn uint(&self, name: &str) -> PyResult<u64> {
+        self.scalar(name)
     }
 
     /// [`Self::uint`] as a count: the options' `validate` bounds counts far below
@@ -75,11 +80,7 @@ impl<'a, 'py> Fields<'a, 'py> {
 
     /// A Python int or float (numpy's too), not a bool.
     pub fn number(&self, name: &str) -> PyResult<f64> {
-        let value = self.get(name)?;
-        if value.is_instance_of::<PyBool>() {
-            return Err(self.error(name));
-        }
-        value.extract::<f64>().map_err(|_| self.error(name))
+        self.scalar(name)
     }
 
     /// True or False, nothing else.
@@ -135,29 +136,8 @@ pub fn localize_options(config: &Bound<'_, PyAny>) -> PyResult<LocalizeOptions> 
 /// `LocalizeConfig`'s field names (`match_projected` None: rescue), the one source of
 /// `LocalizeConfig`'s defaults.
 #[pyfunction]
-fn localize_defaults(py: Python<'_>) -> PyResult<Bound<'_, PyDict>> {
-    let d = LocalizeOptions::default();
-    let out = PyDict::new(py);
-    out.set_item("hypotheses", d.hypotheses)?;
-    out.set_item("threshold_px", d.threshold_px)?;
-    out.set_item("refine_iters", d.refine_iters)?;
-    out.set_item("max_pixels", d.max_pixels)?;
-    out.set_item("match_refine", d.match_refine)?;
-    out.set_item("match_threshold_px", d.match_threshold_px)?;
-    out.set_item("match_subcell", d.match_subcell)?;
-    out.set_item("match_cauchy_px", d.match_cauchy_px)?;
-    let projected = match d.match_projected {
-        ProjectedMatch::Rescue => None,
-        ProjectedMatch::Always => Some(true),
-        ProjectedMatch::Never => Some(false),
-    };
-    out.set_item("match_projected", projected)?;
-    out.set_item("projected_radius_cells", d.projected_radius_cells)?;
-    out.set_item("projected_threshold_px", d.projected_threshold_px)?;
-    out.set_item("min_confidence", d.min_confidence)?;
-    out.set_item("seed", d.seed)?;
-    out.set_item("num_threads", d.num_threads)?;
-    Ok(out)
+fn localize_defaults(py: Python<'_>) -> PyResult<Bound<'_, PyAny>> {
+    Ok(pythonize::pythonize(py, &LocalizeOptions::default())?)
 }
 
 /// `_core.check_localize_config(config) -> None`: raises the `InputError` of the first bad

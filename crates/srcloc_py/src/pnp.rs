@@ -123,19 +123,8 @@ fn estimate_dict<'py>(py: Python<'py>, est: Estimate) -> PyResult<Bound<'py, PyD
 /// keyword names of `srcloc.pnp.ransac` (`num_threads` None: all cores), the one source of
 /// the defaults that `srcloc.pnp` and `LocalizeConfig` read.
 #[pyfunction]
-fn ransac_defaults(py: Python<'_>) -> PyResult<Bound<'_, PyDict>> {
-    let d = RansacOptions::default();
-    let out = PyDict::new(py);
-    out.set_item("hypotheses", d.hypotheses)?;
-    out.set_item("threshold_px", d.refine.threshold_px)?;
-    out.set_item("refine_iters", d.refine.refine_iters)?;
-    out.set_item("seed", d.seed)?;
-    out.set_item("num_threads", d.num_threads)?;
-    out.set_item("soft_px", d.refine.soft_px)?;
-    out.set_item("cauchy_px", d.refine.cauchy_px)?;
-    out.set_item("max_sample_tries", d.max_sample_tries)?;
-    out.set_item("local_optimization", d.local_optimization)?;
-    Ok(out)
+fn ransac_defaults(py: Python<'_>) -> PyResult<Bound<'_, PyAny>> {
+    Ok(pythonize::pythonize(py, &RansacOptions::default())?)
 }
 
 /// `_core.pnp_ransac(pixels_N2, candidates, K_33, options) -> dict` (see

@@ -15,7 +15,7 @@ use query_core::{
     Scene,
 };
 
-use crate::arrays::{as_contiguous, matrix3, rows};
+use crate::arrays::{matrix3, rows, typed};
 use crate::errors::{from_bank, from_ransac, input_error};
 use crate::options::localize_options;
 
@@ -29,15 +29,6 @@ pub fn from_query(e: QueryError) -> PyErr {
         QueryError::Ransac(e) => from_ransac(e),
         QueryError::Bank(e) => from_bank(e),
     }
-}
-
-/// The argument as a read-only contiguous array of `$ty`, or an error naming it.
-macro_rules! array {
-    ($py:expr, $obj:expr, $ty:ty, $dtype:literal, $arg:literal) => {
-        as_contiguous($py, $obj, $dtype, $arg)?
-            .extract::<$ty>()
-            .map_err(|_| input_error($arg, concat!("must be a ", $dtype, " array of its rank")))?
-    };
 }
 
 /// `_core.QueryScene(leaf_candidates_LQ3, bank_codes_MK=None, bank_basis_CK=None,
@@ -62,13 +53,8 @@ impl QueryScene {
         bank_points_M3: Option<&Bound<'_, PyAny>>,
         bank_leaf_starts: Option<&Bound<'_, PyAny>>,
     ) -> PyResult<Self> {
-        let candidates = array!(
-            py,
-            leaf_candidates_LQ3,
-            PyReadonlyArray3<f64>,
-            "float64",
-            "leaf_candidates"
-        );
+        let candidates =
+            typed::<PyReadonlyArray3<f64>>(py, leaf_candidates_LQ3, "float64", "leaf_candidates")?;
         let [_, q, three] = [
             candidates.shape()[0],
             candidates.shape()[1],
@@ -118,15 +104,9 @@ fn bank(
     points: &Bound<'_, PyAny>,
     starts: &Bound<'_, PyAny>,
 ) -> PyResult<Bank> {
-    let codes = array!(py, codes, PyReadonlyArray2<i8>, "int8", "bank_codes");
-    let basis = array!(py, basis, PyReadonlyArray2<f32>, "float32", "bank_basis");
-    let starts = array!(
-        py,
-        starts,
-        PyReadonlyArray1<i64>,
-        "int64",
-        "bank_leaf_starts"
-    );
+    let codes = typed::<PyReadonlyArray2<i8>>(py, codes, "int8", "bank_codes")?;
+    let basis = typed::<PyReadonlyArray2<f32>>(py, basis, "float32", "bank_basis")?;
+    let starts = typed::<PyReadonlyArray1<i64>>(py, starts, "int64", "bank_leaf_starts")?;
     let points = rows::<3>(py, points, "bank_points")?;
     let channels = basis.shape()[0];
     if codes.shape()[1] != basis.shape()[1] {
@@ -164,8 +144,8 @@ fn decode_bank_rows<'py>(
     codes_MK: &Bound<'py, PyAny>,
     basis_CK: &Bound<'py, PyAny>,
 ) -> PyResult<Bound<'py, PyAny>> {
-    let codes = array!(py, codes_MK, PyReadonlyArray2<i8>, "int8", "codes_MK");
-    let basis = array!(py, basis_CK, PyReadonlyArray2<f32>, "float32", "basis_CK");
+    let codes = typed::<PyReadonlyArray2<i8>>(py, codes_MK, "int8", "codes_MK")?;
+    let basis = typed::<PyReadonlyArray2<f32>>(py, basis_CK, "float32", "basis_CK")?;
     let (m, k, c) = (codes.shape()[0], codes.shape()[1], basis.shape()[0]);
     if basis.shape()[1] != k || k == 0 || c == 0 {
         return Err(input_error(
@@ -196,15 +176,9 @@ fn localize_grid<'py>(
     config: &Bound<'py, PyAny>,
 ) -> PyResult<Bound<'py, PyDict>> {
     let options = localize_options(config)?;
-    let features = array!(
-        py,
-        features_CHW,
-        PyReadonlyArray3<f32>,
-        "float32",
-        "features"
-    );
-    let leaf = array!(py, leaf_N, PyReadonlyArray1<i64>, "int64", "leaf");
-    let prob = array!(py, prob_N, PyReadonlyArray1<f32>, "float32", "prob");
+    let features = typed::<PyReadonlyArray3<f32>>(py, features_CHW, "float32", "features")?;
+    let leaf = typed::<PyReadonlyArray1<i64>>(py, leaf_N, "int64", "leaf")?;
+    let prob = typed::<PyReadonlyArray1<f32>>(py, prob_N, "float32", "prob")?;
     let k = matrix3(py, K_33, "K")?;
     let shape = features.shape();
     let outputs = NetworkOutputs {
@@ -242,7 +216,7 @@ fn localization_dict(py: Python<'_>, found: Localization) -> PyResult<Bound<'_, 
     out.set_item("inliers", Array1::from(found.inliers).into_pyarray(py))?;
     out.set_item("score", found.score)?;
     out.set_item("confidence", found.confidence)?;
-    out.set_item("evidence", evidence_dict(py, &found.evidence)?)?;
+    out.set_item("evidence", pythonize::pythonize(py, &found.evidence)?)?;
     let t = found.timings;
     let timings = PyDict::new(py);
     timings.set_item("ransac", t.ransac_ms)?;
@@ -253,35 +227,9 @@ fn localization_dict(py: Python<'_>, found: Localization) -> PyResult<Bound<'_, 
     Ok(out)
 }
 
-fn evidence_dict<'py>(py: Python<'py>, e: &Evidence) -> PyResult<Bound<'py, PyDict>> {
-    let out = PyDict::new(py);
-    out.set_item("ransac_inliers", e.ransac_inliers)?;
-    out.set_item("ransac_pixels", e.ransac_pixels)?;
-    out.set_item("match_inliers", e.match_inliers)?;
-    out.set_item("match_pixels", e.match_pixels)?;
-    out.set_item("match_similarity", e.match_similarity)?;
-    out.set_item("inlier_spread", e.inlier_spread)?;
-    out.set_item("projected_inliers", e.projected_inliers)?;
-    out.set_item("projected_pixels", e.projected_pixels)?;
-    out.set_item("projected_similarity", e.projected_similarity)?;
-    out.set_item("projected_spread", e.projected_spread)?;
-    Ok(out)
-}
-
+/// An evidence dict (`Localization.evidence`: every key, nothing else) as [`Evidence`].
 fn evidence_of(evidence: &Bound<'_, PyAny>) -> PyResult<Evidence> {
-    let f = crate::options::Fields::new(evidence, "evidence.", |_| "a number".into());
-    Ok(Evidence {
-        ransac_inliers: f.count("ransac_inliers")?,
-        ransac_pixels: f.count("ransac_pixels")?,
-        match_inliers: f.count("match_inliers")?,
-        match_pixels: f.count("match_pixels")?,
-        match_similarity: f.number("match_similarity")?,
-        inlier_spread: f.number("inlier_spread")?,
-        projected_inliers: f.count("projected_inliers")?,
-        projected_pixels: f.count("projected_pixels")?,
-        projected_similarity: f.number("projected_similarity")?,
-        projected_spread: f.number("projected_spread")?,
-    })
+    pythonize::depythonize(evidence).map_err(|e| input_error("evidence", e))
 }
 
 /// `_core.confidence_calibration() -> dict`: the fitted calibrations
