@@ -1,6 +1,6 @@
 """Constants and pose arithmetic that every stage shares, importing only the Rust core and
 the errors, so that any module may import it: the 1/8 grid's stride, the smallest query, and
-the error between two poses."""
+the error between two poses, and K of a resized image."""
 
 from __future__ import annotations
 
@@ -19,6 +19,13 @@ GRID_OFFSET = GRID_STRIDE // 2
 # Each side of a query must be at least this many pixels: up-sampling a thumbnail to the
 # working size invents the detail the networks read.
 MIN_QUERY_SIDE_PX: int = _core.MIN_QUERY_SIDE_PX
+
+
+def scale_intrinsics(K: np.ndarray, from_size: tuple[int, int], to_size: tuple[int, int]):
+    """K of an image resized from (H, W) `from_size` to `to_size` (pixel centres at integers)."""
+    sy, sx = to_size[0] / from_size[0], to_size[1] / from_size[1]
+    S = np.array([[sx, 0, 0.5 * sx - 0.5], [0, sy, 0.5 * sy - 0.5], [0, 0, 1.0]])
+    return S @ np.asarray(K, dtype=np.float64)
 
 
 def pose_errors_cm_deg(
@@ -40,4 +47,10 @@ def pose_errors_cm_deg(
     return t_err_cm, math.degrees(math.acos(cos_angle))
 
 
-__all__ = ["GRID_OFFSET", "GRID_STRIDE", "MIN_QUERY_SIDE_PX", "pose_errors_cm_deg"]
+__all__ = [
+    "GRID_OFFSET",
+    "GRID_STRIDE",
+    "MIN_QUERY_SIDE_PX",
+    "pose_errors_cm_deg",
+    "scale_intrinsics",
+]

@@ -15,7 +15,7 @@ import numpy as np
 
 from srcloc import _core
 from srcloc.errors import InputError
-from srcloc.geometry import MIN_QUERY_SIDE_PX
+from srcloc.geometry import MIN_QUERY_SIDE_PX, scale_intrinsics
 
 # The defaults of every LocalizeConfig field but bf16, from the Rust LocalizeOptions, their
 # one source (crates/query_core/src/options.rs).
@@ -147,8 +147,6 @@ def to_working_size(
     if (h, w) == tuple(size_hw):
         return image, K
     import cv2
-
-    from srcloc.data.readers.build import scale_intrinsics
 
     interpolation = cv2.INTER_AREA if size_hw[1] < w else cv2.INTER_LINEAR
     resized = cv2.resize(image, (size_hw[1], size_hw[0]), interpolation=interpolation)

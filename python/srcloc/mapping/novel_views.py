@@ -16,6 +16,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from srcloc.data.frame import camera_points
+from srcloc.geometry import scale_intrinsics
 from srcloc.mapping.config import MapConfig
 
 # The virtual view is splatted at this fraction of the frame size: each target pixel then
@@ -135,7 +136,6 @@ def novel_view(
     import cv2
 
     from srcloc.data import Frame
-    from srcloc.data.readers.build import scale_intrinsics
 
     h, w = size_hw
     hs, ws = round(h * _SPLAT_SCALE), round(w * _SPLAT_SCALE)

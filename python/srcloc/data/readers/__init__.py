@@ -15,7 +15,6 @@ from srcloc.data.readers.build import (
     DepthCamera,
     load_intrinsics_file,
     pose_from_centre_quaternion,
-    scale_intrinsics,
 )
 from srcloc.data.readers.cambridge import CAMBRIDGE_FOCAL, CAMBRIDGE_SIZE, Cambridge
 from srcloc.data.readers.frames_folder import read_frames
@@ -27,6 +26,7 @@ from srcloc.data.readers.seven_scenes import (
     SevenScenes,
 )
 from srcloc.data.readers.twelve_scenes import TWELVE_SCENES_FOCAL, TwelveScenes
+from srcloc.geometry import scale_intrinsics
 
 __all__ = [
     "CAMBRIDGE_FOCAL",

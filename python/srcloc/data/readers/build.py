@@ -16,6 +16,7 @@ from PIL import Image
 from srcloc.data.frame import Frame, FrameList, check_intrinsics, check_rigid, load_pose_file
 from srcloc.data.registration import decode_depth_png, register_depth
 from srcloc.errors import DataError, InputError
+from srcloc.geometry import scale_intrinsics
 
 
 @dataclass
@@ -40,13 +41,6 @@ class _Spec:
     depth: Path | None
     pose: Path | np.ndarray | None
     pose_what: str = ""
-
-
-def scale_intrinsics(K: np.ndarray, from_size: tuple[int, int], to_size: tuple[int, int]):
-    """K of an image resized from (H, W) `from_size` to `to_size` (pixel centres at integers)."""
-    sy, sx = to_size[0] / from_size[0], to_size[1] / from_size[1]
-    S = np.array([[sx, 0, 0.5 * sx - 0.5], [0, sy, 0.5 * sy - 0.5], [0, 0, 1.0]])
-    return S @ np.asarray(K, dtype=np.float64)
 
 
 def pose_from_centre_quaternion(centre_3, quat_wxyz, what: str = "pose") -> np.ndarray:

@@ -14,9 +14,9 @@ from srcloc.data.readers.build import (
     _check_split,
     _info_matrix,
     _Spec,
-    scale_intrinsics,
 )
 from srcloc.errors import DataError
+from srcloc.geometry import scale_intrinsics
 
 TWELVE_SCENES_FOCAL = 572.0
 
