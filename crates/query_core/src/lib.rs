@@ -17,7 +17,8 @@
 //! # Ok(()) }
 //! ```
 //!
-//! Modules: [`options`] (the defaults and bounds every binding reads), [`scene`] (the
+//! Modules: [`options`] (the defaults and bounds every binding reads), [`grid`] (the
+//! output grid's constants), [`scene`] (the
 //! arrays a query reads, checked once), [`pipeline`] (the stages), [`confidence`] (the
 //! evidence and its fitted calibrations), [`subcell`] (the sub-cell step). No Python, no
 //! ONNX Runtime: the bindings run the networks and hand their outputs over.
@@ -25,6 +26,7 @@
 
 pub mod confidence;
 mod error;
+pub mod grid;
 pub mod options;
 pub mod pipeline;
 pub mod scene;
@@ -32,13 +34,7 @@ pub mod subcell;
 
 pub use confidence::{Calibration, Evidence, ProjectedCalibration};
 pub use error::QueryError;
+pub use grid::{GRID_STRIDE, MIN_QUERY_SIDE_PX};
 pub use options::{LocalizeOptions, OptionError, ProjectedMatch};
 pub use pipeline::{Localization, NetworkOutputs, Timings, localize};
 pub use scene::{Bank, Scene};
-
-/// The networks' output grid is 1/8 of the image: cell `(i, j)` is the pixel centre
-/// `(4 + 8j, 4 + 8i)`.
-pub const GRID_STRIDE: usize = 8;
-/// Each side of a query image must be at least this many pixels: up-sampling a thumbnail
-/// to the working size invents the detail the networks read.
-pub const MIN_QUERY_SIDE_PX: usize = 32;

@@ -12,10 +12,11 @@ use nalgebra::{Isometry3, Matrix3, Matrix4};
 use ransac_core::{Correspondences, Estimate, Intrinsics};
 
 use crate::confidence::{self, Evidence};
+use crate::error::QueryError;
+use crate::grid::GRID_STRIDE;
 use crate::options::{LocalizeOptions, ProjectedMatch};
 use crate::scene::{Bank, Scene};
 use crate::subcell::subcell_shift_cells;
-use crate::{GRID_STRIDE, QueryError};
 
 /// The networks' outputs for one query at the working size.
 #[derive(Debug, Clone, Copy)]

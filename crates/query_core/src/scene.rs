@@ -4,8 +4,8 @@
 
 use descriptor_bank::LeafBank;
 
-use crate::QueryError;
 use crate::confidence::{Calibration, ProjectedCalibration};
+use crate::error::QueryError;
 
 /// The arrays one query reads, built once per scene.
 #[derive(Debug, Clone)]
