@@ -70,7 +70,7 @@ def main() -> None:
 
     import torch
 
-    from srcloc.bench import _spread
+    from srcloc.bench_tables import spread
     from srcloc.demo import demo_frames
     from srcloc.evaluation import evaluate, query_leaf_accuracy
     from srcloc.localize import LocalizeConfig
@@ -80,7 +80,7 @@ def main() -> None:
 
     variants = [parse_variant(v) for v in args.variant]
     mapping, queries = demo_frames(args.data, seed=args.seed)
-    queries = [q.loaded() if hasattr(q, "loaded") else q for q in _spread(queries, args.queries)]
+    queries = [q.loaded() if hasattr(q, "loaded") else q for q in spread(queries, args.queries)]
     base = MapConfig(num_threads=args.threads, progress=False)
     with torch_threads(args.threads):
         t0 = time.perf_counter()

@@ -1,0 +1,125 @@
+"""What the `srcloc bench` tables share: the CPU's name, the precisions they run in, the
+reports of srcloc's and the baselines' results, and the cells those reports fill.
+
+:mod:`srcloc.bench` (per-stage times), :mod:`srcloc.bench_mapping` and
+:mod:`srcloc.bench_views` build their tables from these.
+"""
+
+from __future__ import annotations
+
+import io
+import math
+import platform
+from collections.abc import Sequence
+
+import numpy as np
+
+from srcloc.evaluation import RECALL_THRESHOLDS, Report, rows_from_estimates
+
+
+def cpu_name() -> str:
+    """The CPU's model name and whether it has bf16 instructions, for the tables' headers."""
+    from srcloc.models.classifier import cpuinfo_field, native_bf16
+
+    model = cpuinfo_field("model name") or platform.processor() or platform.machine()
+    return f"{model}, {'with' if native_bf16() else 'no'} bf16 instructions"
+
+
+def precisions() -> list[tuple[str, bool]]:
+    """(label, bf16) of the precisions the benches map and localize in: float32 always;
+    bf16 where the CPU has bf16 instructions (:func:`~srcloc.models.classifier.native_bf16`),
+    and also where oneDNN only emulates it but the default before issue #31 picked it
+    (AVX-512 without bf16), as that A/B."""
+    from srcloc.models.classifier import native_bf16, onednn_runs_bf16
+
+    if native_bf16():
+        return [("float32", False), ("bf16", True)]
+    if onednn_runs_bf16():
+        return [("float32", False), ("bf16 emulated, the default before #31", True)]
+    return [("float32", False)]
+
+
+def accuracy_summary(report: Report) -> str:
+    """Median error, the recall at the second of :data:`RECALL_THRESHOLDS` and the no-pose
+    count, in one table cell."""
+    t, r = RECALL_THRESHOLDS[1]
+    return (
+        f"{report.median_t_cm:.2f} cm / {report.median_r_deg:.2f} deg, "
+        f"recall {t:g}cm{r:g}deg {100 * report.recall(t, r):.0f} %, "
+        f"no pose {report.failures}"
+    )
+
+
+def accuracy_cells(report: Report) -> str:
+    """Median, recalls at 2 cm/2° and 5 cm/5°, no-pose count: the viewpoint tables' cells.
+
+    No pose counts the poses the confidence rejected too; how many, and how many of those
+    were within 5 cm / 5°, follow in brackets."""
+    rejected = [r for r in report.rows if not r.found and math.isfinite(r.estimated_t_err_cm)]
+    right = sum(r.estimated_t_err_cm <= 5 and r.estimated_r_err_deg <= 5 for r in rejected)
+    why = f" ({len(rejected)} rejected, {right} of them right)" if rejected else ""
+    return (
+        f"{report.median_t_cm:.2f} cm / {report.median_r_deg:.2f} deg | "
+        f"{100 * report.recall(2, 2):.0f} % | {100 * report.recall(5, 5):.0f} % | "
+        f"{report.failures}/{len(report.rows)}{why}"
+    )
+
+
+def report_of(names: Sequence[str], truths: Sequence[np.ndarray], results: Sequence) -> Report:
+    """Report of srcloc Localizations or baseline results (both carry these fields)."""
+    return Report(
+        rows_from_estimates(
+            names,
+            [r.cam_to_world for r in results],
+            truths,
+            [r.n_inliers for r in results],
+            [r.timings_ms for r in results],
+        )
+    )
+
+
+def baseline_reports(mapping: Sequence, query_frames: Sequence, threads: int, cloud=None) -> list:
+    """(name, Report, median ms/query, median depth residual cm) of the HLoc-style and
+    nearest-frame baselines on one split, at ``threads`` threads; the residual
+    (:meth:`srcloc.evaluation.MapCloud.residual_cm`) is NaN without ``cloud``."""
+    from srcloc.baselines import hloc_baseline, nearest_frame_baseline
+
+    truths = [q.cam_to_world for q in query_frames]
+    names = [q.name for q in query_frames]
+    out = []
+    for name, run in (("HLoc-style", hloc_baseline), ("nearest-frame", nearest_frame_baseline)):
+        results = run(mapping, query_frames, num_threads=threads)
+        report = report_of(names, truths, results)
+        poses = [r.cam_to_world for r in results]
+        out.append(
+            (
+                name,
+                report,
+                report.median_timings_ms().get("total", float("nan")),
+                median_residual_cm(cloud, query_frames, poses),
+            )
+        )
+    return out
+
+
+def median_residual_cm(cloud, frames: Sequence, poses: Sequence) -> float:
+    """Median over the frames of :meth:`MapCloud.residual_cm` (NaN without ``cloud``)."""
+    if cloud is None:
+        return float("nan")
+    residuals = [cloud.residual_cm(f, p) for f, p in zip(frames, poses, strict=True)]
+    finite = [r for r in residuals if math.isfinite(r)]
+    return float(np.median(finite)) if finite else float("nan")
+
+
+def spread(frames: Sequence, n: int) -> list:
+    """At most ``n`` frames, every k-th from the first."""
+    return list(frames[:: max(1, len(frames) // n)][:n])
+
+
+def saved_bytes(d: dict) -> int:
+    """Size in bytes of the model file holding ``d`` (a SceneModel's to_dict())."""
+    import torch
+
+    buf = io.BytesIO()
+    torch.save(d, buf)
+    return buf.tell()

@@ -1,0 +1,145 @@
+"""`srcloc bench viewpoints` and `srcloc bench temporal`: srcloc beside its peers on queries
+away from the mapping views, off the synthetic walk or later in a real sequence."""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+from srcloc.bench_tables import accuracy_cells, baseline_reports, median_residual_cm, report_of
+from srcloc.threads import torch_threads
+
+VIEWPOINT_SHIFTS_M = (0.0, 0.25, 0.5)
+VIEWPOINT_YAWS_DEG = (0.0, 15.0, 30.0)
+
+
+def run_viewpoints_bench(
+    seeds: Sequence[int] = (0, 3),
+    queries: int = 20,
+    shifts_m: Sequence[float] = VIEWPOINT_SHIFTS_M,
+    yaws_deg: Sequence[float] = VIEWPOINT_YAWS_DEG,
+    map_config=None,
+    localize_config=None,
+    progress: bool = True,
+) -> list[str]:
+    """`srcloc bench viewpoints`: each synthetic room mapped from its demo's 20 views on the
+    walk, then localizing ``queries`` views per (shift, yaw) displaced from the walk
+    (:func:`srcloc.data.synthetic.off_path_frames`). Per displacement: median error, recalls
+    at 2 cm/2° and 5 cm/5°, no-pose count, median time and the classifier's leaf accuracy,
+    and the HLoc-style peer's row on the same queries, judged by the same exact poses (its
+    mapping features extracted once per room, at ``localize_config.num_threads``).
+    ``map_config`` (default: the defaults) maps every room with the room's seed."""
+    from srcloc.baselines import HlocBaseline
+    from srcloc.data import synthetic
+    from srcloc.demo import demo_frames
+    from srcloc.evaluation import evaluate, query_leaf_accuracy
+    from srcloc.localize import LocalizeConfig
+    from srcloc.mapping import MapConfig, map_scene
+
+    threads = (localize_config or LocalizeConfig()).num_threads
+    lines = [
+        f"srcloc bench viewpoints: rooms {list(seeds)}, {queries} queries per displacement, "
+        f"{os.cpu_count()} CPUs, load {os.getloadavg()[0]:.1f}",
+        "| room | shift | yaw | method | median | recall 2cm2deg | recall 5cm5deg | no pose | "
+        "ms/query | leaf accuracy |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for seed in seeds:
+        mapping, _ = demo_frames(None, seed)
+        t0 = time.perf_counter()
+        config = dataclasses.replace(map_config or MapConfig(progress=progress), seed=seed)
+        model = map_scene(mapping, config)
+        lines.append(
+            f"| {seed} | mapping | | srcloc | {time.perf_counter() - t0:.0f} s, "
+            f"{len(model.info['frame_names'])} views | | | | | "
+            f"held-out {model.info['holdout_leaf_accuracy']:.2f} |"
+        )
+        peer = HlocBaseline(mapping, num_threads=threads)
+        for shift in shifts_m:
+            for yaw in yaws_deg:
+                frames = synthetic.off_path_frames(queries, seed, shift_m=shift, yaw_deg=yaw)
+                report = evaluate(model, frames, localize_config, progress=False)
+                cell = f"| {seed} | {shift:g} m | {yaw:g} deg"
+                lines.append(
+                    f"{cell} | srcloc | {accuracy_cells(report)} | "
+                    f"{report.median_timings_ms()['total']:.0f} | "
+                    f"{query_leaf_accuracy(model, frames, localize_config):.2f} |"
+                )
+                results = [peer.localize(f.image, f.K, f.name) for f in frames]
+                base = report_of(
+                    [f.name for f in frames], [f.cam_to_world for f in frames], results
+                )
+                lines.append(
+                    f"{cell} | HLoc-style | {accuracy_cells(base)} | "
+                    f"{base.median_timings_ms()['total']:.0f} | |"
+                )
+    return lines
+
+
+def temporal_split(frames: Sequence, stride: int = 3) -> tuple[list, list]:
+    """(mapping, queries) of a sequence split in time: every ``stride``-th frame of its first
+    half maps, its whole second half queries (views from further along the walk)."""
+    half = len(frames) // 2
+    return list(frames[:half:stride]), list(frames[half:])
+
+
+def run_temporal_bench(
+    datas: Sequence[str],
+    stride: int = 3,
+    threads: int = 2,
+    map_config=None,
+    progress: bool = True,
+) -> list[str]:
+    """`srcloc bench temporal`: srcloc beside the HLoc-style and nearest-frame baselines on
+    :func:`temporal_split` of each real frames folder, all at ``threads`` threads.
+
+    Besides the errors to the ground truth, each method's median depth residual
+    (:class:`srcloc.evaluation.MapCloud`: the query's own depth, placed by the pose, against
+    the mapping frames' depth), and a "ground truth" row with the residual of the true
+    poses: where the ground truth's residual is the larger, the sequence's poses disagree
+    with its depth more than the method does, and its errors are the ground truth's."""
+    from srcloc.data import read_frames
+    from srcloc.evaluation import MapCloud, evaluate, query_leaf_accuracy
+    from srcloc.localize import LocalizeConfig
+    from srcloc.mapping import MapConfig, map_scene
+
+    lines = [
+        f"srcloc bench temporal: one frame in {stride} of the first half maps, the second half "
+        f"queries; {threads} threads, {os.cpu_count()} CPUs, load {os.getloadavg()[0]:.1f}",
+        "| scene | method | median | recall 2cm2deg | recall 5cm5deg | no pose | ms/query | "
+        "leaf accuracy | depth residual |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    splits = {data: temporal_split(read_frames(data), stride) for data in datas}
+    with torch_threads(threads):
+        for data, (mapping, query_frames) in splits.items():
+            scene = f"{Path(data).name} ({len(mapping)} maps, {len(query_frames)} queries)"
+            config = map_config or MapConfig(num_threads=threads, progress=progress)
+            model = map_scene(mapping, config)
+            cfg = LocalizeConfig(num_threads=threads)
+            report = evaluate(model, query_frames, cfg, progress=False)
+            cloud = MapCloud(mapping)
+            estimated = {r.name: r.estimated_cam_to_world for r in report.rows}
+            poses = [estimated[q.name] for q in query_frames]
+            truths = [q.cam_to_world for q in query_frames]
+            lines.append(
+                f"| {scene} | ground truth | | | | | | | "
+                f"{median_residual_cm(cloud, query_frames, truths):.2f} cm |"
+            )
+            lines.append(
+                f"| {scene} | srcloc | {accuracy_cells(report)} | "
+                f"{report.median_timings_ms()['total']:.0f} | "
+                f"{query_leaf_accuracy(model, query_frames, cfg):.2f} | "
+                f"{median_residual_cm(cloud, query_frames, poses):.2f} cm |"
+            )
+            for name, base, total, residual in baseline_reports(
+                mapping, query_frames, threads, cloud
+            ):
+                lines.append(
+                    f"| {scene} | {name} | {accuracy_cells(base)} | {total:.0f} | | "
+                    f"{residual:.2f} cm |"
+                )
+    return lines
