@@ -1,4 +1,5 @@
-"""The ``srcloc`` command line. It only parses arguments and calls the pipeline modules."""
+"""The ``srcloc`` command line. It only parses arguments (:mod:`srcloc.cli_args`) and calls the
+pipeline modules; the many-scene commands are :mod:`srcloc.cli_many`."""
 
 from __future__ import annotations
 
@@ -10,143 +11,10 @@ from pathlib import Path
 import numpy as np
 
 import srcloc
-from srcloc.cli_many import cmd_eval_many, cmd_map_many, eval_many_args, map_many_args
+from srcloc.cli_args import SUBCOMMANDS
+from srcloc.cli_many import cmd_eval_many, cmd_map_many
 from srcloc.cli_output import EXIT_ERROR, EXIT_INTERRUPTED, emit
 from srcloc.errors import DataError, InputError, SrclocError
-
-# Subcommand name -> (one-line help, function adding its arguments).
-Builder = Callable[[argparse.ArgumentParser], None]
-
-
-def _map_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("dataset", help="dataset spec: frames:DIR, 7scenes:ROOT/SCENE, ace:DIR, ...")
-    p.add_argument("--shots", type=int, default=20, help="number of mapping frames (default 20)")
-    p.add_argument("-o", "--output", required=True, help="scene model file to write")
-    p.add_argument("--steps", type=int, help="classifier training steps (default: MapConfig)")
-    p.add_argument("--init", help="classifier initialisation file from `srcloc pretrain`")
-    _common_args(p)
-
-
-def _common_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    p.add_argument("--threads", type=int, help="CPU threads (default: all)")
-
-
-def _localize_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument(
-        "paths",
-        nargs="+",
-        metavar="PATH",
-        help="a scene model file (.srcloc) then query images; with --images: model files",
-    )
-    p.add_argument(
-        "--images", nargs="+", help="query images, localized in whichever model accepts them"
-    )
-    p.add_argument(
-        "--min-confidence",
-        type=float,
-        help="reject poses below this confidence (default: LocalizeConfig's)",
-    )
-    p.add_argument(
-        "--intrinsics",
-        required=True,
-        help="the query camera's intrinsics file: a 3x3 K or one focal length",
-    )
-    _common_args(p)
-
-
-def _eval_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("model", help="scene model file (.srcloc)")
-    p.add_argument("dataset", help="dataset spec of the query frames (its test split)")
-    p.add_argument(
-        "-o", "--output", help="folder for report.json, report.csv, cameras.png, coverage.png"
-    )
-    _common_args(p)
-
-
-def _pretrain_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("datasets", nargs="+", help="dataset specs of the pre-training scenes")
-    p.add_argument("-o", "--output", required=True, help="initialisation file to write")
-    p.add_argument("--shots", type=int, default=20, help="frames per scene (default 20)")
-    p.add_argument("--outer-steps", type=int, default=300, help="Reptile outer steps")
-    _common_args(p)
-
-
-def _demo_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--data", help='a real "frames" folder instead of the synthetic scene')
-    p.add_argument("-o", "--output", default="srcloc-demo", help="output folder (srcloc-demo)")
-    _common_args(p)
-
-
-def _bench_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument(
-        "what",
-        nargs="?",
-        choices=["all", "mapping", "viewpoints", "temporal"],
-        default="all",
-        help="all: every stage beside the baselines (default); mapping: map_scene wall time "
-        "on --frames frames of the synthetic room and of --data, with the accuracy reached; "
-        "viewpoints: synthetic rooms (--seeds) queried from views displaced off the mapping "
-        "walk; temporal: each --data folder mapped from its first half, queried on its "
-        "second, beside the baselines",
-    )
-    p.add_argument(
-        "--data",
-        nargs="+",
-        help='a real "frames" folder instead of the synthetic scene (`bench mapping`: '
-        "one or more, mapped beside the synthetic room)",
-    )
-    p.add_argument("--frames", type=int, default=20, help="mapping frames of `bench mapping`")
-    p.add_argument(
-        "--queries",
-        type=int,
-        help="query frames (default 20; `bench viewpoints`: per displacement)",
-    )
-    p.add_argument(
-        "--seeds", type=int, nargs="+", default=[0, 3], help="rooms of `bench viewpoints` (0 3)"
-    )
-    p.add_argument(
-        "--threads", type=int, nargs="+", default=[1, 2], help="thread counts to time (default 1 2)"
-    )
-
-
-def _export_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("model", help="scene model file (.srcloc)")
-    p.add_argument("-o", "--output", required=True, help="export folder to write (.srcnative)")
-
-
-def _extractor_study_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("folders", nargs="+", help='"frames" folders with posed RGB-D sequences')
-    p.add_argument(
-        "--extractors",
-        nargs="+",
-        default=["aliked-n16", "aliked-n16-random"],
-        help="registry names, aliked-n16-random (the floor), aliked-n16-fullres (slow peer)",
-    )
-    p.add_argument("--gaps", nargs="+", type=int, default=[10, 25], help="frame gaps (10 25)")
-    p.add_argument("--pairs", type=int, default=8, help="frame pairs per gap (default 8)")
-    p.add_argument("--radius-m", type=float, default=0.1, help="match radius (default 0.1 m)")
-    p.add_argument("--threads", type=int, help="CPU threads (default: all)")
-
-
-SUBCOMMANDS: dict[str, tuple[str, Builder]] = {
-    "map": ("build a scene model from a few posed RGB-D frames", _map_args),
-    "localize": ("estimate the pose of query images in a mapped scene", _localize_args),
-    "eval": ("localize a dataset's query frames and report errors and recalls", _eval_args),
-    "pretrain": ("meta-learn a classifier initialisation over several scenes", _pretrain_args),
-    "demo": ("map and localize a synthetic scene (no arguments, no network)", _demo_args),
-    "bench": ("time each stage against its peers, as a table", _bench_args),
-    "extractor-study": (
-        "nearest-neighbour precision of grid descriptors between frames (docs/design.md §5)",
-        _extractor_study_args,
-    ),
-    "export": (
-        "write a model's networks (ONNX) and arrays for the native query path",
-        _export_args,
-    ),
-    "map-many": ("map many scenes, one Ray task each (local or on a cluster)", map_many_args),
-    "eval-many": ("evaluate the models of `map-many`, one Ray task per scene", eval_many_args),
-}
 
 
 def _threads(args: argparse.Namespace) -> None:
