@@ -14,8 +14,9 @@ from __future__ import annotations
 import dataclasses
 import os
 import re
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import Any
 
 from srcloc.errors import InputError, SrclocError
 from srcloc.fileio import atomic_write
@@ -129,6 +130,31 @@ def _eval_task(model_bytes: bytes, spec: str, threads: int, seed: int):
 # ---------------------------------------------------------------------------------------------
 
 
+def _run_scenes(
+    named: dict[str, str],
+    jobs: dict[str, tuple[Callable, tuple]],
+    rows: dict,
+    on_result: Callable[[str, Any], None],
+    row_type: type[MapRow] | type[EvalRow],
+    summary_dir: Path,
+    address: str | None,
+    cpus_per_scene: int,
+    progress: bool,
+) -> list:
+    """Run ``jobs`` (:func:`srcloc.ray_tasks.run_tasks`), filling ``rows`` (scene → row):
+    ``on_result`` adds a finished scene's row, a failed scene gets a ``row_type`` row with
+    its error. Returns every scene's row in the order of ``named``, also written as the
+    summary in ``summary_dir``."""
+
+    def failed(scene: str, error: str) -> None:
+        rows[scene] = row_type(scene, named[scene], "failed", error=error)
+
+    run_tasks(address, jobs, cpus_per_scene, on_result, failed, progress)
+    ordered = [rows[s] for s in named]
+    write_summary(summary_dir, ordered)
+    return ordered
+
+
 def map_scenes(
     specs: Sequence[str],
     config=None,
@@ -180,13 +206,7 @@ def map_scenes(
             f.write(data)
         rows[scene] = map_row(scene, named[scene], "mapped", info, path)
 
-    def failed(scene: str, error: str) -> None:
-        rows[scene] = MapRow(scene, named[scene], "failed", error=error)
-
-    run_tasks(address, jobs, cpus_per_scene, saved, failed, progress)
-    ordered = [rows[s] for s in named]
-    write_summary(out, ordered)
-    return ordered
+    return _run_scenes(named, jobs, rows, saved, MapRow, out, address, cpus_per_scene, progress)
 
 
 def evaluate_scenes(
@@ -234,13 +254,9 @@ def evaluate_scenes(
             failures=s["failures"],
         )
 
-    def failed(scene: str, error: str) -> None:
-        rows[scene] = EvalRow(scene, named[scene], "failed", error=error)
-
-    run_tasks(address, jobs, cpus_per_scene, reported, failed, progress)
-    ordered = [rows[s] for s in named]
-    write_summary(reports, ordered)
-    return ordered
+    return _run_scenes(
+        named, jobs, rows, reported, EvalRow, reports, address, cpus_per_scene, progress
+    )
 
 
 __all__ = [
