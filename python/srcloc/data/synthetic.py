@@ -4,7 +4,8 @@ The room (walls, floor, ceiling and several boxes standing on the floor near the
 textured with seeded multi-octave value noise plus thousands of random shapes, lines and glyphs
 in per-surface colours, so every 8x8 pixel cell of a render holds distinctive structure that
 a pretrained keypoint network (ALIKED) can describe. Rendering is vectorised numpy ray casting
-plus mip-mapped texture look-ups (cv2.remap), well under a second for 480x640.
+plus mip-mapped texture look-ups (cv2.remap), well under a second for 480x640. The faces,
+boxes and texture atlas are built by :mod:`srcloc.data.room`.
 
 World frame: metres, z up, floor at z = 0, the room spans [0, Lx] x [0, Ly] x [0, Lz].
 Cameras follow OpenCV (x right, y down, z forward); poses are camera-to-world.
@@ -14,41 +15,17 @@ from __future__ import annotations
 
 import functools
 import math
-from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
 from srcloc.data.frame import Frame, check_intrinsics, check_rigid
-from srcloc.data.textures import TEXEL_M, surface_texture
+from srcloc.data.room import MIP_LEVELS, Box, Face, box_face, boxes_overlap, build_atlas, random_box
+from srcloc.data.textures import TEXEL_M
 from srcloc.errors import InputError
 
 DEMO_FRAMES = 20  # mapping frames of `srcloc demo` (the paper's typical few-shot count)
 DEFAULT_K = np.array([[525.0, 0.0, 320.0], [0.0, 525.0, 240.0], [0.0, 0.0, 1.0]])
-_PAD = 8  # texels of replicated border around each face in the atlas (bilinear/mip bleed)
-_MIP_LEVELS = 4
-_ATLAS_WIDTH = 4096
-
-
-@dataclass
-class _Face:
-    """A textured rectangle: origin + s axis_s + t axis_t, 0 <= s <= size_s, 0 <= t <= size_t."""
-
-    origin: np.ndarray
-    axis_s: np.ndarray
-    axis_t: np.ndarray
-    normal: np.ndarray  # pointing to the visible side
-    size_s: float
-    size_t: float
-    atlas_xy: tuple[int, int] = (0, 0)  # top-left texel of the face (inside its padding)
-
-
-@dataclass
-class _Box:
-    centre: np.ndarray  # (3,) world
-    half: np.ndarray  # (3,) half extents in the box frame
-    R: np.ndarray  # (3, 3) box-to-world rotation (yaw about z)
-    faces: list[int]  # indices of its faces, ordered by (axis, sign): -x, +x, -y, +y, -z, +z
 
 
 class SyntheticScene:
@@ -58,7 +35,7 @@ class SyntheticScene:
         self.seed = int(seed)
         rng = np.random.default_rng([self.seed, 0x5CE4E])
         self.room = np.array([rng.uniform(6.5, 7.5), rng.uniform(5.5, 6.5), rng.uniform(2.6, 3.0)])
-        self.faces: list[_Face] = []
+        self.faces: list[Face] = []
         self._room_faces: dict[tuple[int, int], int] = {}
         Lx, Ly, Lz = self.room
         # Room faces seen from inside, indexed by (axis, side): side 0 = the min plane.
@@ -66,24 +43,24 @@ class SyntheticScene:
             for side in range(2):
                 self._room_faces[(axis, side)] = len(self.faces)
                 self.faces.append(
-                    _box_face(self.room / 2, self.room / 2, np.eye(3), axis, side, inward=True)
+                    box_face(self.room / 2, self.room / 2, np.eye(3), axis, side, inward=True)
                 )
-        self.boxes: list[_Box] = []
+        self.boxes: list[Box] = []
         for _ in range(30):
             if len(self.boxes) >= 7:
                 break
-            box = _random_box(rng, self.room)
-            if all(not _boxes_overlap(box, other) for other in self.boxes):
+            box = random_box(rng, self.room)
+            if all(not boxes_overlap(box, other) for other in self.boxes):
                 box.faces = []
                 for axis in range(3):
                     for side in range(2):
                         box.faces.append(len(self.faces))
                         self.faces.append(
-                            _box_face(box.centre, box.half, box.R, axis, side, inward=False)
+                            box_face(box.centre, box.half, box.R, axis, side, inward=False)
                         )
                 self.boxes.append(box)
         self.light_w = np.array([Lx * 0.5, Ly * 0.5, Lz - 0.2])
-        self._atlas = _build_atlas(self.faces, rng)
+        self._atlas = build_atlas(self.faces, rng)
         self._origin = np.array([f.origin for f in self.faces])
         self._axis_s = np.array([f.axis_s for f in self.faces])
         self._axis_t = np.array([f.axis_t for f in self.faces])
@@ -144,7 +121,7 @@ class SyntheticScene:
         lut = np.array([[self._room_faces[(a, s)] for s in range(2)] for a in range(3)])
         return t, lut[axis, side]
 
-    def _cast_box(self, o, d, d_norm, box: _Box):
+    def _cast_box(self, o, d, d_norm, box: Box):
         """Rays o + t d that hit one box: (their indices, hit depths, face ids)."""
         # Only rays passing within the bounding sphere can hit: test those (a few %).
         rel = box.centre - o
@@ -185,12 +162,12 @@ class SyntheticScene:
         # Texels per pixel along the surface: picks the mip level (trilinear filtering).
         f_px = math.sqrt(K[0, 0] * K[1, 1])
         footprint = dist / (f_px * np.maximum(cos_view, 0.2) * TEXEL_M)
-        level = np.clip(np.log2(np.maximum(footprint, 1e-6)), 0, _MIP_LEVELS - 1)
+        level = np.clip(np.log2(np.maximum(footprint, 1e-6)), 0, MIP_LEVELS - 1)
         lo = np.floor(level).astype(np.int64)
         frac = (level - lo).astype(np.float32)
-        hi = np.minimum(lo + 1, _MIP_LEVELS - 1)
+        hi = np.minimum(lo + 1, MIP_LEVELS - 1)
         albedo = np.zeros((len(t), 3), dtype=np.float32)
-        for lev in range(_MIP_LEVELS):
+        for lev in range(MIP_LEVELS):
             sel = np.flatnonzero((lo == lev) | (hi == lev))
             if len(sel) == 0:
                 continue
@@ -369,80 +346,3 @@ def _rays(K_bytes: bytes, H: int, W: int) -> np.ndarray:
 def _fold(x: np.ndarray, width: int = 1024) -> np.ndarray:
     pad = (-len(x)) % width
     return np.concatenate([x, np.zeros(pad, dtype=x.dtype)]).reshape(-1, width)
-
-
-# --- scene construction ----------------------------------------------------------------------
-
-
-def _box_face(centre, half, R, axis, side, *, inward: bool) -> _Face:
-    """Face (axis, side) of a box; normal inward (room) or outward (box)."""
-    # Walls: s horizontal, t vertical; floor/ceiling: s along x, t along y.
-    b_ax = 1 if axis == 0 else 0
-    c_ax = 2 if axis < 2 else 1
-    sign = 1.0 if side == 1 else -1.0
-    n_local = np.zeros(3)
-    n_local[axis] = -sign if inward else sign
-    corner = -half.copy()
-    corner[axis] = sign * half[axis]
-    es = np.zeros(3)
-    es[b_ax] = 1.0
-    et = np.zeros(3)
-    et[c_ax] = 1.0
-    origin = centre + R @ corner
-    return _Face(origin, R @ es, R @ et, R @ n_local, 2 * half[b_ax], 2 * half[c_ax])
-
-
-def _random_box(rng, room) -> _Box:
-    Lx, Ly, Lz = room
-    half = np.array([rng.uniform(0.2, 0.6), rng.uniform(0.15, 0.45), rng.uniform(0.2, 0.75)])
-    wall = rng.integers(4)
-    gap = rng.uniform(0.05, 0.5)
-    yaw = rng.uniform(-0.4, 0.4)
-    if wall < 2:  # against the x = 0 or x = Lx wall
-        x = gap + half[1] + 0.1 if wall == 0 else Lx - gap - half[1] - 0.1
-        y = rng.uniform(0.9, Ly - 0.9)
-        yaw += np.pi / 2
-    else:
-        y = gap + half[1] + 0.1 if wall == 2 else Ly - gap - half[1] - 0.1
-        x = rng.uniform(0.9, Lx - 0.9)
-    c, s = math.cos(yaw), math.sin(yaw)
-    R = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-    return _Box(np.array([x, y, half[2]]), half, R, [])
-
-
-def _boxes_overlap(a: _Box, b: _Box) -> bool:
-    ra = float(np.linalg.norm(a.half[:2]))
-    rb = float(np.linalg.norm(b.half[:2]))
-    return float(np.linalg.norm(a.centre[:2] - b.centre[:2])) < ra + rb + 0.1
-
-
-def _build_atlas(faces: list[_Face], rng) -> list[np.ndarray]:
-    """Pack every face's texture into one atlas (shelf packing) and its mip pyramid."""
-    dims = [
-        (int(math.ceil(f.size_t / TEXEL_M)) + 1, int(math.ceil(f.size_s / TEXEL_M)) + 1)
-        for f in faces
-    ]
-    order = sorted(range(len(faces)), key=lambda i: -dims[i][0])
-    x = y = shelf_h = 0
-    placed = {}
-    for i in order:
-        h, w = dims[i][0] + 2 * _PAD, dims[i][1] + 2 * _PAD
-        if x + w > _ATLAS_WIDTH:
-            x, y, shelf_h = 0, y + shelf_h, 0
-        placed[i] = (x, y)
-        x += w
-        shelf_h = max(shelf_h, h)
-    height = y + shelf_h
-    height += (-height) % (1 << _MIP_LEVELS)
-    atlas = np.zeros((height, _ATLAS_WIDTH, 3), dtype=np.uint8)
-    for i in range(len(faces)):  # generation order fixed by face index: seed-deterministic
-        h, w = dims[i]
-        tex = surface_texture(rng, h, w)
-        tex = cv2.copyMakeBorder(tex, _PAD, _PAD, _PAD, _PAD, cv2.BORDER_REPLICATE)
-        px, py = placed[i]
-        atlas[py : py + h + 2 * _PAD, px : px + w + 2 * _PAD] = tex
-        faces[i].atlas_xy = (px + _PAD, py + _PAD)
-    levels = [atlas]
-    for _ in range(_MIP_LEVELS - 1):
-        levels.append(cv2.pyrDown(levels[-1]))
-    return levels
