@@ -11,7 +11,10 @@ the ratio to scikit-learn's ``KMeans`` at the same thread count.
 
 from __future__ import annotations
 
-from common import fused_sun3d  # first: it sets OMP_WAIT_POLICY before an OpenMP runtime loads
+from common import (
+    SUN3D,
+    fused_sun3d,
+)  # first: it sets OMP_WAIT_POLICY before an OpenMP runtime loads
 
 # isort: split
 import argparse
@@ -99,7 +102,9 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="skip MiniBatchKMeans")
     args = ap.parse_args()
 
-    cloud = fused_sun3d(n_frames=args.frames, voxel_m=0.01, stride_px=2)
+    cloud = fused_sun3d(
+        SUN3D / "fragment-1-rgbd-frames", n_frames=args.frames, voxel_m=0.01, stride_px=2
+    )
     rng = np.random.default_rng(0)
     points = cloud[np.sort(rng.choice(len(cloud), min(args.points, len(cloud)), replace=False))]
     branching = tuple(args.branching)
