@@ -16,9 +16,11 @@ TESTS = Path(__file__).resolve().parents[1] / "tests"
 # The real SUN3D sample kept in the repository (docs/design.md §4).
 SUN3D = TESTS / "data" / "sun3d-office"
 
-# The point clouds of tests/test_partition.py, which benches/peers_partition.py measures too.
+# What the benches share with the tests (tests/ helper modules, imported from here): the
+# point clouds of peers_partition.py and the native example of native_localize.py.
 sys.path.insert(0, str(TESTS))
-from _point_clouds import fused_sun3d  # noqa: E402, F401  (imported from here by the benches)
+from _native_example import localize_images  # noqa: E402, F401
+from _point_clouds import fused_sun3d  # noqa: E402, F401
 
 
 def timed(fn, *args, **kwargs):

@@ -16,9 +16,11 @@ the first query first. Needs the `native` extra and cargo.
 
 from __future__ import annotations
 
+from common import localize_images  # first: it sets OMP_WAIT_POLICY before torch loads
+
+# isort: split
 import argparse
 import json
-import os
 import subprocess
 import sys
 import tempfile
@@ -31,36 +33,10 @@ STAGES = ("extractor", "classifier", "ransac", "match", "total")
 WARMUP = 2
 
 
-def _native_binary() -> Path:
-    subprocess.run(
-        [
-            "cargo",
-            "build",
-            "--release",
-            "-q",
-            "-p",
-            "srcloc_native",
-            "--example",
-            "localize_images",
-        ],
-        cwd=ROOT,
-        check=True,
-    )
-    meta = subprocess.run(
-        ["cargo", "metadata", "--format-version", "1", "--no-deps"],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        check=True,
-    )
-    return Path(json.loads(meta.stdout)["target_directory"]) / "release/examples/localize_images"
-
-
 def main() -> None:
-    import srcloc  # noqa: F401  (sets OMP_WAIT_POLICY before torch loads)
     from srcloc.data import read_frames
     from srcloc.evaluation import pose_errors_cm_deg
-    from srcloc.export import export_model, onnxruntime_library, write_query_files
+    from srcloc.export import export_model, write_query_files
     from srcloc.localize import LocalizeConfig
     from srcloc.mapping import MapConfig, map_scene
     from srcloc.scene_model import SceneModel
@@ -85,8 +61,7 @@ def main() -> None:
     ppms = write_query_files(queries, tmp / "queries")
     if any(not np.array_equal(f.K, queries[0].K) for f in queries):
         sys.exit("the queries do not share one K")
-    binary = _native_binary()
-    env = {**os.environ, "ORT_DYLIB_PATH": str(onnxruntime_library())}
+    binary, env = localize_images()
 
     export_mb = sum(e["bytes"] for e in manifest["files"].values()) / 1e6
     print(f"model file {model_path.stat().st_size / 1e6:.1f} MB; export {export_mb:.1f} MB")

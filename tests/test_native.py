@@ -11,7 +11,6 @@ The export's classifier is float32, so the Python path it must equal is
 from __future__ import annotations
 
 import json
-import os
 import re
 import shutil
 import subprocess
@@ -23,13 +22,13 @@ import numpy as np
 import pytest
 
 import srcloc  # noqa: F401  (sets OMP_WAIT_POLICY before torch loads)
+from _native_example import localize_images
 from srcloc.confidence import SPREAD_BLOCKS
 from srcloc.errors import ModelFileError
 from srcloc.evaluation import pose_errors_cm_deg
 from srcloc.export import (
     EXPORT_FORMAT_VERSION,
     export_model,
-    onnxruntime_library,
     read_export,
     write_query_files,
 )
@@ -40,17 +39,6 @@ ROOT = Path(__file__).resolve().parent.parent
 PARITY_CM, PARITY_DEG = 0.1, 0.05
 
 
-def _cargo_target() -> Path:
-    meta = subprocess.run(
-        ["cargo", "metadata", "--format-version", "1", "--no-deps"],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        check=True,
-    )
-    return Path(json.loads(meta.stdout)["target_directory"])
-
-
 @pytest.fixture(scope="module")
 def native(sun3d_mapped, tmp_path_factory):
     """(frames, model, export folder, query folder, localize_images binary, its env)."""
@@ -59,22 +47,7 @@ def native(sun3d_mapped, tmp_path_factory):
     export_model(model, tmp / "scene.srcnative")
     queries = [f for i, f in enumerate(frames) if i % 5]
     write_query_files(queries, tmp / "queries")
-    subprocess.run(
-        [
-            "cargo",
-            "build",
-            "--release",
-            "-q",
-            "-p",
-            "srcloc_native",
-            "--example",
-            "localize_images",
-        ],
-        cwd=ROOT,
-        check=True,
-    )
-    binary = _cargo_target() / "release" / "examples" / "localize_images"
-    env = {**os.environ, "ORT_DYLIB_PATH": str(onnxruntime_library())}
+    binary, env = localize_images()
     return frames, model, tmp / "scene.srcnative", tmp / "queries", binary, env
 
 
