@@ -69,6 +69,13 @@ class Estimate:
         )
 
 
+def _options(arguments: dict[str, Any]) -> dict[str, Any]:
+    """The RANSAC options among a function's arguments (its ``locals()`` before any other
+    name is bound): those that :data:`RANSAC_DEFAULTS` names, which the Rust core reads by
+    name."""
+    return {name: value for name, value in arguments.items() if name in RANSAC_DEFAULTS}
+
+
 def ransac(
     pixels_N2: npt.ArrayLike,
     candidates_NQ3: npt.ArrayLike,
@@ -98,17 +105,7 @@ def ransac(
     ``num_threads`` (None: all cores). The GIL is released. The defaults are
     :data:`RANSAC_DEFAULTS`; bad options raise :class:`srcloc.InputError` naming them.
     """
-    options = dict(
-        hypotheses=hypotheses,
-        threshold_px=threshold_px,
-        refine_iters=refine_iters,
-        seed=seed,
-        num_threads=num_threads,
-        soft_px=soft_px,
-        max_sample_tries=max_sample_tries,
-        local_optimization=local_optimization,
-        cauchy_px=cauchy_px,
-    )
+    options = _options(locals())
     return Estimate._from_core(_core.pnp_ransac(pixels_N2, candidates_NQ3, K_33, options))
 
 
@@ -128,13 +125,7 @@ def refine(
 
     ``Estimate.cam_from_world`` is None when fewer than 4 pixels are inliers of it.
     """
-    options = dict(
-        threshold_px=threshold_px,
-        refine_iters=refine_iters,
-        soft_px=soft_px,
-        num_threads=num_threads,
-        cauchy_px=cauchy_px,
-    )
+    options = _options(locals())
     return Estimate._from_core(
         _core.pnp_refine(pixels_N2, candidates_NQ3, K_33, cam_from_world, options)
     )
