@@ -185,25 +185,14 @@ def test_projected_cells_names_a_bad_argument():
         torch.ones(2, 4), np.zeros((2, 3), np.float32) + [0, 0, 1], np.array([0, 2])
     )
     K = np.array([[100.0, 0, 16], [0, 100.0, 16], [0, 0, 1]])
-    with pytest.raises(InputError, match="^points_M3: must have 2 rows"):
-        _core.match_projected(
-            np.ones((4, 4, 4), np.float32),
-            np.ones((2, 4), np.float32),
-            np.zeros((3, 3)),
-            K,
-            np.eye(4),
-            8.0,
-            1,
-        )
-    with pytest.raises(InputError, match="^query_HWC: must have 4 channels"):
-        _core.match_projected(
-            np.ones((4, 4, 3), np.float32),
-            np.ones((2, 4), np.float32),
-            np.zeros((2, 3)),
-            K,
-            np.eye(4),
-            8.0,
-            1,
-        )
+    # query_HWC, bank_MC, points_M3 that agree, then one of them wrong at a time.
+    good = [np.ones((4, 4, 4), np.float32), np.ones((2, 4), np.float32), np.zeros((2, 3))]
+    for position, bad, message in (
+        (2, np.zeros((3, 3)), "^points_M3: must have 2 rows"),
+        (0, np.ones((4, 4, 3), np.float32), "^query_HWC: must have 4 channels"),
+    ):
+        arrays = [bad if i == position else a for i, a in enumerate(good)]
+        with pytest.raises(InputError, match=message):
+            _core.match_projected(*arrays, K, np.eye(4), 8.0, 1)
     with pytest.raises(InputError, match="^cam_from_world"):
         bank.projected_cells(torch.ones(4, 4, 4), K, np.eye(3), 1)
