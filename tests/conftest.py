@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
 from pathlib import Path
 
 import cv2
@@ -92,3 +94,26 @@ def write_frames_folder(folder: Path, frames, *, ext: str = "png", intrinsics: b
 def depth_to_png(depth_m: np.ndarray) -> np.ndarray:
     """Metres to uint16 millimetres (0 stays 0 = invalid)."""
     return np.clip(np.rint(depth_m * 1000.0), 0, 65535).astype(np.uint16)
+
+
+def run_cli(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
+    """``python -m srcloc.cli ARGS`` in a new process, its stdout and stderr kept as text."""
+    return subprocess.run(
+        [sys.executable, "-m", "srcloc.cli", *args],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
+
+
+def assert_localizes(
+    report, n_queries: int, median_t_cm: float, median_r_deg: float, recall_5cm_5deg: float
+) -> None:
+    """An :class:`srcloc.evaluation.Report` of ``n_queries`` queries with a pose for every
+    one, medians under ``median_t_cm`` / ``median_r_deg`` and at least ``recall_5cm_5deg``
+    of them within 5 cm / 5°."""
+    assert len(report.rows) == n_queries
+    assert report.failures == 0
+    assert report.median_t_cm < median_t_cm
+    assert report.median_r_deg < median_r_deg
+    assert report.recall(5, 5) >= recall_5cm_5deg

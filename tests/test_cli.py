@@ -1,23 +1,12 @@
 """CLI smoke tests through subprocess: bad arguments and corrupt inputs give one-line errors."""
 
 import subprocess
-import sys
 
 import pytest
 
-from conftest import SUN3D_FRAGMENT1
+from conftest import SUN3D_FRAGMENT1, run_cli
 
 SUN3D = str(SUN3D_FRAGMENT1)
-
-
-def _cli(*args: str, cwd=None) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [sys.executable, "-m", "srcloc.cli", *args],
-        capture_output=True,
-        text=True,
-        timeout=300,
-        cwd=cwd,
-    )
 
 
 def _one_line_error(result: subprocess.CompletedProcess, code: int, *fragments: str) -> None:
@@ -29,29 +18,29 @@ def _one_line_error(result: subprocess.CompletedProcess, code: int, *fragments: 
 
 
 def test_unknown_dataset_kind(tmp_path):
-    result = _cli("map", "nonsense:foo", "-o", str(tmp_path / "m.srcloc"))
+    result = run_cli("map", "nonsense:foo", "-o", str(tmp_path / "m.srcloc"))
     _one_line_error(result, 1, "dataset spec 'nonsense:foo'", "frames:DIR")
     assert not (tmp_path / "m.srcloc").exists()
 
 
 def test_missing_frames_folder(tmp_path):
-    result = _cli("map", f"frames:{tmp_path / 'nowhere'}", "-o", str(tmp_path / "m.srcloc"))
+    result = run_cli("map", f"frames:{tmp_path / 'nowhere'}", "-o", str(tmp_path / "m.srcloc"))
     _one_line_error(result, 1, "nowhere", "not a folder")
 
 
 def test_missing_and_corrupt_model_files(tmp_path):
     _one_line_error(
-        _cli("eval", str(tmp_path / "none.srcloc"), "synthetic"), 1, "no such model file"
+        run_cli("eval", str(tmp_path / "none.srcloc"), "synthetic"), 1, "no such model file"
     )
     corrupt = tmp_path / "corrupt.srcloc"
     corrupt.write_bytes(b"PK\x03\x04 this is not a model")
-    _one_line_error(_cli("eval", str(corrupt), "synthetic"), 1, str(corrupt))
+    _one_line_error(run_cli("eval", str(corrupt), "synthetic"), 1, str(corrupt))
 
 
 def test_localize_checks_images_before_loading_the_model(tmp_path):
     k_file = tmp_path / "K.txt"
     k_file.write_text("525 0 320\n0 525 240\n0 0 1\n")
-    result = _cli(
+    result = run_cli(
         "localize",
         str(tmp_path / "none.srcloc"),
         str(tmp_path / "missing.png"),
@@ -62,39 +51,39 @@ def test_localize_checks_images_before_loading_the_model(tmp_path):
 
 
 def test_bad_thread_count(tmp_path):
-    result = _cli("map", f"frames:{SUN3D}", "--threads", "0", "-o", str(tmp_path / "m.srcloc"))
+    result = run_cli("map", f"frames:{SUN3D}", "--threads", "0", "-o", str(tmp_path / "m.srcloc"))
     _one_line_error(result, 1, "--threads")
 
 
 @pytest.mark.parametrize("args", [["map"], ["localize", "m.srcloc"], ["eval"]])
 def test_missing_arguments_are_usage_errors(args):
-    result = _cli(*args)
+    result = run_cli(*args)
     assert result.returncode == 2
     assert "usage: srcloc" in result.stderr
 
 
 def test_localize_requires_intrinsics(tmp_path):
-    result = _cli("localize", "m.srcloc", "q.png")
+    result = run_cli("localize", "m.srcloc", "q.png")
     assert result.returncode == 2
     assert "--intrinsics" in result.stderr
 
 
 def test_bench_rejects_a_bad_thread_count():
-    _one_line_error(_cli("bench", "--threads", "0"), 1, "--threads")
+    _one_line_error(run_cli("bench", "--threads", "0"), 1, "--threads")
 
 
 def test_bench_mapping_rejects_too_few_frames():
-    _one_line_error(_cli("bench", "mapping", "--frames", "1"), 1, "--frames")
+    _one_line_error(run_cli("bench", "mapping", "--frames", "1"), 1, "--frames")
 
 
 def test_bench_mapping_with_a_missing_folder(tmp_path):
     # The folder is read before any mapping starts, so this fails at once.
-    result = _cli("bench", "mapping", "--data", str(tmp_path / "nowhere"), "--frames", "2")
+    result = run_cli("bench", "mapping", "--data", str(tmp_path / "nowhere"), "--frames", "2")
     _one_line_error(result, 1, "nowhere", "not a folder")
 
 
 def test_demo_with_a_missing_folder(tmp_path):
-    result = _cli("demo", "--data", str(tmp_path / "nowhere"), "-o", str(tmp_path / "out"))
+    result = run_cli("demo", "--data", str(tmp_path / "nowhere"), "-o", str(tmp_path / "out"))
     _one_line_error(result, 1, "nowhere", "not a folder")
 
 
@@ -104,7 +93,7 @@ def test_extractor_study_ranks_the_shipped_weights_above_random_ones():
     than with random weights (measured values: docs/measurements.md, "Extractor")."""
     import json
 
-    result = _cli("--json", "extractor-study", SUN3D, "--gaps", "10", "--pairs", "2")
+    result = run_cli("--json", "extractor-study", SUN3D, "--gaps", "10", "--pairs", "2")
     assert result.returncode == 0, result.stderr
     rows = {r["extractor"]: r for r in json.loads(result.stdout)["rows"]}
     trained, random = rows["aliked-n16"], rows["aliked-n16-random"]
@@ -114,12 +103,12 @@ def test_extractor_study_ranks_the_shipped_weights_above_random_ones():
 
 
 def test_extractor_study_with_too_large_a_gap():
-    _one_line_error(_cli("extractor-study", SUN3D, "--gaps", "99"), 1, "gaps", "99 apart")
+    _one_line_error(run_cli("extractor-study", SUN3D, "--gaps", "99"), 1, "gaps", "99 apart")
 
 
 def test_bench_viewpoints_and_temporal_say_which_data_they_take(tmp_path):
-    _one_line_error(_cli("bench", "viewpoints", "--data", SUN3D), 1, "--data", "--seeds")
-    _one_line_error(_cli("bench", "temporal"), 1, "--data", "frames")
-    result = _cli("bench", "temporal", "--data", str(tmp_path / "nowhere"))
+    _one_line_error(run_cli("bench", "viewpoints", "--data", SUN3D), 1, "--data", "--seeds")
+    _one_line_error(run_cli("bench", "temporal"), 1, "--data", "frames")
+    result = run_cli("bench", "temporal", "--data", str(tmp_path / "nowhere"))
     _one_line_error(result, 1, "nowhere", "not a folder")
-    _one_line_error(_cli("bench", "viewpoints", "--queries", "0"), 1, "--queries")
+    _one_line_error(run_cli("bench", "viewpoints", "--queries", "0"), 1, "--queries")

@@ -7,14 +7,12 @@ a wrong leaf per pixel gives no consistent pose at all.
 """
 
 import json
-import subprocess
-import sys
 
 import numpy as np
 import pytest
 
 import srcloc  # noqa: F401  (sets OMP_WAIT_POLICY before torch loads)
-from conftest import SUN3D
+from conftest import SUN3D, assert_localizes, run_cli
 from srcloc.evaluation import evaluate, pose_errors_cm_deg
 from srcloc.localize import LocalizeConfig
 from srcloc.scene_model import SceneModel
@@ -33,11 +31,7 @@ def mapped(sun3d_mapped, tmp_path_factory):
 def test_localizes_the_other_forty_frames(mapped):
     frames, model, _ = mapped
     report = evaluate(model, frames, LocalizeConfig(num_threads=2), progress=False)
-    assert len(report.rows) == 40
-    assert report.failures == 0
-    assert report.median_t_cm < 2.0
-    assert report.median_r_deg < 0.75
-    assert report.recall(5, 5) >= 0.95
+    assert_localizes(report, 40, median_t_cm=2.0, median_r_deg=0.75, recall_5cm_5deg=0.95)
     # The descriptor matches are what brings the median under the leaf-limited RANSAC's.
     # Every RANSAC pose is kept (its confidence, without match evidence, would reject it)
     # and no projected match refines it.
@@ -65,22 +59,15 @@ def test_the_bf16_classifier_localizes_as_the_float32_one(mapped):
 
 def test_cli_eval_matches_the_library(mapped, tmp_path):
     frames, model, path = mapped
-    result = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "srcloc.cli",
-            "--json",
-            "eval",
-            str(path),
-            f"frames:{FRAGMENT}",
-            "--threads",
-            "2",
-            "-o",
-            str(tmp_path / "out"),
-        ],
-        capture_output=True,
-        text=True,
+    result = run_cli(
+        "--json",
+        "eval",
+        str(path),
+        f"frames:{FRAGMENT}",
+        "--threads",
+        "2",
+        "-o",
+        str(tmp_path / "out"),
         timeout=600,
     )
     assert result.returncode == 0, result.stderr
@@ -102,20 +89,13 @@ def test_cli_eval_matches_the_library(mapped, tmp_path):
 def test_cli_localize_one_image(mapped, tmp_path):
     frames, _, path = mapped
     query = frames[12]  # not a mapping frame (every 5th)
-    result = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "srcloc.cli",
-            "--json",
-            "localize",
-            str(path),
-            str(FRAGMENT / f"{query.name}.color.webp"),
-            "--intrinsics",
-            str(SUN3D / "camera-intrinsics.txt"),
-        ],
-        capture_output=True,
-        text=True,
+    result = run_cli(
+        "--json",
+        "localize",
+        str(path),
+        str(FRAGMENT / f"{query.name}.color.webp"),
+        "--intrinsics",
+        str(SUN3D / "camera-intrinsics.txt"),
         timeout=600,
     )
     assert result.returncode == 0, result.stderr

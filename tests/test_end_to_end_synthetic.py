@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 import srcloc  # noqa: F401  (sets OMP_WAIT_POLICY before torch loads)
+from conftest import assert_localizes
 from srcloc.errors import InputError
 from srcloc.evaluation import evaluate, pose_errors_cm_deg
 from srcloc.localize import LocalizeConfig
@@ -17,11 +18,7 @@ from srcloc.localize import LocalizeConfig
 def test_synthetic_room_meets_the_demo_targets(synthetic_mapped):
     _, queries, model = synthetic_mapped
     report = evaluate(model, queries, LocalizeConfig(num_threads=2), progress=False)
-    assert len(report.rows) == 20
-    assert report.failures == 0
-    assert report.median_t_cm < 1.5
-    assert report.median_r_deg < 0.5
-    assert report.recall(5, 5) >= 0.95
+    assert_localizes(report, 20, median_t_cm=1.5, median_r_deg=0.5, recall_5cm_5deg=0.95)
     assert report.recall(2, 2) >= 0.8
     truth = {q.name: q.cam_to_world for q in queries}
     for row in report.rows:  # the estimate is kept beside its errors (srcloc bench reads it)

@@ -1,13 +1,11 @@
 """The skeleton: the _core round trip, the error hierarchy and its Rust mapping, the CLI."""
 
-import subprocess
-import sys
-
 import cv2
 import numpy as np
 import pytest
 
 import srcloc
+from conftest import run_cli
 from srcloc import _core
 
 K_33 = np.array([[525.0, 0.0, 320.0], [0.0, 525.0, 240.0], [0.0, 0.0, 1.0]])
@@ -124,23 +122,17 @@ def test_no_test_only_entry_point_ships():
     assert not hasattr(_core, "raise_core_error")
 
 
-def _cli(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [sys.executable, "-m", "srcloc.cli", *args], capture_output=True, text=True, timeout=120
-    )
-
-
 def test_cli_version_and_help_list_the_subcommands():
-    version = _cli("--version")
+    version = run_cli("--version", timeout=120)
     assert version.returncode == 0
     assert version.stdout.strip() == f"srcloc {srcloc.__version__}"
-    help_text = _cli("--help")
+    help_text = run_cli("--help", timeout=120)
     assert help_text.returncode == 0
     for name in ("map", "localize", "eval", "pretrain", "demo", "bench"):
         assert name in help_text.stdout
 
 
 def test_cli_unknown_subcommand_is_a_usage_error():
-    result = _cli("frobnicate")
+    result = run_cli("frobnicate", timeout=120)
     assert result.returncode == 2
     assert "invalid choice" in result.stderr
