@@ -69,7 +69,8 @@ pub fn p3p(bearings: &[Vector3<f64>; 3], points: &[Vector3<f64>; 3]) -> P3pSolut
 
 /// [`p3p`] with the Gauss–Newton polish of the depths optional: RANSAC hypotheses only
 /// need pixel accuracy, which the closed form already has, and are refined later anyway.
-/// Always inlined so that callers compiled for AVX2 get it compiled for AVX2 too.
+/// Always inlined so that callers compiled for AVX2 get it compiled for AVX2 too (and so
+/// are its helpers).
 #[inline(always)]
 pub fn p3p_with(
     bearings: &[Vector3<f64>; 3],
@@ -77,7 +78,62 @@ pub fn p3p_with(
     polish: bool,
 ) -> P3pSolutions {
     let mut out = P3pSolutions::empty();
+    let Some((world_basis_inv, [a12, a13, a23])) = world_frame(points) else {
+        return out;
+    };
     let [y1, y2, y3] = bearings;
+    let q = Quadrics {
+        a12,
+        a13,
+        a23,
+        b12: y1.dot(y2),
+        b13: y1.dot(y3),
+        b23: y2.dot(y3),
+    };
+    let Some(lines) = line_pair(&q) else {
+        return out;
+    };
+    for u in lines {
+        let line = Line::solved(&u);
+        let [qa, qb, qc] = line.quadratic(&q);
+        for tau in quadratic_roots(qa, qb, qc).into_iter().flatten() {
+            if tau <= 0.0 {
+                continue;
+            }
+            let (l1, l2, l3) = line.depths(tau, &q);
+            if !(l1 > 0.0 && l2 > 0.0 && l3 > 0.0) {
+                continue;
+            }
+            let depths = if polish {
+                refine_depths([l1, l2, l3], [q.a12, q.a13, q.a23], [q.b12, q.b13, q.b23])
+            } else {
+                (l1, l2, l3)
+            };
+            if let Some(pose) = pose_from_depths(bearings, &points[0], &world_basis_inv, depths) {
+                out.push(pose);
+            }
+        }
+    }
+    out
+}
+
+/// The coefficients of the three distance quadrics |λ_i y_i − λ_j y_j|² = a_ij: the
+/// squared world distances a_ij = |x_i − x_j|² and the bearing cosines b_ij = y_i · y_j.
+#[derive(Debug, Clone, Copy)]
+struct Quadrics {
+    a12: f64,
+    a13: f64,
+    a23: f64,
+    b12: f64,
+    b13: f64,
+    b23: f64,
+}
+
+/// The inverse of the world basis [x1 − x2, x1 − x3, their cross product], which the
+/// rotation maps onto the camera-frame differences, and the squared distances
+/// [a12, a13, a23]; `None` for degenerate points.
+#[inline(always)]
+fn world_frame(points: &[Vector3<f64>; 3]) -> Option<(Matrix3<f64>, [f64; 3])> {
     let [x1, x2, x3] = points;
     let d12 = x1 - x2;
     let d13 = x1 - x3;
@@ -88,15 +144,25 @@ pub fn p3p_with(
     // Collinear or coincident points leave the rotation about their line undetermined;
     // the relative test keeps this scale-free.
     if normal.norm_squared() <= 1e-20 * a12 * a13 || a12 == 0.0 || a13 == 0.0 || a23 == 0.0 {
-        return out;
+        return None;
     }
-    let Some(world_basis_inv) = Matrix3::from_columns(&[d12, d13, normal]).try_inverse() else {
-        return out;
-    };
-    let b12 = y1.dot(y2);
-    let b13 = y1.dot(y3);
-    let b23 = y2.dot(y3);
+    let world_basis_inv = Matrix3::from_columns(&[d12, d13, normal]).try_inverse()?;
+    Some((world_basis_inv, [a12, a13, a23]))
+}
 
+/// The two lines u · λ = 0 of the degenerate conic D1 + γ D2 (γ a real root of its
+/// determinant): the a12- and a13-quadrics of Lambda Twist combined into a line pair;
+/// `None` when the conic has no real lines.
+#[inline(always)]
+fn line_pair(q: &Quadrics) -> Option<[Vector3<f64>; 2]> {
+    let Quadrics {
+        a12,
+        a13,
+        a23,
+        b12,
+        b13,
+        b23,
+    } = *q;
     let d1 = Matrix3::new(
         a23,
         -a23 * b12,
@@ -127,87 +193,112 @@ pub fn p3p_with(
     let c1 = d2.component_mul(&cof1).sum();
     let c0 = d1.column(0).dot(&cof1.column(0));
     if c3.abs() < 1e-300 || !c3.is_finite() {
-        return out;
+        return None;
     }
-    let Some(gamma) = cubic_real_root(c2 / c3, c1 / c3, c0 / c3) else {
-        return out;
-    };
+    let gamma = cubic_real_root(c2 / c3, c1 / c3, c0 / c3)?;
     let d0 = d1 + d2 * gamma;
-    let Some((e1, e2, sigma1, sigma2)) = eigen_known_zero(&d0) else {
-        return out;
-    };
+    let (e1, e2, sigma1, sigma2) = eigen_known_zero(&d0)?;
     let ratio = -sigma2 / sigma1;
     if ratio.is_nan() || ratio < 0.0 {
-        return out;
+        return None;
     }
     let s = ratio.sqrt();
+    // The degenerate conic is the line pair u · λ = 0 with u = e1 − (±s) e2.
+    Some([1.0, -1.0].map(|sign| e1 - e2 * (sign * s)))
+}
 
-    for sign in [1.0, -1.0] {
-        // The degenerate conic is the line pair u · λ = 0 with u = e1 − (±s) e2.
-        let u = e1 - e2 * (sign * s);
-        // Solve the line for whichever depth has the larger coefficient to stay stable.
-        let solve_for_first = u.x.abs() >= u.y.abs();
-        let (w0, w1, qa, qb, qc) = if solve_for_first {
-            // λ1 = w0 λ2 + w1 λ3, then the a23-quadric in τ = λ3 / λ2.
-            let w0 = -u.y / u.x;
-            let w1 = -u.z / u.x;
-            (
-                w0,
-                w1,
-                (a13 - a12) * w1 * w1 + 2.0 * a12 * b13 * w1 - a12,
-                -2.0 * a13 * b12 * w1 + 2.0 * a12 * b13 * w0 - 2.0 * w0 * w1 * (a12 - a13),
-                (a13 - a12) * w0 * w0 - 2.0 * a13 * b12 * w0 + a13,
-            )
+/// A line u · λ = 0 solved for whichever depth has the larger coefficient, to stay stable.
+#[derive(Debug, Clone, Copy)]
+enum Line {
+    /// λ1 = w0 λ2 + w1 λ3.
+    First { w0: f64, w1: f64 },
+    /// λ2 = w0 λ1 + w1 λ3.
+    Second { w0: f64, w1: f64 },
+}
+
+impl Line {
+    #[inline(always)]
+    fn solved(u: &Vector3<f64>) -> Self {
+        if u.x.abs() >= u.y.abs() {
+            Line::First {
+                w0: -u.y / u.x,
+                w1: -u.z / u.x,
+            }
         } else {
-            // λ2 = w0 λ1 + w1 λ3, then the a13-quadric in τ = λ3 / λ1.
-            let w0 = -u.x / u.y;
-            let w1 = -u.z / u.y;
-            (
-                w0,
-                w1,
-                -a13 * w1 * w1 + 2.0 * a13 * b23 * w1 - a13 + a23,
-                2.0 * a13 * b23 * w0 - 2.0 * a23 * b13 - 2.0 * a13 * w0 * w1,
-                -a13 * w0 * w0 + a23,
-            )
-        };
-        for tau in quadratic_roots(qa, qb, qc).into_iter().flatten() {
-            if tau <= 0.0 {
-                continue;
-            }
-            let (l1, l2, l3) = if solve_for_first {
-                let l2 = (a23 / (tau * (tau - 2.0 * b23) + 1.0)).sqrt();
-                let l3 = tau * l2;
-                (w0 * l2 + w1 * l3, l2, l3)
-            } else {
-                let l1 = (a13 / (tau * (tau - 2.0 * b13) + 1.0)).sqrt();
-                let l3 = tau * l1;
-                (l1, w0 * l1 + w1 * l3, l3)
-            };
-            if !(l1 > 0.0 && l2 > 0.0 && l3 > 0.0) {
-                continue;
-            }
-            let (l1, l2, l3) = if polish {
-                refine_depths([l1, l2, l3], [a12, a13, a23], [b12, b13, b23])
-            } else {
-                (l1, l2, l3)
-            };
-            let v1 = y1 * l1 - y2 * l2;
-            let v2 = y1 * l1 - y3 * l3;
-            let rotation = Matrix3::from_columns(&[v1, v2, v1.cross(&v2)]) * world_basis_inv;
-            let translation = y1 * l1 - rotation * x1;
-            if rotation
-                .iter()
-                .chain(translation.iter())
-                .all(|v| v.is_finite())
-            {
-                out.push(P3pPose {
-                    rotation,
-                    translation,
-                });
+            Line::Second {
+                w0: -u.x / u.y,
+                w1: -u.z / u.y,
             }
         }
     }
-    out
+
+    /// [a, b, c] of the quadric left on the line in the depth ratio τ: the a23-quadric in
+    /// τ = λ3 / λ2 for [`Line::First`], the a13-quadric in τ = λ3 / λ1 for [`Line::Second`].
+    #[inline(always)]
+    fn quadratic(&self, q: &Quadrics) -> [f64; 3] {
+        let Quadrics {
+            a12,
+            a13,
+            a23,
+            b12,
+            b13,
+            b23,
+        } = *q;
+        match *self {
+            Line::First { w0, w1 } => [
+                (a13 - a12) * w1 * w1 + 2.0 * a12 * b13 * w1 - a12,
+                -2.0 * a13 * b12 * w1 + 2.0 * a12 * b13 * w0 - 2.0 * w0 * w1 * (a12 - a13),
+                (a13 - a12) * w0 * w0 - 2.0 * a13 * b12 * w0 + a13,
+            ],
+            Line::Second { w0, w1 } => [
+                -a13 * w1 * w1 + 2.0 * a13 * b23 * w1 - a13 + a23,
+                2.0 * a13 * b23 * w0 - 2.0 * a23 * b13 - 2.0 * a13 * w0 * w1,
+                -a13 * w0 * w0 + a23,
+            ],
+        }
+    }
+
+    /// The depths (λ1, λ2, λ3) at the root τ of [`Line::quadratic`]: the quadric fixes the
+    /// scale, the line the remaining depth.
+    #[inline(always)]
+    fn depths(&self, tau: f64, q: &Quadrics) -> (f64, f64, f64) {
+        match *self {
+            Line::First { w0, w1 } => {
+                let l2 = (q.a23 / (tau * (tau - 2.0 * q.b23) + 1.0)).sqrt();
+                let l3 = tau * l2;
+                (w0 * l2 + w1 * l3, l2, l3)
+            }
+            Line::Second { w0, w1 } => {
+                let l1 = (q.a13 / (tau * (tau - 2.0 * q.b13) + 1.0)).sqrt();
+                let l3 = tau * l1;
+                (l1, w0 * l1 + w1 * l3, l3)
+            }
+        }
+    }
+}
+
+/// The pose that puts `x1` at depth λ1 along `y1` and the world basis onto the
+/// camera-frame differences of λ_i y_i; `None` unless every entry is finite.
+#[inline(always)]
+fn pose_from_depths(
+    bearings: &[Vector3<f64>; 3],
+    x1: &Vector3<f64>,
+    world_basis_inv: &Matrix3<f64>,
+    (l1, l2, l3): (f64, f64, f64),
+) -> Option<P3pPose> {
+    let [y1, y2, y3] = bearings;
+    let v1 = y1 * l1 - y2 * l2;
+    let v2 = y1 * l1 - y3 * l3;
+    let rotation = Matrix3::from_columns(&[v1, v2, v1.cross(&v2)]) * world_basis_inv;
+    let translation = y1 * l1 - rotation * x1;
+    rotation
+        .iter()
+        .chain(translation.iter())
+        .all(|v| v.is_finite())
+        .then_some(P3pPose {
+            rotation,
+            translation,
+        })
 }
 
 /// Column i is column (i+1) × column (i+2): the cofactor matrix of a 3×3 matrix.
