@@ -32,10 +32,10 @@ pub fn ransac(
 fn run(corr: &Correspondences, k: &Intrinsics, options: &RansacOptions) -> Estimate {
     let mut stats = Stats::default();
     let start = Instant::now();
-    let bearings = unit_bearings(corr, k);
+    let sampler = Sampler::new(corr, k, options);
     let samples: Vec<(Option<P3pPose>, usize)> = (0..options.hypotheses)
         .into_par_iter()
-        .map(|i| sample_dispatch(corr, k, &bearings, options, i as u64))
+        .map(|i| sampler.sample(i as u64))
         .collect();
     stats.sample_ms = ms_since(start);
     for (h, tries) in &samples {
@@ -92,14 +92,6 @@ fn run(corr: &Correspondences, k: &Intrinsics, options: &RansacOptions) -> Estim
     estimate
 }
 
-/// Each pixel's unit viewing ray in the camera frame.
-fn unit_bearings(corr: &Correspondences, k: &Intrinsics) -> Vec<Vector3<f64>> {
-    corr.pixels()
-        .iter()
-        .map(|&[u, v]| (k.k_inv * Vector3::new(u, v, 1.0)).normalize())
-        .collect()
-}
-
 /// (hypothesis index, score) of the scored hypotheses, best (lowest) first, ties by index.
 fn ranked_by_score(scores: &[Option<f64>]) -> Vec<(usize, f64)> {
     let mut ranked: Vec<(usize, f64)> = scores
@@ -150,112 +142,122 @@ fn score_hypotheses(
     scores
 }
 
-/// [`sample_hypothesis`] compiled for AVX2 where the CPU has it. Rust never contracts to
-/// FMA by itself and the math functions are the same, so both paths give identical bits.
-fn sample_dispatch(
-    corr: &Correspondences,
-    k: &Intrinsics,
-    bearings: &[Vector3<f64>],
-    options: &RansacOptions,
-    index: u64,
-) -> (Option<P3pPose>, usize) {
-    #[cfg(target_arch = "x86_64")]
-    {
-        #[target_feature(enable = "avx2,fma")]
-        fn avx2(
-            corr: &Correspondences,
-            k: &Intrinsics,
-            bearings: &[Vector3<f64>],
-            options: &RansacOptions,
-            index: u64,
-        ) -> (Option<P3pPose>, usize) {
-            sample_hypothesis(corr, k, bearings, options, index)
-        }
-        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
-        {
-            // SAFETY: the CPU supports AVX2 and FMA, checked just above.
-            return unsafe { avx2(corr, k, bearings, options, index) };
-        }
-    }
-    sample_hypothesis(corr, k, bearings, options, index)
+/// What every hypothesis draws its minimal sets from.
+struct Sampler<'a> {
+    corr: &'a Correspondences,
+    k: &'a Intrinsics,
+    /// Each pixel's unit viewing ray in the camera frame.
+    bearings: Vec<Vector3<f64>>,
+    options: &'a RansacOptions,
 }
 
-/// Draws minimal sets for hypothesis `index` until one passes the 4-point check: P3P on a
-/// random candidate of each of three pixels, the fourth pixel within τ through its best
-/// candidate, as the score takes it: checking only a random one of its candidates passes
-/// far fewer sets per P3P solve (docs/measurements-rust.md), and P3P is most of the
-/// sampling time.
-/// Returns the pose (if any) and the number of sets drawn.
-#[inline(always)]
-fn sample_hypothesis(
-    corr: &Correspondences,
-    k: &Intrinsics,
-    bearings: &[Vector3<f64>],
-    options: &RansacOptions,
-    index: u64,
-) -> (Option<P3pPose>, usize) {
-    let mut rng = ChaCha8Rng::seed_from_u64(options.seed);
-    rng.set_stream(index);
-    let n = corr.len();
-    let tau2 = options.threshold_px() * options.threshold_px();
-    for tries in 1..=options.max_sample_tries {
-        let mut pick = [0usize; 4];
-        for j in 0..4 {
-            pick[j] = loop {
-                let c = rng.random_range(0..n);
-                if !pick[..j].contains(&c) {
-                    break c;
-                }
-            };
-        }
-        let points = [0, 1, 2].map(|j| {
-            let cands = corr.candidates(pick[j]);
-            Vector3::from(cands[rng.random_range(0..cands.len())])
-        });
-        let rays = [bearings[pick[0]], bearings[pick[1]], bearings[pick[2]]];
-        let solutions = p3p_with(&rays, &points, false);
-        let [u4, v4] = corr.pixel(pick[3]);
-        let mut best: Option<(f64, usize)> = None;
-        for (s, sol) in solutions.as_slice().iter().enumerate() {
-            let e2_of = |x: &Vector3<f64>, [u, v]: [f64; 2]| {
-                let p_cam = Point3::from(sol.rotation * x + sol.translation);
-                k.project(&p_cam)
-                    .map_or(f64::INFINITY, |uv| (uv.x - u).powi(2) + (uv.y - v).powi(2))
-            };
-            // The fourth pixel first, through the best of its candidates (as the score
-            // takes it): the other three fit by construction, up to rounding.
-            let mut worst = corr.candidates(pick[3]).iter().fold(f64::INFINITY, |m, x| {
-                m.min(e2_of(&Vector3::from(*x), [u4, v4]))
-            });
-            if worst >= tau2 {
-                continue;
-            }
-            for j in 0..3 {
-                worst = worst.max(e2_of(&points[j], corr.pixel(pick[j])));
-                if worst >= tau2 {
-                    break;
-                }
-            }
-            if worst < tau2 && best.is_none_or(|(b, _)| worst < b) {
-                best = Some((worst, s));
-            }
-        }
-        if let Some((_, s)) = best {
-            let sol = solutions.as_slice()[s];
-            // The P3P rotation is orthonormal to rounding; snap it so scores use a rotation.
-            let rotation =
-                *Rotation3::from_matrix_eps(&sol.rotation, 1e-12, 20, Rotation3::identity())
-                    .matrix();
-            return (
-                Some(P3pPose {
-                    rotation,
-                    translation: sol.translation,
-                }),
-                tries,
-            );
+impl<'a> Sampler<'a> {
+    fn new(corr: &'a Correspondences, k: &'a Intrinsics, options: &'a RansacOptions) -> Self {
+        let bearings = corr
+            .pixels()
+            .iter()
+            .map(|&[u, v]| (k.k_inv * Vector3::new(u, v, 1.0)).normalize())
+            .collect();
+        Self {
+            corr,
+            k,
+            bearings,
+            options,
         }
     }
-    (None, options.max_sample_tries)
+
+    /// [`Self::sample_portable`] compiled for AVX2 where the CPU has it. Rust never
+    /// contracts to FMA by itself and the math functions are the same, so both paths give
+    /// identical bits.
+    fn sample(&self, index: u64) -> (Option<P3pPose>, usize) {
+        #[cfg(target_arch = "x86_64")]
+        {
+            #[target_feature(enable = "avx2,fma")]
+            fn avx2(sampler: &Sampler<'_>, index: u64) -> (Option<P3pPose>, usize) {
+                sampler.sample_portable(index)
+            }
+            if std::arch::is_x86_feature_detected!("avx2")
+                && std::arch::is_x86_feature_detected!("fma")
+            {
+                // SAFETY: the CPU supports AVX2 and FMA, checked just above.
+                return unsafe { avx2(self, index) };
+            }
+        }
+        self.sample_portable(index)
+    }
+
+    /// Draws minimal sets for hypothesis `index` until one passes the 4-point check: P3P
+    /// on a random candidate of each of three pixels, the fourth pixel within τ through its
+    /// best candidate, as the score takes it: checking only a random one of its candidates
+    /// passes far fewer sets per P3P solve (docs/measurements-rust.md), and P3P is most of
+    /// the sampling time.
+    /// Returns the pose (if any) and the number of sets drawn.
+    #[inline(always)]
+    fn sample_portable(&self, index: u64) -> (Option<P3pPose>, usize) {
+        let (corr, k, bearings, options) = (self.corr, self.k, &self.bearings, self.options);
+        let mut rng = ChaCha8Rng::seed_from_u64(options.seed);
+        rng.set_stream(index);
+        let n = corr.len();
+        let tau2 = options.threshold_px() * options.threshold_px();
+        for tries in 1..=options.max_sample_tries {
+            let mut pick = [0usize; 4];
+            for j in 0..4 {
+                pick[j] = loop {
+                    let c = rng.random_range(0..n);
+                    if !pick[..j].contains(&c) {
+                        break c;
+                    }
+                };
+            }
+            let points = [0, 1, 2].map(|j| {
+                let cands = corr.candidates(pick[j]);
+                Vector3::from(cands[rng.random_range(0..cands.len())])
+            });
+            let rays = [bearings[pick[0]], bearings[pick[1]], bearings[pick[2]]];
+            let solutions = p3p_with(&rays, &points, false);
+            let [u4, v4] = corr.pixel(pick[3]);
+            let mut best: Option<(f64, usize)> = None;
+            for (s, sol) in solutions.as_slice().iter().enumerate() {
+                let e2_of = |x: &Vector3<f64>, [u, v]: [f64; 2]| {
+                    let p_cam = Point3::from(sol.rotation * x + sol.translation);
+                    k.project(&p_cam)
+                        .map_or(f64::INFINITY, |uv| (uv.x - u).powi(2) + (uv.y - v).powi(2))
+                };
+                // The fourth pixel first, through the best of its candidates (as the score
+                // takes it): the other three fit by construction, up to rounding.
+                let mut worst = corr.candidates(pick[3]).iter().fold(f64::INFINITY, |m, x| {
+                    m.min(e2_of(&Vector3::from(*x), [u4, v4]))
+                });
+                if worst >= tau2 {
+                    continue;
+                }
+                for j in 0..3 {
+                    worst = worst.max(e2_of(&points[j], corr.pixel(pick[j])));
+                    if worst >= tau2 {
+                        break;
+                    }
+                }
+                if worst < tau2 && best.is_none_or(|(b, _)| worst < b) {
+                    best = Some((worst, s));
+                }
+            }
+            if let Some((_, s)) = best {
+                let sol = solutions.as_slice()[s];
+                // The P3P rotation is orthonormal to rounding; snap it so scores use a rotation.
+                let rotation =
+                    *Rotation3::from_matrix_eps(&sol.rotation, 1e-12, 20, Rotation3::identity())
+                        .matrix();
+                return (
+                    Some(P3pPose {
+                        rotation,
+                        translation: sol.translation,
+                    }),
+                    tries,
+                );
+            }
+        }
+        (None, options.max_sample_tries)
+    }
 }
 
 #[cfg(test)]
@@ -279,9 +281,9 @@ mod tests {
         let corr = problem.correspondences().unwrap();
         let k = problem.intrinsics();
         let options = RansacOptions::default();
-        let bearings = unit_bearings(&corr, &k);
+        let sampler = Sampler::new(&corr, &k, &options);
         let samples: Vec<(Option<P3pPose>, usize)> = (0..options.hypotheses)
-            .map(|i| sample_dispatch(&corr, &k, &bearings, &options, i as u64))
+            .map(|i| sampler.sample(i as u64))
             .collect();
         let packed = PackedScene::new(&corr);
         let leaders = |scores: Vec<Option<f64>>| {
