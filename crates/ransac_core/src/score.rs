@@ -97,8 +97,8 @@ impl PackedScene {
         }
     }
 
-    /// The soft outlier count of `x_cam = rotation · x + translation`, or `None` as soon
-    /// as it is certain to exceed `give_up_above` (the score only grows pixel by pixel).
+    /// What the kernels need for the pose `x_cam = rotation · x + translation`: its
+    /// projection in f32 for origin-relative points, τ in pixels and the give-up bound.
     fn kernel_args(
         &self,
         k: &Intrinsics,
@@ -109,17 +109,8 @@ impl PackedScene {
     ) -> KernelArgs<'_> {
         // P = K [R | t + R·origin] acts on origin-relative points.
         let t = translation + rotation * self.origin;
-        let kr = k.k * rotation;
-        let kt = k.k * t;
-        let mut p = [0f32; 12];
-        for r in 0..3 {
-            for c in 0..3 {
-                p[r * 4 + c] = kr[(r, c)] as f32;
-            }
-            p[r * 4 + 3] = kt[r] as f32;
-        }
         KernelArgs {
-            p,
+            p: projection_rows(k, rotation, &t).map(|v| v as f32),
             threshold: threshold_px as f32,
             give_up_above,
             q: self.q,
@@ -139,20 +130,7 @@ impl PackedScene {
         give_up_above: f64,
     ) -> Option<f64> {
         let args = self.kernel_args(k, rotation, translation, threshold_px, give_up_above);
-        #[cfg(target_arch = "x86_64")]
-        {
-            if std::arch::is_x86_feature_detected!("avx512f") {
-                // SAFETY: the CPU supports AVX-512F, checked just above.
-                return unsafe { score_avx512(&args) };
-            }
-            if std::arch::is_x86_feature_detected!("avx2")
-                && std::arch::is_x86_feature_detected!("fma")
-            {
-                // SAFETY: the CPU supports AVX2 and FMA, checked just above.
-                return unsafe { score_avx2(&args) };
-            }
-        }
-        score_kernel(&args)
+        run_widest(Score(&args))
     }
 
     /// [`Self::score`] of `cam_from_world`, complete; infinite when it is not finite.
@@ -179,22 +157,7 @@ impl PackedScene {
         let rotation = *cam_from_world.rotation.to_rotation_matrix().matrix();
         let args = self.kernel_args(k, &rotation, &cam_from_world.translation.vector, 1.0, 0.0);
         let mut out = vec![f32::INFINITY; self.n];
-        #[cfg(target_arch = "x86_64")]
-        {
-            if std::arch::is_x86_feature_detected!("avx512f") {
-                // SAFETY: the CPU supports AVX-512F, checked just above.
-                unsafe { min_errors_avx512(&args, &mut out) };
-                return out;
-            }
-            if std::arch::is_x86_feature_detected!("avx2")
-                && std::arch::is_x86_feature_detected!("fma")
-            {
-                // SAFETY: the CPU supports AVX2 and FMA, checked just above.
-                unsafe { min_errors_avx2(&args, &mut out) };
-                return out;
-            }
-        }
-        min_error_kernel(&args, &mut out);
+        run_widest(MinErrors(&args, &mut out));
         out
     }
 }
@@ -208,16 +171,59 @@ struct KernelArgs<'a> {
     points: &'a [PointBlock],
 }
 
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-fn score_avx512(args: &KernelArgs) -> Option<f64> {
-    score_kernel(args)
+/// A kernel over the packed scene; [`run_widest`] compiles it for each instruction set.
+trait Kernel {
+    type Output;
+    /// Implementations are `#[inline(always)]`, so that each instruction-set wrapper of
+    /// [`run_widest`] gets the kernel compiled for its instruction set.
+    fn run(self) -> Self::Output;
 }
 
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-fn score_avx2(args: &KernelArgs) -> Option<f64> {
-    score_kernel(args)
+/// [`score_kernel`].
+struct Score<'a>(&'a KernelArgs<'a>);
+
+impl Kernel for Score<'_> {
+    type Output = Option<f64>;
+    #[inline(always)]
+    fn run(self) -> Option<f64> {
+        score_kernel(self.0)
+    }
+}
+
+/// [`min_error_kernel`] into the slice, one value per pixel.
+struct MinErrors<'a>(&'a KernelArgs<'a>, &'a mut [f32]);
+
+impl Kernel for MinErrors<'_> {
+    type Output = ();
+    #[inline(always)]
+    fn run(self) {
+        min_error_kernel(self.0, self.1)
+    }
+}
+
+/// Runs `kernel` compiled for AVX-512F, else AVX2 with FMA, where the CPU has it.
+fn run_widest<K: Kernel>(kernel: K) -> K::Output {
+    #[cfg(target_arch = "x86_64")]
+    {
+        #[target_feature(enable = "avx512f")]
+        fn avx512<K: Kernel>(kernel: K) -> K::Output {
+            kernel.run()
+        }
+        #[target_feature(enable = "avx2,fma")]
+        fn avx2<K: Kernel>(kernel: K) -> K::Output {
+            kernel.run()
+        }
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            // SAFETY: the CPU supports AVX-512F, checked just above.
+            return unsafe { avx512(kernel) };
+        }
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+        {
+            // SAFETY: the CPU supports AVX2 and FMA, checked just above.
+            return unsafe { avx2(kernel) };
+        }
+    }
+    kernel.run()
 }
 
 /// Every path runs this same IEEE arithmetic (Rust never contracts to FMA on its own),
@@ -282,18 +288,6 @@ fn min_error_kernel(args: &KernelArgs, out: &mut [f32]) {
     }
 }
 
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-fn min_errors_avx512(args: &KernelArgs, out: &mut [f32]) {
-    min_error_kernel(args, out)
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-fn min_errors_avx2(args: &KernelArgs, out: &mut [f32]) {
-    min_error_kernel(args, out)
-}
-
 #[inline(always)]
 fn lane_sum(acc: &[f32; LANES]) -> f64 {
     acc.iter().map(|&a| a as f64).sum()
@@ -325,6 +319,24 @@ pub(crate) fn exp_clamped(x: f32) -> f32 {
     poly * f32::from_bits(exponent << 23)
 }
 
+/// `K [rotation | translation]`, 3 × 4 row-major.
+fn projection_rows(
+    k: &Intrinsics,
+    rotation: &Matrix3<f64>,
+    translation: &Vector3<f64>,
+) -> [f64; 12] {
+    let kr = k.k * rotation;
+    let kt = k.k * translation;
+    let mut p = [0.0; 12];
+    for row in 0..3 {
+        for col in 0..3 {
+            p[row * 4 + col] = kr[(row, col)];
+        }
+        p[row * 4 + 3] = kt[row];
+    }
+    p
+}
+
 /// `K [R | t]` as a 3×4 row-major matrix: squared reprojection errors in f64 without
 /// per-point quaternion rotations.
 #[derive(Debug, Clone, Copy)]
@@ -336,16 +348,9 @@ impl Projector {
     /// `K [R | t]` of `cam_from_world`.
     pub fn new(k: &Intrinsics, cam_from_world: &Isometry3<f64>) -> Self {
         let r = cam_from_world.rotation.to_rotation_matrix();
-        let kr = k.k * r.matrix();
-        let kt = k.k * cam_from_world.translation.vector;
-        let mut p = [0.0; 12];
-        for row in 0..3 {
-            for col in 0..3 {
-                p[row * 4 + col] = kr[(row, col)];
-            }
-            p[row * 4 + 3] = kt[row];
+        Self {
+            p: projection_rows(k, r.matrix(), &cam_from_world.translation.vector),
         }
-        Self { p }
     }
 
     /// Squared pixel distance of `x_world`'s projection to `pixel`; infinite behind the camera.
