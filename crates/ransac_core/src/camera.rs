@@ -3,6 +3,7 @@
 use nalgebra::{Isometry3, Matrix3, Point3, Vector2};
 
 use crate::RansacError;
+use crate::error::check_finite_rows;
 
 /// Pinhole intrinsics, validated: upper-triangular with positive focal lengths.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -55,15 +56,7 @@ pub fn project_points(
     k: &Intrinsics,
     cam_from_world: &Isometry3<f64>,
 ) -> Result<Vec<[f64; 2]>, RansacError> {
-    if let Some(row) = points_world
-        .iter()
-        .position(|p| p.iter().any(|v| !v.is_finite()))
-    {
-        return Err(RansacError::invalid(
-            "points",
-            format!("row {row} is not finite"),
-        ));
-    }
+    check_finite_rows(points_world, "points")?;
     Ok(points_world
         .iter()
         .map(|p| {
@@ -77,11 +70,8 @@ pub fn project_points(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::test_support::k_525;
     use nalgebra::{Translation3, UnitQuaternion, Vector3};
-
-    fn k_525() -> Matrix3<f64> {
-        Matrix3::new(525.0, 0.0, 320.0, 0.0, 525.0, 240.0, 0.0, 0.0, 1.0)
-    }
 
     #[test]
     fn projects_by_the_pinhole_formula() {

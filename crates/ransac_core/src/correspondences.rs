@@ -1,6 +1,7 @@
 //! One-to-many 2D–3D correspondences: pixels with NaN-padded candidate world points.
 
 use crate::RansacError;
+use crate::error::check_finite_rows;
 
 /// Most candidates one pixel may carry (the paper's q is 10).
 pub const MAX_CANDIDATES: usize = 64;
@@ -45,15 +46,7 @@ impl Correspondences {
                 ),
             ));
         }
-        if let Some(row) = pixels_n2
-            .iter()
-            .position(|p| p.iter().any(|v| !v.is_finite()))
-        {
-            return Err(RansacError::invalid(
-                "pixels",
-                format!("row {row} is not finite"),
-            ));
-        }
+        check_finite_rows(pixels_n2, "pixels")?;
         let mut out = Self {
             n_rows,
             q,

@@ -24,3 +24,17 @@ impl RansacError {
         }
     }
 }
+
+/// `Err` naming `arg` and the first of `rows` with a NaN or infinite value.
+pub(crate) fn check_finite_rows<const W: usize>(
+    rows: &[[f64; W]],
+    arg: &'static str,
+) -> Result<(), RansacError> {
+    match rows.iter().position(|p| p.iter().any(|v| !v.is_finite())) {
+        Some(row) => Err(RansacError::invalid(
+            arg,
+            format!("row {row} is not finite"),
+        )),
+        None => Ok(()),
+    }
+}

@@ -67,6 +67,8 @@ pub mod ransac;
 pub mod refine;
 pub mod score;
 pub mod synthetic;
+#[cfg(test)]
+mod test_support;
 
 pub use camera::{Intrinsics, project_points};
 pub use correspondences::{Correspondences, MAX_CANDIDATES};

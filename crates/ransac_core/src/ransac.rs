@@ -264,8 +264,7 @@ impl<'a> Sampler<'a> {
 mod tests {
     use super::*;
     use crate::RefineOptions;
-    use crate::synthetic::{SyntheticOptions, synthetic_problem};
-    use nalgebra::Matrix3;
+    use crate::test_support::{k_525, synthetic_case};
 
     fn errors(found: &Isometry3<f64>, truth: &Isometry3<f64>) -> (f64, f64) {
         let centre = |p: &Isometry3<f64>| p.inverse().translation.vector;
@@ -277,9 +276,7 @@ mod tests {
 
     #[test]
     fn early_abandonment_keeps_the_leaders_that_local_optimisation_polishes() {
-        let problem = synthetic_problem(&SyntheticOptions::default()).unwrap();
-        let corr = problem.correspondences().unwrap();
-        let k = problem.intrinsics();
+        let (_, corr, k) = synthetic_case(0);
         let options = RansacOptions::default();
         let sampler = Sampler::new(&corr, &k, &options);
         let samples: Vec<(Option<P3pPose>, usize)> = (0..options.hypotheses)
@@ -311,13 +308,7 @@ mod tests {
         // The accuracy over 200 seeds is in docs/measurements-rust.md.
         let mut close = 0;
         for seed in 0..10 {
-            let problem = synthetic_problem(&SyntheticOptions {
-                seed,
-                ..Default::default()
-            })
-            .unwrap();
-            let corr = problem.correspondences().unwrap();
-            let k = problem.intrinsics();
+            let (problem, corr, k) = synthetic_case(seed);
             let est = ransac(&corr, &k, &RansacOptions::default()).unwrap();
             let (t, r) = errors(&est.cam_from_world.unwrap(), &problem.cam_from_world);
             close += usize::from(t < 0.05 && r < 1.5);
@@ -336,13 +327,7 @@ mod tests {
 
     #[test]
     fn identical_whatever_the_thread_count() {
-        let problem = synthetic_problem(&SyntheticOptions {
-            seed: 9,
-            ..Default::default()
-        })
-        .unwrap();
-        let corr = problem.correspondences().unwrap();
-        let k = problem.intrinsics();
+        let (_, corr, k) = synthetic_case(9);
         let run = |threads| {
             ransac(
                 &corr,
@@ -371,10 +356,7 @@ mod tests {
     #[test]
     fn no_consistent_minimal_set_gives_no_pose_not_an_error() {
         // Four pixels, the fourth 200 px off its point: every 4-point check fails.
-        let k = Intrinsics::new(Matrix3::new(
-            525.0, 0.0, 320.0, 0.0, 525.0, 240.0, 0.0, 0.0, 1.0,
-        ))
-        .unwrap();
+        let k = Intrinsics::new(k_525()).unwrap();
         let points = [
             [0.0, 0.0, 2.0],
             [0.5, 0.1, 2.5],
@@ -413,10 +395,7 @@ mod tests {
     fn exact_pixels_with_decoys(
         sign: impl Fn(usize) -> f64,
     ) -> (Correspondences, Intrinsics, Isometry3<f64>) {
-        let k = Intrinsics::new(Matrix3::new(
-            525.0, 0.0, 320.0, 0.0, 525.0, 240.0, 0.0, 0.0, 1.0,
-        ))
-        .unwrap();
+        let k = Intrinsics::new(k_525()).unwrap();
         let truth = Isometry3::new(Vector3::new(0.1, -0.2, 0.3), Vector3::new(0.05, -0.1, 0.02));
         let world_from_cam = truth.inverse();
         let (mut pixels, mut candidates) = (Vec::new(), Vec::new());

@@ -280,17 +280,11 @@ fn select_targets(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::synthetic::{SyntheticOptions, synthetic_problem};
+    use crate::test_support::synthetic_case;
 
     #[test]
     fn refinement_from_a_perturbed_pose_returns_to_the_truth() {
-        let problem = synthetic_problem(&SyntheticOptions {
-            seed: 3,
-            ..Default::default()
-        })
-        .unwrap();
-        let corr = problem.correspondences().unwrap();
-        let k = problem.intrinsics();
+        let (problem, corr, k) = synthetic_case(3);
         let truth = problem.cam_from_world;
         let start = Isometry3::new(
             Vector3::new(0.03, -0.02, 0.04),

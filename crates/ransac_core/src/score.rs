@@ -406,7 +406,7 @@ pub fn exact_score(best: &[(f64, usize)], threshold_px: f64) -> f64 {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::synthetic::{SyntheticOptions, synthetic_problem};
+    use crate::test_support::synthetic_case;
 
     #[test]
     fn fast_exp_matches_std() {
@@ -423,13 +423,7 @@ mod tests {
 
     #[test]
     fn packed_f32_score_matches_exact_f64_score() {
-        let problem = synthetic_problem(&SyntheticOptions {
-            seed: 5,
-            ..Default::default()
-        })
-        .unwrap();
-        let corr = problem.correspondences().unwrap();
-        let k = problem.intrinsics();
+        let (problem, corr, k) = synthetic_case(5);
         let packed = PackedScene::new(&corr);
         let truth = problem.cam_from_world;
         let perturbed = Isometry3::new(
