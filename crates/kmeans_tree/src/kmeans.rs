@@ -8,7 +8,7 @@
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 
-use crate::points::{BLOCK, Point, bounding_box, dist2, weight};
+use crate::points::{BLOCK, Point, bounding_box, dist2, min_len, weight};
 use crate::seeding::kmeans_pp;
 
 /// Points per unit of parallel work (and of deterministic partial sums).
@@ -199,101 +199,23 @@ fn assign(
     state: &mut PointState,
 ) -> (Vec<[f64; 4]>, f64) {
     let PointState { labels, d2, lower } = state;
-    let soa = Soa::new(centres);
-    let k = centres.len();
-    // The largest and second-largest centre movement: the bound of a point shrinks by the
-    // largest movement of any centre other than its own.
-    let (mut max1, mut max2, mut max_j) = (0.0f64, 0.0f64, usize::MAX);
-    if let Step::Bounded { moved, .. } = step {
-        for (j, &m) in moved.iter().enumerate() {
-            if m > max1 {
-                (max2, max1, max_j) = (max1, m, j);
-            } else if m > max2 {
-                max2 = m;
-            }
-        }
-    }
-    type ChunkIn<'b> = (usize, ((&'b mut [u32], &'b mut [f64]), &'b mut [f64]));
-    let work = |(c, ((labels, d2), lower)): ChunkIn<'_>| {
-        let mut part = Partial {
-            sums: vec![[0.0; 4]; k],
-            inertia: 0.0,
-        };
-        let start = c * CHUNK;
-        let mut candidates = Vec::with_capacity(k);
-        let mut near = Vec::with_capacity(k);
-        let mut candidates_of = usize::MAX;
-        let mut scan = |i: usize| {
-            let block = i / BLOCK;
-            if block != candidates_of {
-                let end = ((block + 1) * BLOCK).min(points.len());
-                block_candidates(
-                    &points[block * BLOCK..end],
-                    &soa,
-                    &mut near,
-                    &mut candidates,
-                );
-                candidates_of = block;
-            }
-            nearest2_among(&points[i], &soa, &candidates)
-        };
-        for (o, ((label, dist), low)) in labels
-            .iter_mut()
-            .zip(d2.iter_mut())
-            .zip(lower.iter_mut())
-            .enumerate()
-        {
-            let i = start + o;
-            let p = &points[i];
-            let (j, dj) = match step {
-                Step::Full => {
-                    let (j, d1, d2nd) = scan(i);
-                    *low = d2nd.sqrt();
-                    (j, d1)
-                }
-                Step::Bounded { half_gap, .. } => {
-                    let a = *label as usize;
-                    *low -= if a == max_j { max2 } else { max1 };
-                    let da = dist2(p, &centres[a]);
-                    if da.sqrt() <= half_gap[a].max(*low) * SAFE {
-                        (a as u32, da)
-                    } else {
-                        let (j, d1, d2nd) = scan(i);
-                        *low = d2nd.sqrt();
-                        (j, d1)
-                    }
-                }
-            };
-            let w = weight(weights, i);
-            *label = j;
-            *dist = dj;
-            let s = &mut part.sums[j as usize];
-            s[0] += w * p[0];
-            s[1] += w * p[1];
-            s[2] += w * p[2];
-            s[3] += w;
-            part.inertia += w * dj;
-        }
-        part
+    let assignment = Assignment {
+        points,
+        weights,
+        centres,
+        soa: Soa::new(centres),
+        step,
+        movement: Movement::of(step),
     };
-    let parts: Vec<Partial> = if !parallel || points.len() <= CHUNK {
-        labels
-            .chunks_mut(CHUNK)
-            .zip(d2.chunks_mut(CHUNK))
-            .zip(lower.chunks_mut(CHUNK))
-            .enumerate()
-            .map(work)
-            .collect()
-    } else {
-        labels
-            .par_chunks_mut(CHUNK)
-            .zip(d2.par_chunks_mut(CHUNK))
-            .zip(lower.par_chunks_mut(CHUNK))
-            .enumerate()
-            .map(work)
-            .collect()
-    };
-    let mut sums = vec![[0.0; 4]; k];
+    let parts: Vec<Partial> = labels
+        .par_chunks_mut(CHUNK)
+        .zip(d2.par_chunks_mut(CHUNK))
+        .zip(lower.par_chunks_mut(CHUNK))
+        .enumerate()
+        .with_min_len(min_len(parallel, 1))
+        .map(|(c, ((labels, d2), lower))| assignment.chunk(c, labels, d2, lower))
+        .collect();
+    let mut sums = vec![[0.0; 4]; centres.len()];
     let mut inertia = 0.0;
     for part in &parts {
         for (s, p) in sums.iter_mut().zip(&part.sums) {
@@ -304,6 +226,152 @@ fn assign(
         inertia += part.inertia;
     }
     (sums, inertia)
+}
+
+/// The largest and second-largest centre movement of a [`Step::Bounded`] (0 for
+/// [`Step::Full`]), and the centre that moved most.
+#[derive(Debug, Clone, Copy)]
+struct Movement {
+    max1: f64,
+    max2: f64,
+    max_j: usize,
+}
+
+impl Movement {
+    fn of(step: &Step<'_>) -> Self {
+        let (mut max1, mut max2, mut max_j) = (0.0f64, 0.0f64, usize::MAX);
+        if let Step::Bounded { moved, .. } = step {
+            for (j, &m) in moved.iter().enumerate() {
+                if m > max1 {
+                    (max2, max1, max_j) = (max1, m, j);
+                } else if m > max2 {
+                    max2 = m;
+                }
+            }
+        }
+        Self { max1, max2, max_j }
+    }
+
+    /// The largest movement of a centre other than `own`: what the lower bound of a point
+    /// of centre `own` on its distance to every other centre shrinks by.
+    #[inline]
+    fn of_others(&self, own: usize) -> f64 {
+        if own == self.max_j {
+            self.max2
+        } else {
+            self.max1
+        }
+    }
+}
+
+/// One assignment step's inputs, shared by its chunks.
+struct Assignment<'a> {
+    points: &'a [Point],
+    weights: Option<&'a [f64]>,
+    centres: &'a [Point],
+    soa: Soa,
+    step: &'a Step<'a>,
+    movement: Movement,
+}
+
+impl Assignment<'_> {
+    /// Assigns the points of chunk `c` (the chunk's slices of the [`PointState`]) and
+    /// returns the chunk's sums.
+    fn chunk(&self, c: usize, labels: &mut [u32], d2: &mut [f64], lower: &mut [f64]) -> Partial {
+        let mut part = Partial {
+            sums: vec![[0.0; 4]; self.centres.len()],
+            inertia: 0.0,
+        };
+        let start = c * CHUNK;
+        let mut scan = BlockScan::new(self.points, &self.soa);
+        for (o, ((label, dist), low)) in labels
+            .iter_mut()
+            .zip(d2.iter_mut())
+            .zip(lower.iter_mut())
+            .enumerate()
+        {
+            let i = start + o;
+            let p = &self.points[i];
+            let (j, dj) = self.nearest(i, *label, low, &mut scan);
+            let w = weight(self.weights, i);
+            *label = j;
+            *dist = dj;
+            let s = &mut part.sums[j as usize];
+            s[0] += w * p[0];
+            s[1] += w * p[1];
+            s[2] += w * p[2];
+            s[3] += w;
+            part.inertia += w * dj;
+        }
+        part
+    }
+
+    /// The nearest centre of point `i` (labelled `label` by the previous step) and its
+    /// squared distance; updates `low`, the point's lower bound on its distance to every
+    /// other centre.
+    #[inline]
+    fn nearest(&self, i: usize, label: u32, low: &mut f64, scan: &mut BlockScan<'_>) -> (u32, f64) {
+        match self.step {
+            Step::Full => {
+                let (j, d1, d2nd) = scan.nearest2(i);
+                *low = d2nd.sqrt();
+                (j, d1)
+            }
+            Step::Bounded { half_gap, .. } => {
+                let a = label as usize;
+                *low -= self.movement.of_others(a);
+                let da = dist2(&self.points[i], &self.centres[a]);
+                if da.sqrt() <= half_gap[a].max(*low) * SAFE {
+                    (a as u32, da)
+                } else {
+                    let (j, d1, d2nd) = scan.nearest2(i);
+                    *low = d2nd.sqrt();
+                    (j, d1)
+                }
+            }
+        }
+    }
+}
+
+/// Nearest and second-nearest centres among the [`block_candidates`] of a point's block;
+/// the candidates are kept while consecutive points share a block.
+struct BlockScan<'a> {
+    points: &'a [Point],
+    soa: &'a Soa,
+    near: Vec<f64>,
+    candidates: Vec<u32>,
+    /// The block `candidates` belong to (`usize::MAX`: none yet).
+    block: usize,
+}
+
+impl<'a> BlockScan<'a> {
+    fn new(points: &'a [Point], soa: &'a Soa) -> Self {
+        let k = soa.x.len();
+        Self {
+            points,
+            soa,
+            near: Vec::with_capacity(k),
+            candidates: Vec::with_capacity(k),
+            block: usize::MAX,
+        }
+    }
+
+    /// [`nearest2_among`] the candidates of point `i`'s block.
+    #[inline]
+    fn nearest2(&mut self, i: usize) -> (u32, f64, f64) {
+        let block = i / BLOCK;
+        if block != self.block {
+            let end = ((block + 1) * BLOCK).min(self.points.len());
+            block_candidates(
+                &self.points[block * BLOCK..end],
+                self.soa,
+                &mut self.near,
+                &mut self.candidates,
+            );
+            self.block = block;
+        }
+        nearest2_among(&self.points[i], self.soa, &self.candidates)
+    }
 }
 
 /// Half the distance from each centre to its nearest other centre (infinite for one).

@@ -1,6 +1,6 @@
 //! Point primitives shared by the flat K-Means (`kmeans.rs`) and its k-means++ seeding
-//! (`seeding.rs`): the point type, squared distances, point weights, and the fixed blocks
-//! of [`BLOCK`] points with their bounding boxes.
+//! (`seeding.rs`): the point type, squared distances, point weights, the fixed blocks of
+//! [`BLOCK`] points with their bounding boxes, and how their loops over points split.
 //!
 //! They live in their own module, which imports no other module of the crate, so that
 //! `kmeans` and `seeding` both import it and not each other: the crate's modules import
@@ -48,4 +48,12 @@ pub(crate) fn box_dist2(p: &Point, (lo, hi): &(Point, Point)) -> f64 {
             gap * gap
         })
         .sum()
+}
+
+/// The `with_min_len` of a rayon iterator over blocks or chunks of points: `min_len` items
+/// per task when `parallel`, else all of them in one task, which then runs on the calling
+/// thread. Either way the items are visited and collected in index order.
+#[inline]
+pub(crate) fn min_len(parallel: bool, min_len: usize) -> usize {
+    if parallel { min_len } else { usize::MAX }
 }
