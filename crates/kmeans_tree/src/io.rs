@@ -14,7 +14,7 @@ use std::path::Path;
 
 use crate::error::KmeansError;
 use crate::points::Point;
-use crate::tree::{PartitionTree, slot_counts};
+use crate::tree::{PartitionTree, Parts, slot_counts};
 
 const MAGIC: &[u8; 8] = b"SRCLKMT\0";
 /// The file format version this build writes and the newest it reads.
@@ -64,32 +64,33 @@ impl Reader<'_> {
 impl PartitionTree {
     /// The file's bytes (see the module docs).
     pub fn to_bytes(&self) -> Vec<u8> {
+        let parts = &self.parts;
         let mut b = Vec::new();
         b.extend_from_slice(MAGIC);
         b.extend_from_slice(&FORMAT_VERSION.to_le_bytes());
-        b.extend_from_slice(&(self.branching.len() as u32).to_le_bytes());
-        for &m in &self.branching {
+        b.extend_from_slice(&(parts.branching.len() as u32).to_le_bytes());
+        for &m in &parts.branching {
             b.extend_from_slice(&(m as u32).to_le_bytes());
         }
-        b.extend_from_slice(&(self.leaf_centers as u32).to_le_bytes());
-        b.extend_from_slice(&self.seed.to_le_bytes());
+        b.extend_from_slice(&(parts.leaf_centers as u32).to_le_bytes());
+        b.extend_from_slice(&parts.seed.to_le_bytes());
         let put_points = |b: &mut Vec<u8>, pts: &[Point]| {
             for v in pts.iter().flatten() {
                 b.extend_from_slice(&v.to_le_bytes());
             }
         };
-        for level in &self.level_centres {
+        for level in &parts.level_centres {
             put_points(&mut b, level);
         }
-        for v in &self.level_inertia {
+        for v in &parts.level_inertia {
             b.extend_from_slice(&v.to_le_bytes());
         }
-        b.extend_from_slice(&(self.candidate_counts.len() as u32).to_le_bytes());
-        for c in &self.candidate_counts {
+        b.extend_from_slice(&(parts.candidate_counts.len() as u32).to_le_bytes());
+        for c in &parts.candidate_counts {
             b.extend_from_slice(&c.to_le_bytes());
         }
-        put_points(&mut b, &self.candidates);
-        for c in &self.leaf_point_counts {
+        put_points(&mut b, &parts.candidates);
+        for c in &parts.leaf_point_counts {
             b.extend_from_slice(&c.to_le_bytes());
         }
         let checksum = fnv1a(&b);
@@ -152,16 +153,16 @@ impl PartitionTree {
                 body.len() - r.at
             ));
         }
-        PartitionTree::from_parts(
+        PartitionTree::from_parts(Parts {
             branching,
-            q,
+            leaf_centers: q,
             seed,
             level_centres,
             level_inertia,
             candidates,
             candidate_counts,
             leaf_point_counts,
-        )
+        })
         .map_err(|e| format!("inconsistent tree: {e}"))
     }
 

@@ -15,7 +15,7 @@ use rayon::prelude::*;
 
 use crate::error::KmeansError;
 use crate::kmeans::{CHUNK, Soa, StopRule, kmeans};
-use crate::points::Point;
+use crate::points::{Point, bounding_box};
 use crate::voxel::voxel_downsample;
 
 /// Options of [`PartitionTree::build`].
@@ -108,10 +108,11 @@ pub(crate) fn slot_counts(branching: &[usize]) -> Option<Vec<usize>> {
     Some(counts)
 }
 
-/// A hierarchical K-Means partition of a point cloud with `q` candidate centres per leaf.
+/// What a tree file holds (see `io`); [`PartitionTree::from_parts`] derives the rest.
 #[derive(Debug)]
-pub struct PartitionTree {
+pub(crate) struct Parts {
     pub(crate) branching: Vec<usize>,
+    /// `q`: the width of the candidate table.
     pub(crate) leaf_centers: usize,
     pub(crate) seed: u64,
     /// Per level, the centre of every slot (NaN where absent).
@@ -123,15 +124,10 @@ pub struct PartitionTree {
     pub(crate) candidate_counts: Vec<u32>,
     /// Build points (after voxel down-sampling) in each leaf.
     pub(crate) leaf_point_counts: Vec<u64>,
-    // Derived from the above by `from_parts`.
-    soa: Vec<Soa>,
-    child_counts: Vec<Vec<u32>>,
-    leaf_ids: Vec<i64>,
-    leaf_slots: Vec<usize>,
-    leaf_kdtree: OnceLock<ImmutableKdTree<f64, 3>>,
 }
 
-impl PartialEq for PartitionTree {
+/// Equal to the bit where points are compared: NaN padding equals NaN padding.
+impl PartialEq for Parts {
     fn eq(&self, other: &Self) -> bool {
         let bits = |v: &[Point]| v.iter().flatten().map(|x| x.to_bits()).collect::<Vec<_>>();
         self.branching == other.branching
@@ -147,6 +143,95 @@ impl PartialEq for PartitionTree {
             && bits(&self.candidates) == bits(&other.candidates)
             && self.candidate_counts == other.candidate_counts
             && self.leaf_point_counts == other.leaf_point_counts
+    }
+}
+
+impl Parts {
+    /// Per level, the child count of every slot of the level above, and which slots of the
+    /// last level exist; checks that each level has its slots and each node dense, finite
+    /// children (none under an absent slot), naming the first node that has not.
+    fn child_counts(&self, slots: &[usize]) -> Result<(Vec<Vec<u32>>, Vec<bool>), String> {
+        let mut child_counts = Vec::with_capacity(self.branching.len());
+        let mut parent_present = vec![true];
+        for (level, &m) in self.branching.iter().enumerate() {
+            let centres = &self.level_centres[level];
+            if centres.len() != slots[level] {
+                return Err(format!("level {level} has {} slots", centres.len()));
+            }
+            let counts = parent_present
+                .iter()
+                .enumerate()
+                .map(|(parent, &present)| {
+                    dense_children(&centres[parent * m..(parent + 1) * m], present)
+                        .map_err(|e| format!("level {level} node {parent}: {e}"))
+                })
+                .collect::<Result<Vec<u32>, String>>()?;
+            child_counts.push(counts);
+            parent_present = centres.iter().map(|c| c[0].is_finite()).collect();
+        }
+        Ok((child_counts, parent_present))
+    }
+
+    /// Checks that the leaf tables have `n_leaves` rows and every candidate row its
+    /// `1..=q` finite centres, then NaN.
+    fn check_leaf_tables(&self, n_leaves: usize) -> Result<(), String> {
+        let q = self.leaf_centers;
+        if self.candidates.len() != n_leaves * q
+            || self.candidate_counts.len() != n_leaves
+            || self.leaf_point_counts.len() != n_leaves
+            || self.level_inertia.len() != self.branching.len()
+        {
+            return Err("leaf table sizes do not match the tree".into());
+        }
+        for (leaf, &count) in self.candidate_counts.iter().enumerate() {
+            let row = &self.candidates[leaf * q..(leaf + 1) * q];
+            let count = count as usize;
+            if count == 0
+                || count > q
+                || row[..count].iter().flatten().any(|v| !v.is_finite())
+                || row[count..].iter().flatten().any(|v| !v.is_nan())
+            {
+                return Err(format!("leaf {leaf}: bad candidate block"));
+            }
+        }
+        Ok(())
+    }
+}
+
+/// The number of children in `kids` (the child slots of one node): finite centres first,
+/// then NaN; a `present` node has some, an absent one none.
+fn dense_children(kids: &[Point], present: bool) -> Result<u32, &'static str> {
+    let count = kids.iter().take_while(|c| c[0].is_finite()).count();
+    if kids[count..].iter().any(|c| !c[0].is_nan()) || (present && count == 0) {
+        return Err("children not dense");
+    }
+    if !present && count > 0 {
+        return Err("orphan children");
+    }
+    if kids[..count]
+        .iter()
+        .any(|c| c.iter().any(|v| !v.is_finite()))
+    {
+        return Err("non-finite centre");
+    }
+    Ok(count as u32)
+}
+
+/// A hierarchical K-Means partition of a point cloud with `q` candidate centres per leaf.
+#[derive(Debug)]
+pub struct PartitionTree {
+    pub(crate) parts: Parts,
+    // Derived from `parts` by `from_parts`.
+    soa: Vec<Soa>,
+    child_counts: Vec<Vec<u32>>,
+    leaf_ids: Vec<i64>,
+    leaf_slots: Vec<usize>,
+    leaf_kdtree: OnceLock<ImmutableKdTree<f64, 3>>,
+}
+
+impl PartialEq for PartitionTree {
+    fn eq(&self, other: &Self) -> bool {
+        self.parts == other.parts
     }
 }
 
@@ -183,14 +268,7 @@ fn with_threads<R: Send>(
 
 /// A Morton (Z-order) permutation of `points`, ties by index: consecutive points are close.
 pub(crate) fn spatial_order(points: &[Point]) -> Vec<u32> {
-    let mut lo = [f64::INFINITY; 3];
-    let mut hi = [f64::NEG_INFINITY; 3];
-    for p in points {
-        for a in 0..3 {
-            lo[a] = lo[a].min(p[a]);
-            hi[a] = hi[a].max(p[a]);
-        }
-    }
+    let (lo, hi) = bounding_box(points);
     let extent = (0..3).map(|a| hi[a] - lo[a]).fold(0.0, f64::max);
     let scale = if extent > 0.0 {
         2_097_151.0 / extent
@@ -223,6 +301,106 @@ pub(crate) fn spatial_order(points: &[Point]) -> Vec<u32> {
 struct Node {
     slot: usize,
     members: Vec<u32>,
+}
+
+/// The build points with voxel down-sampling (`voxel_m`) applied, in [`spatial_order`]:
+/// clustering works on spatially sorted points (`points::BLOCK` filtering relies on it).
+fn spatially_sorted(
+    points: &[Point],
+    weights: Option<&[f64]>,
+    voxel_m: Option<f64>,
+) -> (Vec<Point>, Option<Vec<f64>>) {
+    let (points, weights) = match voxel_m {
+        Some(v) => voxel_downsample(points, weights, v),
+        None => (points.to_vec(), weights.map(<[f64]>::to_vec)),
+    };
+    let order = spatial_order(&points);
+    let sorted = order.iter().map(|&i| points[i as usize]).collect();
+    let weights = weights.map(|w| order.iter().map(|&i| w[i as usize]).collect::<Vec<_>>());
+    (sorted, weights)
+}
+
+/// The (sorted) build points and what every node's K-Means runs with.
+struct Builder<'a> {
+    points: &'a [Point],
+    weights: Option<&'a [f64]>,
+    opts: &'a BuildOptions,
+    stop: StopRule,
+}
+
+impl Builder<'_> {
+    /// The points and weights of `members`.
+    fn gather(&self, members: &[u32]) -> (Vec<Point>, Option<Vec<f64>>) {
+        let pts = members.iter().map(|&i| self.points[i as usize]).collect();
+        let ws = self
+            .weights
+            .map(|w| members.iter().map(|&i| w[i as usize]).collect());
+        (pts, ws)
+    }
+
+    /// Clusters each of `nodes` (the nodes of `level`) into at most `m` children: the
+    /// level's `n_slots` slot centres (NaN where absent), its inertia, and the children in
+    /// slot order.
+    fn split_level(
+        &self,
+        nodes: &[Node],
+        level: usize,
+        m: usize,
+        n_slots: usize,
+    ) -> (Vec<Point>, f64, Vec<Node>) {
+        // Few nodes: parallel inside each; many: one node per task (less synchronisation).
+        let inner = nodes.len() < 2 * rayon::current_num_threads();
+        let clusterings: Vec<_> = nodes
+            .par_iter()
+            .map(|node| {
+                let mut rng = node_rng(self.opts.seed, level, node.slot);
+                if node.members.len() == self.points.len() {
+                    kmeans(self.points, self.weights, m, self.stop, inner, &mut rng)
+                } else {
+                    let (pts, ws) = self.gather(&node.members);
+                    kmeans(&pts, ws.as_deref(), m, self.stop, inner, &mut rng)
+                }
+            })
+            .collect();
+        let mut centres = vec![[f64::NAN; 3]; n_slots];
+        let mut children = Vec::new();
+        for (node, clustering) in nodes.iter().zip(&clusterings) {
+            let base = node.slot * m;
+            centres[base..base + clustering.centres.len()].copy_from_slice(&clustering.centres);
+            let mut members = vec![Vec::new(); clustering.centres.len()];
+            for (&i, &l) in node.members.iter().zip(&clustering.labels) {
+                members[l as usize].push(i);
+            }
+            children.extend(members.into_iter().enumerate().map(|(c, members)| Node {
+                slot: base + c,
+                members,
+            }));
+        }
+        let inertia = clusterings.iter().map(|c| c.inertia).sum();
+        (centres, inertia, children)
+    }
+
+    /// The `leaves × q` candidate table (NaN-padded) and the candidates of each leaf.
+    fn leaf_candidates(&self, leaves: &[Node]) -> (Vec<Point>, Vec<u32>) {
+        let q = self.opts.leaf_centers;
+        let leaf_clusterings: Vec<_> = leaves
+            .par_iter()
+            .map(|node| {
+                let mut rng = node_rng(self.opts.seed, self.opts.branching.len(), node.slot);
+                let (pts, ws) = self.gather(&node.members);
+                kmeans(&pts, ws.as_deref(), q, self.stop, false, &mut rng)
+            })
+            .collect();
+        let mut candidates = vec![[f64::NAN; 3]; leaves.len() * q];
+        for (leaf, c) in leaf_clusterings.iter().enumerate() {
+            candidates[leaf * q..leaf * q + c.centres.len()].copy_from_slice(&c.centres);
+        }
+        let counts = leaf_clusterings
+            .iter()
+            .map(|c| c.centres.len() as u32)
+            .collect();
+        (candidates, counts)
+    }
 }
 
 impl PartitionTree {
@@ -260,26 +438,17 @@ impl PartitionTree {
     }
 
     fn build_checked(points: &[Point], weights: Option<&[f64]>, opts: &BuildOptions) -> Self {
-        let (points, weights) = match opts.voxel_m {
-            Some(v) => voxel_downsample(points, weights, v),
-            None => (points.to_vec(), weights.map(<[f64]>::to_vec)),
-        };
-        // Clustering works on spatially sorted points (`points::BLOCK` filtering relies on it).
-        let order = spatial_order(&points);
-        let points: Vec<Point> = order.iter().map(|&i| points[i as usize]).collect();
-        let weights = weights.map(|w| order.iter().map(|&i| w[i as usize]).collect::<Vec<_>>());
-        let weights = weights.as_deref();
-        let stop = StopRule {
-            max_iter: opts.max_iter,
-            tol: opts.tol,
+        let (points, weights) = spatially_sorted(points, weights, opts.voxel_m);
+        let builder = Builder {
+            points: &points,
+            weights: weights.as_deref(),
+            opts,
+            stop: StopRule {
+                max_iter: opts.max_iter,
+                tol: opts.tol,
+            },
         };
         let slots = slot_counts(&opts.branching).expect("validated");
-        let gather = |members: &[u32]| -> (Vec<Point>, Option<Vec<f64>>) {
-            let pts = members.iter().map(|&i| points[i as usize]).collect();
-            let ws = weights.map(|w| members.iter().map(|&i| w[i as usize]).collect());
-            (pts, ws)
-        };
-
         let mut nodes = vec![Node {
             slot: 0,
             members: (0..points.len() as u32).collect(),
@@ -287,149 +456,47 @@ impl PartitionTree {
         let mut level_centres = Vec::with_capacity(opts.branching.len());
         let mut level_inertia = Vec::with_capacity(opts.branching.len());
         for (level, &m) in opts.branching.iter().enumerate() {
-            // Few nodes: parallel inside each; many: one node per task (less synchronisation).
-            let inner = nodes.len() < 2 * rayon::current_num_threads();
-            let clusterings: Vec<_> = nodes
-                .par_iter()
-                .map(|node| {
-                    let mut rng = node_rng(opts.seed, level, node.slot);
-                    if node.members.len() == points.len() {
-                        kmeans(&points, weights, m, stop, inner, &mut rng)
-                    } else {
-                        let (pts, ws) = gather(&node.members);
-                        kmeans(&pts, ws.as_deref(), m, stop, inner, &mut rng)
-                    }
-                })
-                .collect();
-            let mut centres = vec![[f64::NAN; 3]; slots[level]];
-            let mut children = Vec::new();
-            for (node, clustering) in nodes.iter().zip(&clusterings) {
-                let base = node.slot * m;
-                centres[base..base + clustering.centres.len()].copy_from_slice(&clustering.centres);
-                let mut members = vec![Vec::new(); clustering.centres.len()];
-                for (&i, &l) in node.members.iter().zip(&clustering.labels) {
-                    members[l as usize].push(i);
-                }
-                children.extend(members.into_iter().enumerate().map(|(c, members)| Node {
-                    slot: base + c,
-                    members,
-                }));
-            }
-            level_inertia.push(clusterings.iter().map(|c| c.inertia).sum());
+            let (centres, inertia, children) = builder.split_level(&nodes, level, m, slots[level]);
+            level_inertia.push(inertia);
             level_centres.push(centres);
             nodes = children;
         }
-
         // `nodes` are the leaves in slot order: their index is the dense leaf id.
-        let q = opts.leaf_centers;
-        let leaf_clusterings: Vec<_> = nodes
-            .par_iter()
-            .map(|node| {
-                let mut rng = node_rng(opts.seed, opts.branching.len(), node.slot);
-                let (pts, ws) = gather(&node.members);
-                kmeans(&pts, ws.as_deref(), q, stop, false, &mut rng)
-            })
-            .collect();
-        let mut candidates = vec![[f64::NAN; 3]; nodes.len() * q];
-        for (leaf, c) in leaf_clusterings.iter().enumerate() {
-            candidates[leaf * q..leaf * q + c.centres.len()].copy_from_slice(&c.centres);
-        }
-        Self::from_parts(
-            opts.branching.clone(),
-            q,
-            opts.seed,
+        let (candidates, candidate_counts) = builder.leaf_candidates(&nodes);
+        Self::from_parts(Parts {
+            branching: opts.branching.clone(),
+            leaf_centers: opts.leaf_centers,
+            seed: opts.seed,
             level_centres,
             level_inertia,
             candidates,
-            leaf_clusterings
-                .iter()
-                .map(|c| c.centres.len() as u32)
-                .collect(),
-            nodes.iter().map(|n| n.members.len() as u64).collect(),
-        )
+            candidate_counts,
+            leaf_point_counts: nodes.iter().map(|n| n.members.len() as u64).collect(),
+        })
         .expect("a built tree is consistent")
     }
 
     /// Assembles a tree and derives its lookup tables; checks the structure (a file may
     /// hold anything), naming the first inconsistency.
-    #[allow(clippy::too_many_arguments)]
-    pub(crate) fn from_parts(
-        branching: Vec<usize>,
-        leaf_centers: usize,
-        seed: u64,
-        level_centres: Vec<Vec<Point>>,
-        level_inertia: Vec<f64>,
-        candidates: Vec<Point>,
-        candidate_counts: Vec<u32>,
-        leaf_point_counts: Vec<u64>,
-    ) -> Result<Self, String> {
-        let slots = slot_counts(&branching).ok_or("too many slots")?;
-        if branching.is_empty() || leaf_centers == 0 || level_centres.len() != branching.len() {
+    pub(crate) fn from_parts(parts: Parts) -> Result<Self, String> {
+        let slots = slot_counts(&parts.branching).ok_or("too many slots")?;
+        if parts.branching.is_empty()
+            || parts.leaf_centers == 0
+            || parts.level_centres.len() != parts.branching.len()
+        {
             return Err("inconsistent level count".into());
         }
-        let mut child_counts = Vec::with_capacity(branching.len());
-        let mut parent_present = vec![true];
-        for (level, &m) in branching.iter().enumerate() {
-            let centres = &level_centres[level];
-            if centres.len() != slots[level] {
-                return Err(format!("level {level} has {} slots", centres.len()));
-            }
-            let mut counts = Vec::with_capacity(parent_present.len());
-            for (parent, &present) in parent_present.iter().enumerate() {
-                let kids = &centres[parent * m..(parent + 1) * m];
-                let count = kids.iter().take_while(|c| c[0].is_finite()).count();
-                if kids[count..].iter().any(|c| !c[0].is_nan()) || (present && count == 0) {
-                    return Err(format!("level {level} node {parent}: children not dense"));
-                }
-                if !present && count > 0 {
-                    return Err(format!("level {level} node {parent}: orphan children"));
-                }
-                if kids[..count]
-                    .iter()
-                    .any(|c| c.iter().any(|v| !v.is_finite()))
-                {
-                    return Err(format!("level {level} node {parent}: non-finite centre"));
-                }
-                counts.push(count as u32);
-            }
-            child_counts.push(counts);
-            parent_present = centres.iter().map(|c| c[0].is_finite()).collect();
-        }
-        let mut leaf_ids = vec![-1i64; parent_present.len()];
+        let (child_counts, leaf_present) = parts.child_counts(&slots)?;
+        let mut leaf_ids = vec![-1i64; leaf_present.len()];
         let mut leaf_slots = Vec::new();
-        for (slot, _) in parent_present.iter().enumerate().filter(|(_, p)| **p) {
+        for (slot, _) in leaf_present.iter().enumerate().filter(|(_, p)| **p) {
             leaf_ids[slot] = leaf_slots.len() as i64;
             leaf_slots.push(slot);
         }
-        let n_leaves = leaf_slots.len();
-        if candidates.len() != n_leaves * leaf_centers
-            || candidate_counts.len() != n_leaves
-            || leaf_point_counts.len() != n_leaves
-            || level_inertia.len() != branching.len()
-        {
-            return Err("leaf table sizes do not match the tree".into());
-        }
-        for (leaf, &count) in candidate_counts.iter().enumerate() {
-            let row = &candidates[leaf * leaf_centers..(leaf + 1) * leaf_centers];
-            let count = count as usize;
-            if count == 0
-                || count > leaf_centers
-                || row[..count].iter().flatten().any(|v| !v.is_finite())
-                || row[count..].iter().flatten().any(|v| !v.is_nan())
-            {
-                return Err(format!("leaf {leaf}: bad candidate block"));
-            }
-        }
-        let soa = level_centres.iter().map(|c| Soa::new(c)).collect();
+        parts.check_leaf_tables(leaf_slots.len())?;
+        let soa = parts.level_centres.iter().map(|c| Soa::new(c)).collect();
         Ok(Self {
-            branching,
-            leaf_centers,
-            seed,
-            level_centres,
-            level_inertia,
-            candidates,
-            candidate_counts,
-            leaf_point_counts,
+            parts,
             soa,
             child_counts,
             leaf_ids,
@@ -440,11 +507,11 @@ impl PartitionTree {
 
     /// Children per node at each level, as built.
     pub fn branching(&self) -> &[usize] {
-        &self.branching
+        &self.parts.branching
     }
     /// Levels of the tree (the length of [`branching`](Self::branching)).
     pub fn n_levels(&self) -> usize {
-        self.branching.len()
+        self.parts.branching.len()
     }
     /// Leaves that exist; leaf ids are dense, `0..n_leaves`.
     pub fn n_leaves(&self) -> usize {
@@ -452,19 +519,19 @@ impl PartitionTree {
     }
     /// `q`: the width of the candidate table.
     pub fn leaf_centers_per_leaf(&self) -> usize {
-        self.leaf_centers
+        self.parts.leaf_centers
     }
     /// The seed the tree was built with.
     pub fn seed(&self) -> u64 {
-        self.seed
+        self.parts.seed
     }
     /// Slot centres of `level` (NaN where absent), `branching[0] * .. * branching[level]`.
     pub fn level_centres(&self, level: usize) -> Option<&[Point]> {
-        self.level_centres.get(level).map(Vec::as_slice)
+        self.parts.level_centres.get(level).map(Vec::as_slice)
     }
     /// Weighted K-Means inertia summed over the nodes of each level.
     pub fn level_inertia(&self) -> &[f64] {
-        &self.level_inertia
+        &self.parts.level_inertia
     }
     /// Dense leaf id of every slot of the last level, -1 where absent.
     pub fn leaf_id_table(&self) -> &[i64] {
@@ -472,20 +539,20 @@ impl PartitionTree {
     }
     /// Centres of the leaves, by dense leaf id.
     pub fn leaf_centres(&self) -> Vec<Point> {
-        let last = &self.level_centres[self.branching.len() - 1];
+        let last = &self.parts.level_centres[self.parts.branching.len() - 1];
         self.leaf_slots.iter().map(|&s| last[s]).collect()
     }
     /// `n_leaves × q` candidate centres, NaN-padded.
     pub fn candidates(&self) -> &[Point] {
-        &self.candidates
+        &self.parts.candidates
     }
     /// Finite candidates of each leaf (`1..=q`; the rest of its row is NaN).
     pub fn candidate_counts(&self) -> &[u32] {
-        &self.candidate_counts
+        &self.parts.candidate_counts
     }
     /// Points (after voxel down-sampling) assigned to each leaf while building.
     pub fn leaf_point_counts(&self) -> &[u64] {
-        &self.leaf_point_counts
+        &self.parts.leaf_point_counts
     }
 
     /// Slot of `p` at every level, descending to the nearest child at each level.
@@ -497,7 +564,7 @@ impl PartitionTree {
     #[inline]
     fn descend(&self, p: &Point, mut visit: impl FnMut(usize, u32)) -> usize {
         let mut slot = 0usize;
-        for (level, &m) in self.branching.iter().enumerate() {
+        for (level, &m) in self.parts.branching.iter().enumerate() {
             let count = self.child_counts[level][slot] as usize;
             let base = slot * m;
             let (child, _) = self.soa[level].nearest_in(p, base..base + count);
