@@ -94,6 +94,44 @@ pub fn best_projected_cells(
     camera: &PosedCamera,
     options: &ProjectedOptions,
 ) -> Result<Vec<Option<usize>>, BankError> {
+    check_inputs(bank_rows, points_m3, channels, query, camera, options)?;
+    let [gh, gw] = query.grid_hw;
+    let c = channels;
+    let buckets = CellBuckets::visible(points_m3, query, camera, options);
+    let r = options.radius_cells;
+    Ok(query
+        .descriptors
+        .par_chunks_exact(c)
+        .enumerate()
+        .with_min_len(64)
+        .map(|(cell, query)| {
+            let (i, j) = (cell / gw, cell % gw);
+            let mut best: Option<(f32, usize)> = None;
+            for ni in i.saturating_sub(r)..(i + r + 1).min(gh) {
+                for nj in j.saturating_sub(r)..(j + r + 1).min(gw) {
+                    for &row in buckets.rows_of(ni * gw + nj) {
+                        let s = dot(query, &bank_rows[row * c..(row + 1) * c]);
+                        let first = best.is_none_or(|(top, at)| s > top || (s == top && row < at));
+                        if first {
+                            best = Some((s, row));
+                        }
+                    }
+                }
+            }
+            best.map(|(_, row)| row)
+        })
+        .collect())
+}
+
+/// The argument checks of [`best_projected_cells`], naming the first bad argument.
+fn check_inputs(
+    bank_rows: &[f32],
+    points_m3: &[[f64; 3]],
+    channels: usize,
+    query: &QueryGrid,
+    camera: &PosedCamera,
+    options: &ProjectedOptions,
+) -> Result<(), BankError> {
     let ([gh, gw], stride, queries) = (query.grid_hw, query.stride_px, query.descriptors);
     let c = channels;
     if c == 0 || bank_rows.len() != points_m3.len() * c {
@@ -137,63 +175,65 @@ pub fn best_projected_cells(
             ),
         ));
     }
-    // Each visible point's grid cell and depth; then the cells' nearest depth.
-    let landed: Vec<Option<(usize, f64)>> = points_m3
-        .par_iter()
-        .with_min_len(1024)
-        .map(|&p| {
-            let (z, [u, v]) = camera.project(p)?;
-            let (col, row) = ((u / stride).floor(), (v / stride).floor());
-            let inside = col >= 0.0 && row >= 0.0 && col < gw as f64 && row < gh as f64;
-            inside.then(|| (row as usize * gw + col as usize, z))
-        })
-        .collect();
-    let mut nearest = vec![f64::INFINITY; gh * gw];
-    for &(cell, z) in landed.iter().flatten() {
-        nearest[cell] = nearest[cell].min(z);
-    }
-    // The visible rows bucketed by cell, in row order (a counting sort).
-    let mut starts = vec![0usize; gh * gw + 1];
-    let visible = |&(cell, z): &(usize, f64)| {
-        z <= nearest[cell] * (1.0 + options.depth_slack) + options.depth_slack_m
-    };
-    for &(cell, _) in landed.iter().flatten().filter(|l| visible(l)) {
-        starts[cell + 1] += 1;
-    }
-    for i in 0..gh * gw {
-        starts[i + 1] += starts[i];
-    }
-    let mut fill = starts.clone();
-    let mut rows = vec![0usize; starts[gh * gw]];
-    for (row, landing) in landed.iter().enumerate() {
-        if let Some(l) = landing.filter(|l| visible(l)) {
-            rows[fill[l.0]] = row;
-            fill[l.0] += 1;
+    Ok(())
+}
+
+/// The bank rows whose points pass the depth test, bucketed by the query grid cell their
+/// point lands in, in row order: cell `n` holds `rows[starts[n]..starts[n + 1]]`.
+struct CellBuckets {
+    starts: Vec<usize>,
+    rows: Vec<usize>,
+}
+
+impl CellBuckets {
+    fn visible(
+        points_m3: &[[f64; 3]],
+        query: &QueryGrid,
+        camera: &PosedCamera,
+        options: &ProjectedOptions,
+    ) -> Self {
+        let ([gh, gw], stride) = (query.grid_hw, query.stride_px);
+        // Each visible point's grid cell and depth; then the cells' nearest depth.
+        let landed: Vec<Option<(usize, f64)>> = points_m3
+            .par_iter()
+            .with_min_len(1024)
+            .map(|&p| {
+                let (z, [u, v]) = camera.project(p)?;
+                let (col, row) = ((u / stride).floor(), (v / stride).floor());
+                let inside = col >= 0.0 && row >= 0.0 && col < gw as f64 && row < gh as f64;
+                inside.then(|| (row as usize * gw + col as usize, z))
+            })
+            .collect();
+        let mut nearest = vec![f64::INFINITY; gh * gw];
+        for &(cell, z) in landed.iter().flatten() {
+            nearest[cell] = nearest[cell].min(z);
         }
-    }
-    let r = options.radius_cells;
-    Ok(queries
-        .par_chunks_exact(c)
-        .enumerate()
-        .with_min_len(64)
-        .map(|(cell, query)| {
-            let (i, j) = (cell / gw, cell % gw);
-            let mut best: Option<(f32, usize)> = None;
-            for ni in i.saturating_sub(r)..(i + r + 1).min(gh) {
-                for nj in j.saturating_sub(r)..(j + r + 1).min(gw) {
-                    let n = ni * gw + nj;
-                    for &row in &rows[starts[n]..starts[n + 1]] {
-                        let s = dot(query, &bank_rows[row * c..(row + 1) * c]);
-                        let first = best.is_none_or(|(top, at)| s > top || (s == top && row < at));
-                        if first {
-                            best = Some((s, row));
-                        }
-                    }
-                }
+        // The visible rows bucketed by cell, in row order (a counting sort).
+        let mut starts = vec![0usize; gh * gw + 1];
+        let visible = |&(cell, z): &(usize, f64)| {
+            z <= nearest[cell] * (1.0 + options.depth_slack) + options.depth_slack_m
+        };
+        for &(cell, _) in landed.iter().flatten().filter(|l| visible(l)) {
+            starts[cell + 1] += 1;
+        }
+        for i in 0..gh * gw {
+            starts[i + 1] += starts[i];
+        }
+        let mut fill = starts.clone();
+        let mut rows = vec![0usize; starts[gh * gw]];
+        for (row, landing) in landed.iter().enumerate() {
+            if let Some(l) = landing.filter(|l| visible(l)) {
+                rows[fill[l.0]] = row;
+                fill[l.0] += 1;
             }
-            best.map(|(_, row)| row)
-        })
-        .collect())
+        }
+        Self { starts, rows }
+    }
+
+    /// The visible rows of grid cell `n`.
+    fn rows_of(&self, n: usize) -> &[usize] {
+        &self.rows[self.starts[n]..self.starts[n + 1]]
+    }
 }
 
 #[cfg(test)]
