@@ -62,6 +62,45 @@ struct Manifest {
     files: BTreeMap<String, FileEntry>,
 }
 
+impl Manifest {
+    /// The manifest of the export at `root`: its magic, a format version this crate reads,
+    /// and every field that version has.
+    fn read(root: &Path) -> Result<Self, NativeError> {
+        let bad = |reason: String| NativeError::bad_export(root, reason);
+        let text = read_file(&root.join(MANIFEST), || {
+            bad(format!("not a srcloc native export (no {MANIFEST})"))
+        })?;
+        let value: serde_json::Value =
+            serde_json::from_slice(&text).map_err(|e| bad(format!("corrupt {MANIFEST} ({e})")))?;
+        if value.get("magic").and_then(|m| m.as_str()) != Some(EXPORT_MAGIC) {
+            return Err(bad("not a srcloc native export (magic mismatch)".into()));
+        }
+        match value.get("format_version").and_then(|v| v.as_u64()) {
+            Some(v) if v > u64::from(EXPORT_FORMAT_VERSION) => {
+                let by = value.get("srcloc_version").and_then(|s| s.as_str());
+                return Err(bad(format!(
+                    "export format version {v} is newer than this srcloc reads \
+                     ({EXPORT_FORMAT_VERSION}); written by srcloc {}, upgrade srcloc",
+                    by.unwrap_or("?")
+                )));
+            }
+            Some(v) if v >= 1 => {}
+            other => return Err(bad(format!("invalid export format version {other:?}"))),
+        }
+        let manifest: Manifest = serde_json::from_value(value)
+            .map_err(|e| bad(format!("incomplete or inconsistent export ({e})")))?;
+        debug_assert_eq!(manifest.magic, EXPORT_MAGIC);
+        debug_assert!(manifest.format_version <= EXPORT_FORMAT_VERSION);
+        if manifest.format_version >= 2 && manifest.projected_confidence.is_none() {
+            return Err(bad(format!(
+                "projected_confidence is missing (format version {})",
+                manifest.format_version
+            )));
+        }
+        Ok(manifest)
+    }
+}
+
 /// A typed array of the export: its shape and its values, row-major.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Array<T> {
@@ -117,53 +156,17 @@ element!(f64, "float64");
 impl Export {
     /// Reads and verifies the export at `path`.
     pub fn open(path: &Path) -> Result<Self, NativeError> {
-        let bad = |reason: String| NativeError::bad_export(path, reason);
-        let text = match fs::read(path.join(MANIFEST)) {
-            Ok(text) => text,
-            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
-                return Err(bad(format!("not a srcloc native export (no {MANIFEST})")));
-            }
-            Err(source) => {
-                return Err(NativeError::Io {
-                    path: path.join(MANIFEST),
-                    source,
-                });
-            }
-        };
-        let value: serde_json::Value =
-            serde_json::from_slice(&text).map_err(|e| bad(format!("corrupt {MANIFEST} ({e})")))?;
-        if value.get("magic").and_then(|m| m.as_str()) != Some(EXPORT_MAGIC) {
-            return Err(bad("not a srcloc native export (magic mismatch)".into()));
-        }
-        match value.get("format_version").and_then(|v| v.as_u64()) {
-            Some(v) if v > u64::from(EXPORT_FORMAT_VERSION) => {
-                let by = value.get("srcloc_version").and_then(|s| s.as_str());
-                return Err(bad(format!(
-                    "export format version {v} is newer than this srcloc reads \
-                     ({EXPORT_FORMAT_VERSION}); written by srcloc {}, upgrade srcloc",
-                    by.unwrap_or("?")
-                )));
-            }
-            Some(v) if v >= 1 => {}
-            other => return Err(bad(format!("invalid export format version {other:?}"))),
-        }
-        let manifest: Manifest = serde_json::from_value(value)
-            .map_err(|e| bad(format!("incomplete or inconsistent export ({e})")))?;
-        debug_assert_eq!(manifest.magic, EXPORT_MAGIC);
-        debug_assert!(manifest.format_version <= EXPORT_FORMAT_VERSION);
-        if manifest.format_version >= 2 && manifest.projected_confidence.is_none() {
-            return Err(bad(format!(
-                "projected_confidence is missing (format version {})",
-                manifest.format_version
-            )));
-        }
+        let manifest = Manifest::read(path)?;
         let mut files = BTreeMap::new();
         for (name, entry) in &manifest.files {
             files.insert(name.clone(), verified_file(path, name, entry)?);
         }
         for required in ["extractor.onnx", "classifier.onnx"] {
             if !manifest.files.contains_key(required) {
-                return Err(bad(format!("{required} is not in the manifest's files")));
+                return Err(NativeError::bad_export(
+                    path,
+                    format!("{required} is not in the manifest's files"),
+                ));
             }
         }
         let mut export = Self {
@@ -183,44 +186,53 @@ impl Export {
         };
         let [h, w] = export.image_size;
         if h < 32 || w < 32 || h % 8 != 0 || w % 8 != 0 || export.channels == 0 {
-            return Err(bad(format!(
+            return Err(export.bad(format!(
                 "image_size {h}x{w} / {} channels is not a working size of the networks",
                 export.channels
             )));
         }
-        let candidates = export.array::<f64>("leaf_candidates")?;
+        export.scene = export.read_scene(manifest.confidence, manifest.projected_confidence)?;
+        Ok(export)
+    }
+
+    /// The scene of the export's arrays and the manifest's calibrations.
+    fn read_scene(
+        &self,
+        confidence: ManifestCalibration,
+        projected_confidence: Option<ManifestProjectedCalibration>,
+    ) -> Result<Scene, NativeError> {
+        let candidates = self.array::<f64>("leaf_candidates")?;
         let shape = &candidates.shape;
         if shape.len() != 3 || shape[2] != 3 || shape[1] == 0 || shape[0] == 0 {
-            return Err(bad(format!(
+            return Err(self.bad(format!(
                 "leaf_candidates has shape {shape:?}, not (n_leaves, q, 3)"
             )));
         }
         let (n_leaves, q) = (shape[0], shape[1]);
         let leaf_candidates = candidates.data.chunks_exact(3).map(|p| [p[0], p[1], p[2]]);
-        let bank = if export.arrays.contains_key("bank_codes") {
-            Some(export.read_bank(n_leaves)?)
+        let bank = if self.arrays.contains_key("bank_codes") {
+            Some(self.read_bank(n_leaves)?)
         } else {
             None
         };
-        let c = manifest.confidence;
+        let c = confidence;
         let calibration = Calibration {
             features: c.features,
             coefficients: c.coefficients,
             spread_blocks: c.spread_blocks,
         };
-        let projected_calibration = manifest.projected_confidence.map(|p| ProjectedCalibration {
+        let projected_calibration = projected_confidence.map(|p| ProjectedCalibration {
             features: p.features,
             coefficients: p.coefficients,
         });
-        export.scene = Scene::new(
+        Scene::new(
             leaf_candidates.collect(),
             q,
             bank,
             calibration,
             projected_calibration,
         )
-        .map_err(|e| export.bad_scene(e))?;
-        Ok(export)
+        .map_err(|e| self.bad_scene(e))
     }
 
     /// Number of leaves.
@@ -321,14 +333,7 @@ fn verified_file(root: &Path, name: &str, entry: &FileEntry) -> Result<Vec<u8>, 
     if name.contains(['/', '\\']) || name.starts_with('.') {
         return Err(bad(format!("file name {name:?} leaves the export folder")));
     }
-    let path = root.join(name);
-    let bytes = match fs::read(&path) {
-        Ok(bytes) => bytes,
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
-            return Err(bad(format!("{name} is missing")));
-        }
-        Err(source) => return Err(NativeError::Io { path, source }),
-    };
+    let bytes = read_file(&root.join(name), || bad(format!("{name} is missing")))?;
     if bytes.len() as u64 != entry.bytes {
         return Err(bad(format!(
             "{name} has {} bytes, the manifest says {} (truncated?)",
@@ -342,4 +347,16 @@ fn verified_file(root: &Path, name: &str, entry: &FileEntry) -> Result<Vec<u8>, 
         return Err(bad(format!("{name} is corrupt (sha256 mismatch)")));
     }
     Ok(bytes)
+}
+
+/// The bytes of the file at `path`; `missing()` when there is none.
+fn read_file(path: &Path, missing: impl FnOnce() -> NativeError) -> Result<Vec<u8>, NativeError> {
+    match fs::read(path) {
+        Ok(bytes) => Ok(bytes),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Err(missing()),
+        Err(source) => Err(NativeError::Io {
+            path: path.to_path_buf(),
+            source,
+        }),
+    }
 }
