@@ -167,7 +167,7 @@ pub(crate) fn last_error_ptr() -> *const c_char {
 ///
 /// # Safety
 /// `out` must be null or writable.
-pub(crate) unsafe fn clear_out<H>(out: *mut *mut H, arg: &str) -> Result<(), Failure> {
+unsafe fn clear_out<H>(out: *mut *mut H, arg: &str) -> Result<(), Failure> {
     non_null(out.cast_const(), arg)?;
     // SAFETY: checked non-null; the caller's contract makes it writable.
     unsafe { *out = std::ptr::null_mut() };
@@ -178,9 +178,45 @@ pub(crate) unsafe fn clear_out<H>(out: *mut *mut H, arg: &str) -> Result<(), Fai
 ///
 /// # Safety
 /// `out` must be non-null (see [`clear_out`]) and writable.
-pub(crate) unsafe fn hand_out<H>(out: *mut *mut H, handle: H) {
+unsafe fn hand_out<H>(out: *mut *mut H, handle: H) {
     // SAFETY: the caller's contract.
     unsafe { *out = Box::into_raw(Box::new(handle)) };
+}
+
+/// The body of an entry point that creates a handle: `*out` is set to null first (so that
+/// it is null after any failure), then to the boxed handle `make` returns.
+///
+/// # Safety
+/// `out` must be null or writable; `make` runs under the entry point's own contract.
+pub(crate) unsafe fn new_handle<H>(
+    out: *mut *mut H,
+    arg: &str,
+    make: impl FnOnce() -> Result<H, Failure>,
+) -> SrclocStatus {
+    guard(|| {
+        // SAFETY: the caller's contract.
+        unsafe { clear_out(out, arg) }?;
+        let handle = make()?;
+        // SAFETY: checked non-null by `clear_out`.
+        unsafe { hand_out(out, handle) };
+        Ok(())
+    })
+}
+
+/// The body of an `*_options_default` entry point: writes `defaults()` to `*options`.
+///
+/// # Safety
+/// `options` must be null or point to a writable `T`.
+pub(crate) unsafe fn write_defaults<T>(
+    options: *mut T,
+    defaults: impl FnOnce() -> T,
+) -> SrclocStatus {
+    guard(|| {
+        // SAFETY: the caller's contract.
+        let out = unsafe { output(options, 1, "options") }?;
+        out[0] = defaults();
+        Ok(())
+    })
 }
 
 /// The live handle at `ptr`; `arg` names it in the error.

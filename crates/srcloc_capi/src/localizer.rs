@@ -10,8 +10,8 @@ use srcloc_native::{
 };
 
 use crate::ffi::{
-    Failure, clear_out, free_handle, guard, hand_out, handle_ref, input, options_or, output,
-    path_arg,
+    Failure, free_handle, guard, handle_ref, input, new_handle, options_or, output, path_arg,
+    write_defaults,
 };
 use crate::{
     SRCLOC_ERR_BAD_FILE, SRCLOC_ERR_INVALID_INPUT, SRCLOC_ERR_IO, SRCLOC_ERR_RUNTIME, SrclocStatus,
@@ -39,6 +39,17 @@ pub struct SrclocLocalizerOptions {
     /// `ORT_DYLIB_PATH` environment variable, else `libonnxruntime.so` on the loader's
     /// path. The first localizer of a process loads it; later ones share it.
     pub onnxruntime_path: *const c_char,
+}
+
+impl SrclocLocalizerOptions {
+    /// The defaults: ONNX Runtime's thread count, the library from `ORT_DYLIB_PATH` or the
+    /// loader's path.
+    fn defaults() -> Self {
+        Self {
+            num_threads: 0,
+            onnxruntime_path: std::ptr::null(),
+        }
+    }
 }
 
 /// `SrclocLocalizeOptions.match_projected`: never run the projected match (Python's
@@ -217,15 +228,8 @@ pub struct SrclocLocalizer(Localizer);
 pub unsafe extern "C" fn srcloc_localizer_options_default(
     options: *mut SrclocLocalizerOptions,
 ) -> SrclocStatus {
-    guard(|| {
-        // SAFETY: the caller's contract.
-        let out = unsafe { output(options, 1, "options") }?;
-        out[0] = SrclocLocalizerOptions {
-            num_threads: 0,
-            onnxruntime_path: std::ptr::null(),
-        };
-        Ok(())
-    })
+    // SAFETY: the caller's contract.
+    unsafe { write_defaults(options, SrclocLocalizerOptions::defaults) }
 }
 
 /// Writes `srcloc_native::LocalizeOptions::default()` to `options`.
@@ -236,12 +240,8 @@ pub unsafe extern "C" fn srcloc_localizer_options_default(
 pub unsafe extern "C" fn srcloc_localize_options_default(
     options: *mut SrclocLocalizeOptions,
 ) -> SrclocStatus {
-    guard(|| {
-        // SAFETY: the caller's contract.
-        let out = unsafe { output(options, 1, "options") }?;
-        out[0] = LocalizeOptions::default().into();
-        Ok(())
-    })
+    // SAFETY: the caller's contract.
+    unsafe { write_defaults(options, || LocalizeOptions::default().into()) }
 }
 
 /// Opens the export folder `path` (written by `srcloc export`): verifies its manifest and
@@ -263,16 +263,10 @@ pub unsafe extern "C" fn srcloc_localizer_open(
     options: *const SrclocLocalizerOptions,
     out_localizer: *mut *mut SrclocLocalizer,
 ) -> SrclocStatus {
-    guard(|| {
-        // SAFETY: the caller's contract.
-        unsafe { clear_out(out_localizer, "out_localizer") }?;
+    let localizer = || {
         let path = path_arg(path)?;
-        let default = SrclocLocalizerOptions {
-            num_threads: 0,
-            onnxruntime_path: std::ptr::null(),
-        };
         // SAFETY: the caller's contract.
-        let o = unsafe { options_or(options, default) }?;
+        let o = unsafe { options_or(options, SrclocLocalizerOptions::defaults()) }?;
         let onnxruntime_path = if o.onnxruntime_path.is_null() {
             None
         } else {
@@ -287,11 +281,10 @@ pub unsafe extern "C" fn srcloc_localizer_open(
             num_threads: (o.num_threads != 0).then_some(o.num_threads),
             onnxruntime_path,
         };
-        let localizer = Localizer::open_with(path, &open)?;
-        // SAFETY: checked above.
-        unsafe { hand_out(out_localizer, SrclocLocalizer(localizer)) };
-        Ok(())
-    })
+        Ok(SrclocLocalizer(Localizer::open_with(path, &open)?))
+    };
+    // SAFETY: the caller's contract.
+    unsafe { new_handle(out_localizer, "out_localizer", localizer) }
 }
 
 fn row_major(m: Option<Matrix4<f64>>) -> [f64; 16] {

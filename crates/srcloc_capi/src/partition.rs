@@ -6,8 +6,8 @@ use std::ffi::c_char;
 use kmeans_tree::{BuildOptions, PartitionTree};
 
 use crate::ffi::{
-    Failure, check_len, clear_out, free_handle, guard, hand_out, handle_ref, input, options_or,
-    output, path_arg, rows_of,
+    Failure, check_len, free_handle, guard, handle_ref, input, new_handle, options_or, output,
+    path_arg, rows_of, write_defaults,
 };
 use crate::{SRCLOC_MAX_LEVELS, SrclocStatus};
 
@@ -61,12 +61,8 @@ pub struct SrclocPartitionInfo {
 pub unsafe extern "C" fn srcloc_build_options_default(
     options: *mut SrclocBuildOptions,
 ) -> SrclocStatus {
-    guard(|| {
-        // SAFETY: the caller's contract.
-        let out = unsafe { output(options, 1, "options") }?;
-        out[0] = BuildOptions::default().into();
-        Ok(())
-    })
+    // SAFETY: the caller's contract.
+    unsafe { write_defaults(options, || BuildOptions::default().into()) }
 }
 
 impl From<BuildOptions> for SrclocBuildOptions {
@@ -133,9 +129,7 @@ pub unsafe extern "C" fn srcloc_partition_build(
     options: *const SrclocBuildOptions,
     out_tree: *mut *mut SrclocPartitionTree,
 ) -> SrclocStatus {
-    guard(|| {
-        // SAFETY: the caller's contract.
-        unsafe { clear_out(out_tree, "out_tree") }?;
+    let tree = || {
         let default = BuildOptions::default().into();
         // SAFETY: the caller's contract.
         let options = build_options(unsafe { options_or(options, default) }?)?;
@@ -148,10 +142,10 @@ pub unsafe extern "C" fn srcloc_partition_build(
             Some(unsafe { input(weights, weights_len, "weights") }?)
         };
         let tree = PartitionTree::build(&points, weights, &options)?;
-        // SAFETY: checked above.
-        unsafe { hand_out(out_tree, SrclocPartitionTree(tree)) };
-        Ok(())
-    })
+        Ok(SrclocPartitionTree(tree))
+    };
+    // SAFETY: the caller's contract.
+    unsafe { new_handle(out_tree, "out_tree", tree) }
 }
 
 /// Loads a tree file written by [`srcloc_partition_save`] (or by Python's
@@ -165,14 +159,9 @@ pub unsafe extern "C" fn srcloc_partition_load(
     path: *const c_char,
     out_tree: *mut *mut SrclocPartitionTree,
 ) -> SrclocStatus {
-    guard(|| {
-        // SAFETY: the caller's contract.
-        unsafe { clear_out(out_tree, "out_tree") }?;
-        let tree = PartitionTree::load(path_arg(path)?)?;
-        // SAFETY: checked above.
-        unsafe { hand_out(out_tree, SrclocPartitionTree(tree)) };
-        Ok(())
-    })
+    let tree = || Ok(SrclocPartitionTree(PartitionTree::load(path_arg(path)?)?));
+    // SAFETY: the caller's contract.
+    unsafe { new_handle(out_tree, "out_tree", tree) }
 }
 
 /// The handle's tree.

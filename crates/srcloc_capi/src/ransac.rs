@@ -6,8 +6,8 @@ use ransac_core::{Correspondences, Estimate, Intrinsics, RansacOptions, RefineOp
 
 use crate::SrclocStatus;
 use crate::ffi::{
-    Failure, check_len, clear_out, free_handle, guard, hand_out, handle_ref, input, options_or,
-    output, rows_of,
+    Failure, check_len, free_handle, guard, handle_ref, input, new_handle, options_or, output,
+    rows_of, write_defaults,
 };
 
 /// Options of [`srcloc_ransac`]; fill with [`srcloc_ransac_options_default`]. The fields
@@ -174,12 +174,8 @@ pub struct SrclocStageTimes {
 pub unsafe extern "C" fn srcloc_ransac_options_default(
     options: *mut SrclocRansacOptions,
 ) -> SrclocStatus {
-    guard(|| {
-        // SAFETY: the caller's contract.
-        let out = unsafe { output(options, 1, "options") }?;
-        out[0] = RansacOptions::default().into();
-        Ok(())
-    })
+    // SAFETY: the caller's contract.
+    unsafe { write_defaults(options, || RansacOptions::default().into()) }
 }
 
 /// Writes `ransac_core::RefineOptions::default()` to `options` (`num_threads` 0).
@@ -190,12 +186,12 @@ pub unsafe extern "C" fn srcloc_ransac_options_default(
 pub unsafe extern "C" fn srcloc_refine_options_default(
     options: *mut SrclocRefineOptions,
 ) -> SrclocStatus {
-    guard(|| {
-        // SAFETY: the caller's contract.
-        let out = unsafe { output(options, 1, "options") }?;
-        out[0] = SrclocRefineOptions::new(RefineOptions::default());
-        Ok(())
-    })
+    // SAFETY: the caller's contract.
+    unsafe {
+        write_defaults(options, || {
+            SrclocRefineOptions::new(RefineOptions::default())
+        })
+    }
 }
 
 /// The validated problem of a RANSAC or refine call.
@@ -256,20 +252,17 @@ pub unsafe extern "C" fn srcloc_ransac(
     options: *const SrclocRansacOptions,
     out_estimate: *mut *mut SrclocEstimate,
 ) -> SrclocStatus {
-    guard(|| {
-        // SAFETY: the caller's contract.
-        unsafe { clear_out(out_estimate, "out_estimate") }?;
+    let estimate = || {
         let default = RansacOptions::default().into();
         // SAFETY: the caller's contract.
         let options = RansacOptions::from(unsafe { options_or(options, default) }?);
         // SAFETY: the caller's contract.
         let (corr, k) =
             unsafe { problem(pixels, pixels_len, candidates, candidates_len, q, k_33) }?;
-        let estimate = ransac_core::ransac(&corr, &k, &options)?;
-        // SAFETY: checked above.
-        unsafe { hand_out(out_estimate, SrclocEstimate(estimate)) };
-        Ok(())
-    })
+        Ok(SrclocEstimate(ransac_core::ransac(&corr, &k, &options)?))
+    };
+    // SAFETY: the caller's contract.
+    unsafe { new_handle(out_estimate, "out_estimate", estimate) }
 }
 
 fn pose_from_rows(m: &[f64]) -> Result<Isometry3<f64>, Failure> {
@@ -314,9 +307,7 @@ pub unsafe extern "C" fn srcloc_refine(
     options: *const SrclocRefineOptions,
     out_estimate: *mut *mut SrclocEstimate,
 ) -> SrclocStatus {
-    guard(|| {
-        // SAFETY: the caller's contract.
-        unsafe { clear_out(out_estimate, "out_estimate") }?;
+    let estimate = || {
         let default = SrclocRefineOptions::new(RefineOptions::default());
         // SAFETY: the caller's contract.
         let (refine_options, num_threads) = unsafe { options_or(options, default) }?.to_core();
@@ -326,10 +317,10 @@ pub unsafe extern "C" fn srcloc_refine(
         let (corr, k) =
             unsafe { problem(pixels, pixels_len, candidates, candidates_len, q, k_33) }?;
         let estimate = ransac_core::refine(&corr, &k, &pose, &refine_options, num_threads)?;
-        // SAFETY: checked above.
-        unsafe { hand_out(out_estimate, SrclocEstimate(estimate)) };
-        Ok(())
-    })
+        Ok(SrclocEstimate(estimate))
+    };
+    // SAFETY: the caller's contract.
+    unsafe { new_handle(out_estimate, "out_estimate", estimate) }
 }
 
 /// The handle's estimate.
