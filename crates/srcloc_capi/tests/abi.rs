@@ -41,25 +41,36 @@ fn last_error() -> String {
         .to_owned()
 }
 
+/// Calls `$entry` (`srcloc_ransac` or `srcloc_refine`) on the problem `$f`'s buffers, then
+/// the `$arg`s of that entry, then a fresh out-pointer: the status and the handle. A macro
+/// because the two entries take different arguments between the problem and the handle.
+macro_rules! c_estimate {
+    ($entry:ident, $f:expr $(, $arg:expr)*) => {{
+        let f: &Flat = $f;
+        let mut out = ptr::null_mut();
+        // SAFETY: every buffer holds the length passed with it.
+        let status = unsafe {
+            $entry(
+                f.pixels.as_ptr(),
+                f.pixels.len(),
+                f.candidates.as_ptr(),
+                f.candidates.len(),
+                f.q,
+                f.k.as_ptr(),
+                $($arg,)*
+                &mut out,
+            )
+        };
+        (status, out)
+    }};
+}
+
 fn c_ransac(
     f: &Flat,
     options: Option<&SrclocRansacOptions>,
 ) -> (SrclocStatus, *mut SrclocEstimate) {
-    let mut out = ptr::null_mut();
-    // SAFETY: every buffer holds the length passed with it.
-    let status = unsafe {
-        srcloc_ransac(
-            f.pixels.as_ptr(),
-            f.pixels.len(),
-            f.candidates.as_ptr(),
-            f.candidates.len(),
-            f.q,
-            f.k.as_ptr(),
-            options.map_or(ptr::null(), |o| o as *const _),
-            &mut out,
-        )
-    };
-    (status, out)
+    let options = options.map_or(ptr::null(), |o| o as *const _);
+    c_estimate!(srcloc_ransac, f, options)
 }
 
 fn c_refine(
@@ -67,22 +78,8 @@ fn c_refine(
     cam_from_world_44: &[f64; 16],
     options: Option<&SrclocRefineOptions>,
 ) -> (SrclocStatus, *mut SrclocEstimate) {
-    let mut out = ptr::null_mut();
-    // SAFETY: every buffer holds the length passed with it.
-    let status = unsafe {
-        srcloc_refine(
-            f.pixels.as_ptr(),
-            f.pixels.len(),
-            f.candidates.as_ptr(),
-            f.candidates.len(),
-            f.q,
-            f.k.as_ptr(),
-            cam_from_world_44.as_ptr(),
-            options.map_or(ptr::null(), |o| o as *const _),
-            &mut out,
-        )
-    };
-    (status, out)
+    let options = options.map_or(ptr::null(), |o| o as *const _);
+    c_estimate!(srcloc_refine, f, cam_from_world_44.as_ptr(), options)
 }
 
 fn summary(e: *const SrclocEstimate) -> SrclocEstimateSummary {
