@@ -83,12 +83,8 @@ pub fn p3p_with(
     };
     let [y1, y2, y3] = bearings;
     let q = Quadrics {
-        a12,
-        a13,
-        a23,
-        b12: y1.dot(y2),
-        b13: y1.dot(y3),
-        b23: y2.dot(y3),
+        a: [a12, a13, a23],
+        b: [y1.dot(y2), y1.dot(y3), y2.dot(y3)],
     };
     let Some(lines) = line_pair(&q) else {
         return out;
@@ -105,7 +101,7 @@ pub fn p3p_with(
                 continue;
             }
             let depths = if polish {
-                refine_depths([l1, l2, l3], [q.a12, q.a13, q.a23], [q.b12, q.b13, q.b23])
+                refine_depths([l1, l2, l3], q.a, q.b)
             } else {
                 (l1, l2, l3)
             };
@@ -118,15 +114,12 @@ pub fn p3p_with(
 }
 
 /// The coefficients of the three distance quadrics |λ_i y_i − λ_j y_j|² = a_ij: the
-/// squared world distances a_ij = |x_i − x_j|² and the bearing cosines b_ij = y_i · y_j.
+/// squared world distances `a` = [a12, a13, a23], a_ij = |x_i − x_j|², and the bearing
+/// cosines `b` = [b12, b13, b23], b_ij = y_i · y_j.
 #[derive(Debug, Clone, Copy)]
 struct Quadrics {
-    a12: f64,
-    a13: f64,
-    a23: f64,
-    b12: f64,
-    b13: f64,
-    b23: f64,
+    a: [f64; 3],
+    b: [f64; 3],
 }
 
 /// The inverse of the world basis [x1 − x2, x1 − x3, their cross product], which the
@@ -155,14 +148,7 @@ fn world_frame(points: &[Vector3<f64>; 3]) -> Option<(Matrix3<f64>, [f64; 3])> {
 /// `None` when the conic has no real lines.
 #[inline(always)]
 fn line_pair(q: &Quadrics) -> Option<[Vector3<f64>; 2]> {
-    let Quadrics {
-        a12,
-        a13,
-        a23,
-        b12,
-        b13,
-        b23,
-    } = *q;
+    let ([a12, a13, a23], [b12, b13, b23]) = (q.a, q.b);
     let d1 = Matrix3::new(
         a23,
         -a23 * b12,
@@ -236,14 +222,7 @@ impl Line {
     /// τ = λ3 / λ2 for [`Line::First`], the a13-quadric in τ = λ3 / λ1 for [`Line::Second`].
     #[inline(always)]
     fn quadratic(&self, q: &Quadrics) -> [f64; 3] {
-        let Quadrics {
-            a12,
-            a13,
-            a23,
-            b12,
-            b13,
-            b23,
-        } = *q;
+        let ([a12, a13, a23], [b12, b13, b23]) = (q.a, q.b);
         match *self {
             Line::First { w0, w1 } => [
                 (a13 - a12) * w1 * w1 + 2.0 * a12 * b13 * w1 - a12,
@@ -264,12 +243,14 @@ impl Line {
     fn depths(&self, tau: f64, q: &Quadrics) -> (f64, f64, f64) {
         match *self {
             Line::First { w0, w1 } => {
-                let l2 = (q.a23 / (tau * (tau - 2.0 * q.b23) + 1.0)).sqrt();
+                let (a23, b23) = (q.a[2], q.b[2]);
+                let l2 = (a23 / (tau * (tau - 2.0 * b23) + 1.0)).sqrt();
                 let l3 = tau * l2;
                 (w0 * l2 + w1 * l3, l2, l3)
             }
             Line::Second { w0, w1 } => {
-                let l1 = (q.a13 / (tau * (tau - 2.0 * q.b13) + 1.0)).sqrt();
+                let (a13, b13) = (q.a[1], q.b[1]);
+                let l1 = (a13 / (tau * (tau - 2.0 * b13) + 1.0)).sqrt();
                 let l3 = tau * l1;
                 (l1, w0 * l1 + w1 * l3, l3)
             }
