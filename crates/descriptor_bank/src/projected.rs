@@ -94,44 +94,6 @@ pub fn best_projected_cells(
     camera: &PosedCamera,
     options: &ProjectedOptions,
 ) -> Result<Vec<Option<usize>>, BankError> {
-    check_inputs(bank_rows, points_m3, channels, query, camera, options)?;
-    let [gh, gw] = query.grid_hw;
-    let c = channels;
-    let buckets = CellBuckets::visible(points_m3, query, camera, options);
-    let r = options.radius_cells;
-    Ok(query
-        .descriptors
-        .par_chunks_exact(c)
-        .enumerate()
-        .with_min_len(64)
-        .map(|(cell, query)| {
-            let (i, j) = (cell / gw, cell % gw);
-            let mut best: Option<(f32, usize)> = None;
-            for ni in i.saturating_sub(r)..(i + r + 1).min(gh) {
-                for nj in j.saturating_sub(r)..(j + r + 1).min(gw) {
-                    for &row in buckets.rows_of(ni * gw + nj) {
-                        let s = dot(query, &bank_rows[row * c..(row + 1) * c]);
-                        let first = best.is_none_or(|(top, at)| s > top || (s == top && row < at));
-                        if first {
-                            best = Some((s, row));
-                        }
-                    }
-                }
-            }
-            best.map(|(_, row)| row)
-        })
-        .collect())
-}
-
-/// The argument checks of [`best_projected_cells`], naming the first bad argument.
-fn check_inputs(
-    bank_rows: &[f32],
-    points_m3: &[[f64; 3]],
-    channels: usize,
-    query: &QueryGrid,
-    camera: &PosedCamera,
-    options: &ProjectedOptions,
-) -> Result<(), BankError> {
     let ([gh, gw], stride, queries) = (query.grid_hw, query.stride_px, query.descriptors);
     let c = channels;
     if c == 0 || bank_rows.len() != points_m3.len() * c {
@@ -175,7 +137,8 @@ fn check_inputs(
             ),
         ));
     }
-    Ok(())
+    let buckets = CellBuckets::visible(points_m3, query, camera, options);
+    Ok(buckets.best_rows(bank_rows, c, query, options.radius_cells))
 }
 
 /// The bank rows whose points pass the depth test, bucketed by the query grid cell their
@@ -228,6 +191,42 @@ impl CellBuckets {
             }
         }
         Self { starts, rows }
+    }
+
+    /// For each cell of `query`, the row of `bank_rows` (`channels` values each) with the
+    /// largest dot product among the rows of the cells within ±`radius` cells of it, or
+    /// `None` (the first row on ties).
+    fn best_rows(
+        &self,
+        bank_rows: &[f32],
+        channels: usize,
+        query: &QueryGrid,
+        radius: usize,
+    ) -> Vec<Option<usize>> {
+        let ([gh, gw], c, r) = (query.grid_hw, channels, radius);
+        query
+            .descriptors
+            .par_chunks_exact(c)
+            .enumerate()
+            .with_min_len(64)
+            .map(|(cell, query)| {
+                let (i, j) = (cell / gw, cell % gw);
+                let mut best: Option<(f32, usize)> = None;
+                for ni in i.saturating_sub(r)..(i + r + 1).min(gh) {
+                    for nj in j.saturating_sub(r)..(j + r + 1).min(gw) {
+                        for &row in self.rows_of(ni * gw + nj) {
+                            let s = dot(query, &bank_rows[row * c..(row + 1) * c]);
+                            let first =
+                                best.is_none_or(|(top, at)| s > top || (s == top && row < at));
+                            if first {
+                                best = Some((s, row));
+                            }
+                        }
+                    }
+                }
+                best.map(|(_, row)| row)
+            })
+            .collect()
     }
 
     /// The visible rows of grid cell `n`.
