@@ -509,6 +509,24 @@ mod tests {
         tol: 1e-4,
     };
 
+    /// [`kmeans`] with [`STOP`] and the RNG seeded with `seed`.
+    fn cluster(
+        points: &[Point],
+        weights: Option<&[f64]>,
+        k: usize,
+        parallel: bool,
+        seed: u64,
+    ) -> Clustering {
+        kmeans(
+            points,
+            weights,
+            k,
+            STOP,
+            parallel,
+            &mut ChaCha8Rng::seed_from_u64(seed),
+        )
+    }
+
     fn brute_nearest(p: &Point, centres: &[Point]) -> (u32, f64) {
         let mut best = (0, f64::INFINITY);
         for (j, c) in centres.iter().enumerate() {
@@ -569,14 +587,7 @@ mod tests {
     fn labels_are_nearest_centres_and_inertia_matches() {
         let mut rng = ChaCha8Rng::seed_from_u64(1);
         let points: Vec<Point> = (0..10_000).map(|_| rng.random()).collect();
-        let c = kmeans(
-            &points,
-            None,
-            16,
-            STOP,
-            true,
-            &mut ChaCha8Rng::seed_from_u64(5),
-        );
+        let c = cluster(&points, None, 16, true, 5);
         assert_eq!(c.centres.len(), 16);
         let mut inertia = 0.0;
         for (p, &l) in points.iter().zip(&c.labels) {
@@ -592,10 +603,7 @@ mod tests {
         let mut rng = ChaCha8Rng::seed_from_u64(8);
         let points: Vec<Point> = (0..20_000).map(|_| rng.random()).collect();
         let weights: Vec<f64> = (0..points.len()).map(|i| 1.0 + (i % 5) as f64).collect();
-        let run = |parallel| {
-            let mut rng = ChaCha8Rng::seed_from_u64(2);
-            kmeans(&points, Some(&weights), 24, STOP, parallel, &mut rng)
-        };
+        let run = |parallel| cluster(&points, Some(&weights), 24, parallel, 2);
         let (a, b) = (run(true), run(false));
         assert_eq!(a.centres, b.centres);
         assert_eq!(a.labels, b.labels);
@@ -608,14 +616,7 @@ mod tests {
             .into_iter()
             .chain(vec![[4.0, 5.0, 6.0]; 30])
             .collect::<Vec<_>>();
-        let c = kmeans(
-            &points,
-            None,
-            10,
-            STOP,
-            false,
-            &mut ChaCha8Rng::seed_from_u64(0),
-        );
+        let c = cluster(&points, None, 10, false, 0);
         assert_eq!(c.centres.len(), 2);
         assert_eq!(c.inertia, 0.0);
     }
@@ -623,14 +624,7 @@ mod tests {
     #[test]
     fn weights_pull_the_centre() {
         let points = vec![[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]];
-        let c = kmeans(
-            &points,
-            Some(&[3.0, 1.0]),
-            1,
-            STOP,
-            false,
-            &mut ChaCha8Rng::seed_from_u64(0),
-        );
+        let c = cluster(&points, Some(&[3.0, 1.0]), 1, false, 0);
         assert_eq!(c.centres, vec![[0.25, 0.0, 0.0]]);
         assert!((c.inertia - (3.0 * 0.0625 + 0.5625)).abs() < 1e-12);
     }
