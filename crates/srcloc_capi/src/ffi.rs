@@ -203,18 +203,22 @@ pub(crate) unsafe fn new_handle<H>(
     })
 }
 
-/// The body of an `*_options_default` entry point: writes `defaults()` to `*options`.
+/// The body of an entry point that fills one struct: `*out` (`arg` in the error) is set
+/// to what `value` returns. `value` runs first, so the checks it makes come before that of
+/// `out`.
 ///
 /// # Safety
-/// `options` must be null or point to a writable `T`.
-pub(crate) unsafe fn write_defaults<T>(
-    options: *mut T,
-    defaults: impl FnOnce() -> T,
+/// `out` must be null or point to a writable `T`; `value` runs under the entry point's own
+/// contract.
+pub(crate) unsafe fn fill<T>(
+    out: *mut T,
+    arg: &str,
+    value: impl FnOnce() -> Result<T, Failure>,
 ) -> SrclocStatus {
     guard(|| {
+        let value = value()?;
         // SAFETY: the caller's contract.
-        let out = unsafe { output(options, 1, "options") }?;
-        out[0] = defaults();
+        unsafe { output(out, 1, arg) }?[0] = value;
         Ok(())
     })
 }

@@ -10,8 +10,7 @@ use srcloc_native::{
 };
 
 use crate::ffi::{
-    Failure, free_handle, guard, handle_ref, input, new_handle, options_or, output, path_arg,
-    write_defaults,
+    Failure, fill, free_handle, guard, handle_ref, input, new_handle, options_or, output, path_arg,
 };
 use crate::{
     SRCLOC_ERR_BAD_FILE, SRCLOC_ERR_INVALID_INPUT, SRCLOC_ERR_IO, SRCLOC_ERR_RUNTIME, SrclocStatus,
@@ -229,7 +228,13 @@ pub unsafe extern "C" fn srcloc_localizer_options_default(
     options: *mut SrclocLocalizerOptions,
 ) -> SrclocStatus {
     // SAFETY: the caller's contract.
-    unsafe { write_defaults(options, SrclocLocalizerOptions::defaults) }
+    unsafe {
+        fill(
+            options,
+            "options",
+            || Ok(SrclocLocalizerOptions::defaults()),
+        )
+    }
 }
 
 /// Writes `srcloc_native::LocalizeOptions::default()` to `options`.
@@ -241,7 +246,7 @@ pub unsafe extern "C" fn srcloc_localize_options_default(
     options: *mut SrclocLocalizeOptions,
 ) -> SrclocStatus {
     // SAFETY: the caller's contract.
-    unsafe { write_defaults(options, || LocalizeOptions::default().into()) }
+    unsafe { fill(options, "options", || Ok(LocalizeOptions::default().into())) }
 }
 
 /// Opens the export folder `path` (written by `srcloc export`): verifies its manifest and

@@ -6,8 +6,8 @@ use std::ffi::c_char;
 use kmeans_tree::{BuildOptions, PartitionTree};
 
 use crate::ffi::{
-    Failure, check_len, free_handle, guard, handle_ref, input, new_handle, options_or, output,
-    path_arg, rows_of, write_defaults,
+    Failure, check_len, fill, free_handle, guard, handle_ref, input, new_handle, options_or,
+    output, path_arg, rows_of,
 };
 use crate::{SRCLOC_MAX_LEVELS, SrclocStatus};
 
@@ -62,7 +62,7 @@ pub unsafe extern "C" fn srcloc_build_options_default(
     options: *mut SrclocBuildOptions,
 ) -> SrclocStatus {
     // SAFETY: the caller's contract.
-    unsafe { write_defaults(options, || BuildOptions::default().into()) }
+    unsafe { fill(options, "options", || Ok(BuildOptions::default().into())) }
 }
 
 impl From<BuildOptions> for SrclocBuildOptions {

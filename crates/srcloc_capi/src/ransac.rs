@@ -6,8 +6,8 @@ use ransac_core::{Correspondences, Estimate, Intrinsics, RansacOptions, RefineOp
 
 use crate::SrclocStatus;
 use crate::ffi::{
-    Failure, check_len, free_handle, guard, handle_ref, input, new_handle, options_or, output,
-    rows_of, write_defaults,
+    Failure, check_len, fill, free_handle, guard, handle_ref, input, new_handle, options_or,
+    output, rows_of,
 };
 
 /// Options of [`srcloc_ransac`]; fill with [`srcloc_ransac_options_default`]. The fields
@@ -175,7 +175,7 @@ pub unsafe extern "C" fn srcloc_ransac_options_default(
     options: *mut SrclocRansacOptions,
 ) -> SrclocStatus {
     // SAFETY: the caller's contract.
-    unsafe { write_defaults(options, || RansacOptions::default().into()) }
+    unsafe { fill(options, "options", || Ok(RansacOptions::default().into())) }
 }
 
 /// Writes `ransac_core::RefineOptions::default()` to `options` (`num_threads` 0).
@@ -188,8 +188,8 @@ pub unsafe extern "C" fn srcloc_refine_options_default(
 ) -> SrclocStatus {
     // SAFETY: the caller's contract.
     unsafe {
-        write_defaults(options, || {
-            SrclocRefineOptions::new(RefineOptions::default())
+        fill(options, "options", || {
+            Ok(SrclocRefineOptions::new(RefineOptions::default()))
         })
     }
 }
@@ -347,11 +347,10 @@ pub unsafe extern "C" fn srcloc_estimate_summary(
     estimate: *const SrclocEstimate,
     out: *mut SrclocEstimateSummary,
 ) -> SrclocStatus {
-    guard(|| {
-        // SAFETY: the caller's contract (both).
+    let summary = || {
+        // SAFETY: the caller's contract.
         let e = unsafe { estimate_ref(estimate) }?;
-        let out = unsafe { output(out, 1, "out") }?;
-        out[0] = SrclocEstimateSummary {
+        Ok(SrclocEstimateSummary {
             found: i32::from(e.cam_from_world.is_some()),
             cam_from_world: e.cam_from_world.as_ref().map_or([f64::NAN; 16], pose_rows),
             n_inliers: e.n_inliers,
@@ -363,9 +362,10 @@ pub unsafe extern "C" fn srcloc_estimate_summary(
             samples_rejected: e.stats.samples_rejected,
             refine_iterations: e.stats.refine_iterations,
             time_ms: e.stats.time_ms,
-        };
-        Ok(())
-    })
+        })
+    };
+    // SAFETY: the caller's contract.
+    unsafe { fill(out, "out", summary) }
 }
 
 /// Fills `out` with the per-stage wall times of `estimate`.
@@ -377,19 +377,19 @@ pub unsafe extern "C" fn srcloc_estimate_stage_times(
     estimate: *const SrclocEstimate,
     out: *mut SrclocStageTimes,
 ) -> SrclocStatus {
-    guard(|| {
-        // SAFETY: the caller's contract (both).
+    let times = || {
+        // SAFETY: the caller's contract.
         let e = unsafe { estimate_ref(estimate) }?;
-        let out = unsafe { output(out, 1, "out") }?;
-        out[0] = SrclocStageTimes {
+        Ok(SrclocStageTimes {
             time_ms: e.stats.time_ms,
             sample_ms: e.stats.sample_ms,
             score_ms: e.stats.score_ms,
             polish_ms: e.stats.polish_ms,
             refine_ms: e.stats.refine_ms,
-        };
-        Ok(())
-    })
+        })
+    };
+    // SAFETY: the caller's contract.
+    unsafe { fill(out, "out", times) }
 }
 
 /// Per input pixel row, 1 when its best candidate reprojects within τ, else 0.
