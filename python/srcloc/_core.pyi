@@ -60,22 +60,14 @@ class PartitionTree:
 def ransac_defaults() -> dict[str, object]:
     """``ransac_core::RansacOptions::default()`` under srcloc.pnp.ransac's keyword names."""
 
-def pnp_ransac(
+def pnp_estimate(
     pixels_N2: npt.ArrayLike,
     candidates: npt.ArrayLike,
     K_33: npt.ArrayLike,
     options: dict[str, object],
+    cam_from_world: npt.ArrayLike | None = None,
 ) -> dict[str, object]:
-    """One-to-many PnP-RANSAC; ``options``: every keyword of srcloc.pnp.ransac."""
-
-def pnp_refine(
-    pixels_N2: npt.ArrayLike,
-    candidates: npt.ArrayLike,
-    K_33: npt.ArrayLike,
-    cam_from_world: npt.ArrayLike,
-    options: dict[str, object],
-) -> dict[str, object]:
-    """Pose refinement; ``options``: every keyword of srcloc.pnp.refine."""
+    """srcloc.pnp.ransac, or with cam_from_world srcloc.pnp.refine; options: its keywords."""
 
 def pnp_synthetic_problem(options: dict[str, object]) -> dict[str, np.ndarray]:
     """Synthetic room problem; ``options``: every keyword of srcloc.pnp.synthetic_problem."""

@@ -106,7 +106,7 @@ def ransac(
     :data:`RANSAC_DEFAULTS`; bad options raise :class:`srcloc.InputError` naming them.
     """
     options = _options(locals())
-    return Estimate._from_core(_core.pnp_ransac(pixels_N2, candidates_NQ3, K_33, options))
+    return Estimate._from_core(_core.pnp_estimate(pixels_N2, candidates_NQ3, K_33, options))
 
 
 def refine(
@@ -127,7 +127,7 @@ def refine(
     """
     options = _options(locals())
     return Estimate._from_core(
-        _core.pnp_refine(pixels_N2, candidates_NQ3, K_33, cam_from_world, options)
+        _core.pnp_estimate(pixels_N2, candidates_NQ3, K_33, options, cam_from_world)
     )
 
 

@@ -127,53 +127,43 @@ fn ransac_defaults(py: Python<'_>) -> PyResult<Bound<'_, PyAny>> {
     Ok(pythonize::pythonize(py, &RansacOptions::default())?)
 }
 
-/// `_core.pnp_ransac(pixels_N2, candidates, K_33, options) -> dict` (see
-/// `srcloc.pnp.ransac`; `options`: a dict of its keyword arguments, every one).
+/// `_core.pnp_estimate(pixels_N2, candidates, K_33, options, cam_from_world=None) -> dict`:
+/// the one-to-many RANSAC (`srcloc.pnp.ransac`), or with `cam_from_world` its refinement
+/// alone (`srcloc.pnp.refine`); `options`: a dict of that function's keyword arguments,
+/// every one.
 #[pyfunction]
-#[pyo3(signature = (pixels_N2, candidates, K_33, options))]
-fn pnp_ransac<'py>(
+#[pyo3(signature = (pixels_N2, candidates, K_33, options, cam_from_world=None))]
+fn pnp_estimate<'py>(
     py: Python<'py>,
     pixels_N2: &Bound<'py, PyAny>,
     candidates: &Bound<'py, PyAny>,
     K_33: &Bound<'py, PyAny>,
     options: &Bound<'py, PyAny>,
-) -> PyResult<Bound<'py, PyDict>> {
-    let f = Fields::new(options, "", ransac_expected);
-    let options = RansacOptions {
-        hypotheses: f.count("hypotheses")?,
-        seed: f.uint("seed")?,
-        max_sample_tries: f.count("max_sample_tries")?,
-        local_optimization: f.count("local_optimization")?,
-        num_threads: f.optional_count("num_threads")?,
-        refine: refine_options(&f)?,
-    };
-    let (corr, k) = problem(py, pixels_N2, candidates, K_33)?;
-    let est = py
-        .detach(|| ransac_core::ransac(&corr, &k, &options))
-        .map_err(from_ransac)?;
-    estimate_dict(py, est)
-}
-
-/// `_core.pnp_refine(pixels_N2, candidates, K_33, cam_from_world, options) -> dict` (see
-/// `srcloc.pnp.refine`; `options`: a dict of its keyword arguments, every one).
-#[pyfunction]
-#[pyo3(signature = (pixels_N2, candidates, K_33, cam_from_world, options))]
-fn pnp_refine<'py>(
-    py: Python<'py>,
-    pixels_N2: &Bound<'py, PyAny>,
-    candidates: &Bound<'py, PyAny>,
-    K_33: &Bound<'py, PyAny>,
-    cam_from_world: &Bound<'py, PyAny>,
-    options: &Bound<'py, PyAny>,
+    cam_from_world: Option<&Bound<'py, PyAny>>,
 ) -> PyResult<Bound<'py, PyDict>> {
     let f = Fields::new(options, "", ransac_expected);
     let refine = refine_options(&f)?;
     let num_threads = f.optional_count("num_threads")?;
-    let init = isometry(py, cam_from_world, "cam_from_world")?;
-    let (corr, k) = problem(py, pixels_N2, candidates, K_33)?;
-    let est = py
-        .detach(|| ransac_core::refine(&corr, &k, &init, &refine, num_threads))
-        .map_err(from_ransac)?;
+    let est = match cam_from_world {
+        Some(pose) => {
+            let init = isometry(py, pose, "cam_from_world")?;
+            let (corr, k) = problem(py, pixels_N2, candidates, K_33)?;
+            py.detach(|| ransac_core::refine(&corr, &k, &init, &refine, num_threads))
+        }
+        None => {
+            let options = RansacOptions {
+                hypotheses: f.count("hypotheses")?,
+                seed: f.uint("seed")?,
+                max_sample_tries: f.count("max_sample_tries")?,
+                local_optimization: f.count("local_optimization")?,
+                num_threads,
+                refine,
+            };
+            let (corr, k) = problem(py, pixels_N2, candidates, K_33)?;
+            py.detach(|| ransac_core::ransac(&corr, &k, &options))
+        }
+    }
+    .map_err(from_ransac)?;
     estimate_dict(py, est)
 }
 
@@ -215,7 +205,6 @@ fn pnp_synthetic_problem<'py>(
 
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(ransac_defaults, m)?)?;
-    m.add_function(wrap_pyfunction!(pnp_ransac, m)?)?;
-    m.add_function(wrap_pyfunction!(pnp_refine, m)?)?;
+    m.add_function(wrap_pyfunction!(pnp_estimate, m)?)?;
     m.add_function(wrap_pyfunction!(pnp_synthetic_problem, m)?)
 }
