@@ -77,6 +77,21 @@ def synthetic_frames():
     return synthetic.make_frames(8, seed=0)
 
 
+def tiny_map_config(width: int, steps: int, batch_size: int, crop: int, **kw) -> dict:
+    """MapConfig fields of a small training run for tests that map in seconds or minutes: a
+    4 x 4 tree, convolutions and MLP `width` wide, `steps` steps of `batch_size` crops of
+    `crop` x `crop` cells; `kw` sets any other field."""
+    return dict(
+        branching=(4, 4),
+        width=width,
+        mlp_width=width,
+        steps=steps,
+        batch_size=batch_size,
+        crop=(crop, crop),
+        **kw,
+    )
+
+
 def write_frames_folder(folder: Path, frames, *, ext: str = "png", intrinsics: bool = True):
     """Write frames in the "frames" layout (uint16 mm depth, camera-to-world pose text)."""
     folder.mkdir(parents=True, exist_ok=True)

@@ -19,7 +19,7 @@ import pytest
 import torch
 
 import srcloc  # noqa: F401  (sets OMP_WAIT_POLICY before torch loads)
-from conftest import write_frames_folder
+from conftest import tiny_map_config, write_frames_folder
 from srcloc.cli import main
 from srcloc.data import few_shot
 from srcloc.data.synthetic import DEFAULT_K, make_frames
@@ -32,17 +32,7 @@ from srcloc.specs import expand_specs, open_dataset
 
 SIZE = (240, 320)
 K_HALF = np.diag([0.5, 0.5, 1.0]) @ DEFAULT_K
-CFG = MapConfig(
-    branching=(4, 4),
-    width=32,
-    mlp_width=32,
-    steps=30,
-    batch_size=4,
-    crop=(16, 16),
-    eval_every=10,
-    aug_views=0,
-    seed=3,
-)
+CFG = MapConfig(**tiny_map_config(32, 30, 4, 16, eval_every=10, aug_views=0, seed=3))
 SHOTS = 4  # of 6 frames: the other 2 are the queries of eval-many
 
 

@@ -6,6 +6,7 @@ import pytest
 import torch
 
 import srcloc  # noqa: F401  (sets OMP_WAIT_POLICY before torch loads)
+from conftest import tiny_map_config
 from srcloc.data import Frame, synthetic
 from srcloc.data.labels import label_frames
 from srcloc.data.synthetic import DEFAULT_K, make_frames
@@ -18,13 +19,11 @@ SIZE = (240, 320)
 K_HALF = np.diag([0.5, 0.5, 1.0]) @ DEFAULT_K  # the default camera at half resolution
 # Small enough to train in minutes on 2 shared cores; the bound below is on views the model
 # never saw.
-CFG = dict(
-    branching=(4, 4),
-    width=64,
-    mlp_width=64,
-    steps=400,
-    batch_size=8,
-    crop=(20, 20),
+CFG = tiny_map_config(
+    64,
+    400,
+    8,
+    20,
     lr=1e-3,
     eval_every=50,
     patience=10,

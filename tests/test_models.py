@@ -5,6 +5,7 @@ import pytest
 import torch
 
 import srcloc  # noqa: F401  (sets OMP_WAIT_POLICY before torch work)
+from conftest import tiny_map_config
 from srcloc.errors import InputError, SrclocError
 from srcloc.mapping import MapConfig, ScenePool, evaluate_pool, train_classifier
 from srcloc.models import classifier
@@ -176,14 +177,12 @@ def _tensor_pool(seed: int, n_views: int = 6, h: int = 12, w: int = 16) -> Scene
 
 
 def _small_cfg(**kw) -> MapConfig:
-    base = dict(
-        branching=(4, 4),
-        width=16,
-        mlp_width=16,
+    base = tiny_map_config(
+        16,
+        150,
+        2,
+        8,
         dilations=(2, 1),
-        steps=150,
-        batch_size=2,
-        crop=(8, 8),
         lr=3e-3,
         eval_every=50,
         patience=10,
