@@ -10,32 +10,14 @@
 #![warn(missing_docs)]
 
 use rayon::prelude::*;
-use thiserror::Error;
 
+mod dot;
+mod error;
 mod projected;
+pub use error::BankError;
 pub use projected::{PosedCamera, ProjectedOptions, QueryGrid, best_projected_cells};
 
-/// Everything that can go wrong in `descriptor_bank`.
-#[derive(Debug, Clone, PartialEq, Error)]
-pub enum BankError {
-    /// An argument is malformed; `arg` names it as the public API spells it.
-    #[error("{arg}: {reason}")]
-    InvalidInput {
-        /// The argument, as the public API spells it.
-        arg: &'static str,
-        /// What is wrong with it.
-        reason: String,
-    },
-}
-
-impl BankError {
-    fn invalid(arg: &'static str, reason: impl Into<String>) -> Self {
-        BankError::InvalidInput {
-            arg,
-            reason: reason.into(),
-        }
-    }
-}
+use dot::dot;
 
 /// The cells of a descriptor bank, sorted by leaf.
 #[derive(Debug, Clone, Copy)]
@@ -126,25 +108,6 @@ impl<'a> LeafBank<'a> {
             })
             .collect())
     }
-}
-
-/// Eight partial sums, so the compiler vectorises without reassociating floats itself.
-#[inline]
-fn dot(a: &[f32], b: &[f32]) -> f32 {
-    let mut acc = [0f32; 8];
-    let (a8, b8) = (a.chunks_exact(8), b.chunks_exact(8));
-    let tail: f32 = a8
-        .remainder()
-        .iter()
-        .zip(b8.remainder())
-        .map(|(x, y)| x * y)
-        .sum();
-    for (x, y) in a8.zip(b8) {
-        for l in 0..8 {
-            acc[l] += x[l] * y[l];
-        }
-    }
-    acc.iter().sum::<f32>() + tail
 }
 
 #[cfg(test)]

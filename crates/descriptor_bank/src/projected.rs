@@ -11,7 +11,8 @@
 
 use rayon::prelude::*;
 
-use crate::{BankError, dot};
+use crate::dot::dot;
+use crate::error::BankError;
 
 /// A pinhole camera and its pose: a world point `X` lands at pixel `K (R X + t)`.
 #[derive(Debug, Clone, Copy, PartialEq)]
