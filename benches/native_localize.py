@@ -7,8 +7,8 @@ Maps SUN3D fragment 1 from every 5th frame as tests/conftest.py's `sun3d_mapped`
 frames as PPM queries, and localizes them three ways at each thread count, in this one run:
 the native example `localize_images` (a process without Python; ONNX Runtime at that many
 intra-op threads, the RANSAC on as many), the Python path with the float32 classifier the
-export holds (`LocalizeConfig(bf16=False)`) and the bf16 one (the default where
-`native_bf16()`). Prints markdown:
+export holds (`LocalizeConfig(bf16=False)`) and, as `srcloc bench` chooses
+(`srcloc.bench_tables.precisions`), the bf16 one where the CPU runs bf16. Prints markdown:
 the model file's and the export's sizes, the poses' distance between the paths and to the
 ground truth, and the median time per stage (ms) over the queries, each path warmed up on
 the first query first. Needs the `native` extra and cargo.
@@ -34,6 +34,7 @@ WARMUP = 2
 
 
 def main() -> None:
+    from srcloc.bench_tables import precisions
     from srcloc.data import read_frames
     from srcloc.evaluation import pose_errors_cm_deg
     from srcloc.export import export_model, write_query_files
@@ -92,12 +93,14 @@ def main() -> None:
     }
     for process in natives.values():
         process.stdout.readline()  # the warmed-up first query
-    names = ("native (Rust, ONNX Runtime)", "Python, float32 classifier", "Python, bf16 classifier")
+    # The Python paths: float32 always, bf16 where this CPU runs it (srcloc bench's choice).
+    python_paths = [(f"Python, {label} classifier", bf16) for label, bf16 in precisions()]
+    names = ("native (Rust, ONNX Runtime)", *(name for name, _ in python_paths))
     results = {(t, name): [] for t in args.threads for name in names}
     configs = {
         (t, bf16): LocalizeConfig(num_threads=t, bf16=bf16)
         for t in args.threads
-        for bf16 in (False, True)
+        for _, bf16 in python_paths
     }
     for cfg in configs.values():
         for _ in range(WARMUP):
@@ -109,7 +112,7 @@ def main() -> None:
             r = json.loads(natives[t].stdout.readline())
             pose = r["estimated_cam_to_world"]
             results[t, names[0]].append({"pose": None if pose is None else np.array(pose), **r})
-            for name, bf16 in zip(names[1:], (False, True), strict=True):
+            for name, bf16 in python_paths:
                 loc = model.localize(frame.image, frame.K, configs[t, bf16])
                 results[t, name].append(
                     {"pose": loc.estimated_cam_to_world, "timings_ms": loc.timings_ms}
