@@ -113,7 +113,7 @@ fn cost(
 }
 
 /// Up to `iterations` of Levenberg–Marquardt on Σ ρ(|project(pose · x_i) − pixel_i|²) from
-/// `init`, ρ as [`loss`]: the squared error for `cauchy_px` = 0, else the Cauchy loss of
+/// `init`, ρ as `loss` computes it: the squared error for `cauchy_px` = 0, else the Cauchy loss of
 /// scale `cauchy_px` (px), fitted by reweighting each residual with dρ/d(e²) at the
 /// iteration's pose.
 pub fn levenberg_marquardt(
