@@ -210,7 +210,8 @@ class Localizer:
         t1 = time.perf_counter()
         leaf, prob = self.leaves(features, cfg)
         t2 = time.perf_counter()
-        found = _core.localize_grid(self.scene, features.numpy(), leaf, prob, K, cfg)
+        # float() is free for the float32 the extractors return, and reads any other dtype.
+        found = _core.localize_grid(self.scene, features.float().numpy(), leaf, prob, K, cfg)
         timings = {
             "extractor": extractor_ms,
             "classifier": 1e3 * (t2 - t1),
