@@ -49,8 +49,9 @@ pub const PROJECTED_FITTED: [(&str, f64); 5] = [
     ("intercept", -15.3075),
 ];
 
-/// The match refinement's calibration: a logistic model over named features.
-#[derive(Debug, Clone, PartialEq)]
+/// The match refinement's calibration: a logistic model over named features (an export's
+/// manifest holds it under these field names).
+#[derive(Debug, Clone, PartialEq, Deserialize)]
 pub struct Calibration {
     /// The feature names, a subset of [`FEATURES`].
     pub features: Vec<String>,
@@ -73,7 +74,7 @@ impl Default for Calibration {
 
 /// The projected match's calibration: a logistic model over that stage's evidence, whose
 /// spread is over the [`Calibration`]'s `spread_blocks`.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, Deserialize)]
 pub struct ProjectedCalibration {
     /// The feature names, a subset of [`PROJECTED_FEATURES`].
     pub features: Vec<String>,

@@ -33,21 +33,6 @@ struct ArrayEntry {
     shape: Vec<usize>,
 }
 
-/// The manifest's `confidence`: `query_core::Calibration` as `srcloc export` wrote it.
-#[derive(Debug, Deserialize)]
-struct ManifestCalibration {
-    features: Vec<String>,
-    coefficients: BTreeMap<String, f64>,
-    spread_blocks: [usize; 2],
-}
-
-/// The manifest's `projected_confidence` (from format 2 on).
-#[derive(Debug, Deserialize)]
-struct ManifestProjectedCalibration {
-    features: Vec<String>,
-    coefficients: BTreeMap<String, f64>,
-}
-
 #[derive(Debug, Deserialize)]
 struct Manifest {
     magic: String,
@@ -56,9 +41,9 @@ struct Manifest {
     image_size: [usize; 2],
     channels: usize,
     arrays: BTreeMap<String, ArrayEntry>,
-    confidence: ManifestCalibration,
+    confidence: Calibration,
     // Absent before format 2.
-    projected_confidence: Option<ManifestProjectedCalibration>,
+    projected_confidence: Option<ProjectedCalibration>,
     files: BTreeMap<String, FileEntry>,
 }
 
@@ -198,8 +183,8 @@ impl Export {
     /// The scene of the export's arrays and the manifest's calibrations.
     fn read_scene(
         &self,
-        confidence: ManifestCalibration,
-        projected_confidence: Option<ManifestProjectedCalibration>,
+        calibration: Calibration,
+        projected_calibration: Option<ProjectedCalibration>,
     ) -> Result<Scene, NativeError> {
         let candidates = self.array::<f64>("leaf_candidates")?;
         let shape = &candidates.shape;
@@ -215,16 +200,6 @@ impl Export {
         } else {
             None
         };
-        let c = confidence;
-        let calibration = Calibration {
-            features: c.features,
-            coefficients: c.coefficients,
-            spread_blocks: c.spread_blocks,
-        };
-        let projected_calibration = projected_confidence.map(|p| ProjectedCalibration {
-            features: p.features,
-            coefficients: p.coefficients,
-        });
         Scene::new(
             leaf_candidates.collect(),
             q,
