@@ -36,5 +36,5 @@ pub use confidence::{Calibration, Evidence, ProjectedCalibration};
 pub use error::QueryError;
 pub use grid::{GRID_STRIDE, MIN_QUERY_SIDE_PX};
 pub use options::{LocalizeOptions, OptionError, ProjectedMatch};
-pub use pipeline::{Localization, NetworkOutputs, Timings, localize};
+pub use pipeline::{Localization, NetworkOutputs, Timings, check_request, localize};
 pub use scene::{Bank, Scene};

@@ -119,11 +119,8 @@ pub fn localize(
     k_33: &Matrix3<f64>,
     options: &LocalizeOptions,
 ) -> Result<Localization, QueryError> {
-    options.validate()?;
+    check_request(k_33, options)?;
     outputs.check(scene)?;
-    if k_33.iter().any(|v| !v.is_finite()) {
-        return Err(QueryError::invalid("K", "must be finite"));
-    }
     let started = Instant::now();
     let query = Query {
         scene,
@@ -163,6 +160,16 @@ pub fn localize(
             ..Timings::default()
         },
     })
+}
+
+/// The checks of [`localize`] that need no network outputs, so that a caller can make them
+/// before it runs its networks: every option in bounds, and `k_33` finite.
+pub fn check_request(k_33: &Matrix3<f64>, options: &LocalizeOptions) -> Result<(), QueryError> {
+    options.validate()?;
+    if k_33.iter().any(|v| !v.is_finite()) {
+        return Err(QueryError::invalid("K", "must be finite"));
+    }
+    Ok(())
 }
 
 /// One query's inputs, borrowed by its stages.

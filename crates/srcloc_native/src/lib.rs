@@ -216,10 +216,8 @@ impl Localizer {
         k_33: &Matrix3<f64>,
         options: &LocalizeOptions,
     ) -> Result<Localization, NativeError> {
-        options.validate().map_err(query_core::QueryError::from)?;
-        if k_33.iter().any(|v| !v.is_finite()) {
-            return Err(NativeError::invalid("K", "must be finite"));
-        }
+        // Before the networks, so that a bad option costs no inference.
+        query_core::check_request(k_33, options)?;
         let t0 = Instant::now();
         let [h, w] = self.export.image_size;
         let (pixels_hw3, k) = if [image.height, image.width] == [h, w] {
