@@ -161,8 +161,11 @@ class DescriptorBank:
         return F.normalize(self.codes_MK.float(), dim=1).numpy()
 
     def descriptors_of(self, rows_N: np.ndarray) -> np.ndarray:
-        """(N, C) float32 unit descriptors of bank rows ``rows_N``."""
-        return self._rows_MC[rows_N]
+        """(N, C) float32 unit descriptors of bank rows ``rows_N``, decoded as ``_rows_MC``
+        decodes every row (each row on its own, so only the rows asked for: a SceneSet's
+        codebook needs 1024 of a bank's tens of thousands)."""
+        codes = self.codes_MK.numpy()[np.asarray(rows_N)]
+        return _core.decode_bank_rows(codes, self.basis_CK.float().numpy())
 
     def best_cells(self, query_CN: torch.Tensor, leaf_N: np.ndarray) -> np.ndarray:
         """(N,) int64 bank row of the most similar cell in each pixel's leaf, −1 where the
