@@ -13,7 +13,7 @@ import numpy as np
 
 from srcloc.data.frame import camera_points
 from srcloc.errors import InputError
-from srcloc.report_files import camera_centres_plot, coverage_plot, write_csv, write_json
+from srcloc.evaluation.files import camera_centres_plot, coverage_plot, write_csv, write_json
 
 # (translation cm, rotation degrees) thresholds of the recalls the field reports.
 RECALL_THRESHOLDS = ((2.0, 2.0), (5.0, 5.0), (10.0, 10.0))

@@ -1,6 +1,6 @@
-"""Localization accuracy over a set of posed query frames: :func:`evaluate` localizes them
-and returns a :class:`Report`. The numbers live in :mod:`srcloc.metrics` and the files and
-plots in :mod:`srcloc.report_files`; their public names are re-exported here."""
+"""The evaluation loop: :func:`evaluate` localizes a set of posed query frames and returns a
+:class:`~srcloc.evaluation.metrics.Report`; :func:`query_leaf_accuracy` scores the classifier
+alone on them."""
 
 from __future__ import annotations
 
@@ -10,9 +10,8 @@ from collections.abc import Iterable, Sequence
 import numpy as np
 
 from srcloc.errors import InputError
+from srcloc.evaluation.metrics import FrameResult, Report
 from srcloc.geometry import pose_errors_cm_deg
-from srcloc.metrics import RECALL_THRESHOLDS, RESIDUAL_RANGE_M, FrameResult, MapCloud, Report
-from srcloc.report_files import camera_centres_plot
 
 
 def rows_from_estimates(
@@ -97,15 +96,4 @@ def query_leaf_accuracy(model, frames: Sequence, config=None) -> float:
     return hits / total if total else math.nan
 
 
-__all__ = [
-    "RECALL_THRESHOLDS",
-    "RESIDUAL_RANGE_M",
-    "FrameResult",
-    "MapCloud",
-    "Report",
-    "camera_centres_plot",
-    "evaluate",
-    "pose_errors_cm_deg",
-    "query_leaf_accuracy",
-    "rows_from_estimates",
-]
+__all__ = ["evaluate", "query_leaf_accuracy", "rows_from_estimates"]

@@ -21,7 +21,7 @@ def write_json(path: str | os.PathLike, data: dict) -> None:
 
 
 def write_csv(path: str | os.PathLike, rows: Sequence) -> None:
-    """One line per :class:`~srcloc.metrics.FrameResult`: its errors, inliers, confidence
+    """One line per :class:`~srcloc.evaluation.metrics.FrameResult`: its errors, inliers, confidence
     and one column per timed stage (empty where a row lacks it)."""
     stages = sorted({s for r in rows for s in r.timings_ms})
     with atomic_write(path, "w", newline="") as out:
@@ -51,7 +51,7 @@ def write_csv(path: str | os.PathLike, rows: Sequence) -> None:
 
 def coverage_plot(path: str | os.PathLike, curve: Sequence[dict], title: str = "") -> None:
     """Accuracy (within 5 cm / 5°) against coverage, one point per entry of `curve`
-    (:meth:`~srcloc.metrics.Report.coverage_curve`), PNG."""
+    (:meth:`~srcloc.evaluation.metrics.Report.coverage_curve`), PNG."""
     import matplotlib
 
     matplotlib.use("Agg")
