@@ -8,7 +8,7 @@ frames as PPM queries, and localizes them three ways at each thread count, in th
 the native example `localize_images` (a process without Python; ONNX Runtime at that many
 intra-op threads, the RANSAC on as many), the Python path with the float32 classifier the
 export holds (`LocalizeConfig(bf16=False)`) and, as `srcloc bench` chooses
-(`srcloc.bench_tables.precisions`), the bf16 one where the CPU runs bf16. Prints markdown:
+(`srcloc.bench.precisions`), the bf16 one where the CPU runs bf16. Prints markdown:
 the model file's and the export's sizes, the poses' distance between the paths and to the
 ground truth, and the median time per stage (ms) over the queries, each path warmed up on
 the first query first. Needs the `native` extra and cargo.
@@ -34,7 +34,7 @@ WARMUP = 2
 
 
 def main() -> None:
-    from srcloc.bench_tables import precisions
+    from srcloc.bench import precisions
     from srcloc.data import read_frames
     from srcloc.evaluation import pose_errors_cm_deg
     from srcloc.export import export_model, write_query_files

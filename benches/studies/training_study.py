@@ -70,7 +70,7 @@ def main() -> None:
 
     import torch
 
-    from srcloc.bench_tables import spread
+    from srcloc.bench.tables import spread
     from srcloc.demo import demo_frames
     from srcloc.evaluation import evaluate, query_leaf_accuracy
     from srcloc.localize import LocalizeConfig

@@ -9,7 +9,7 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
-from srcloc.bench_tables import accuracy_cells, baseline_reports, median_residual_cm, report_of
+from srcloc.bench.tables import accuracy_cells, baseline_reports, median_residual_cm, report_of
 from srcloc.threads import torch_threads
 
 VIEWPOINT_SHIFTS_M = (0.0, 0.25, 0.5)

@@ -1,8 +1,8 @@
 """What the `srcloc bench` tables share: the CPU's name, the precisions they run in, the
 reports of srcloc's and the baselines' results, and the cells those reports fill.
 
-:mod:`srcloc.bench` (per-stage times), :mod:`srcloc.bench_mapping` and
-:mod:`srcloc.bench_views` build their tables from these.
+:mod:`srcloc.bench.stages` (per-stage times), :mod:`srcloc.bench.mapping` and
+:mod:`srcloc.bench.views` build their tables from these.
 """
 
 from __future__ import annotations

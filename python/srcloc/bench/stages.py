@@ -3,9 +3,6 @@
 One run, one table: mapping time and model size; per-stage localization time at each thread
 count (extractor, classifier, RANSAC, end to end); the RANSAC alone against PoseLib on the
 same correspondences; and the HLoc-style and nearest-frame baselines on the same split.
-The other tables are :mod:`srcloc.bench_mapping` (`srcloc bench mapping`) and
-:mod:`srcloc.bench_views` (`viewpoints`, `temporal`); their public names, and those of
-:mod:`srcloc.bench_tables`, are re-exported here.
 """
 
 from __future__ import annotations
@@ -16,8 +13,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from srcloc.bench_mapping import run_mapping_bench
-from srcloc.bench_tables import (
+from srcloc.bench.tables import (
     accuracy_summary,
     baseline_reports,
     cpu_name,
@@ -25,13 +21,6 @@ from srcloc.bench_tables import (
     report_of,
     saved_bytes,
     spread,
-)
-from srcloc.bench_views import (
-    VIEWPOINT_SHIFTS_M,
-    VIEWPOINT_YAWS_DEG,
-    run_temporal_bench,
-    run_viewpoints_bench,
-    temporal_split,
 )
 
 # Image size (width, height) of srcloc.pnp.synthetic_problem's camera, for PoseLib's camera.
@@ -174,16 +163,4 @@ def run_bench(
     return lines
 
 
-__all__ = [
-    "POSELIB_RANSAC",
-    "SYNTHETIC_PROBLEM_SIZE_WH",
-    "VIEWPOINT_SHIFTS_M",
-    "VIEWPOINT_YAWS_DEG",
-    "cpu_name",
-    "precisions",
-    "run_bench",
-    "run_mapping_bench",
-    "run_temporal_bench",
-    "run_viewpoints_bench",
-    "temporal_split",
-]
+__all__ = ["POSELIB_RANSAC", "SYNTHETIC_PROBLEM_SIZE_WH", "run_bench"]

@@ -8,7 +8,7 @@ import os
 import time
 from collections.abc import Sequence
 
-from srcloc.bench_tables import accuracy_summary, cpu_name, precisions, saved_bytes, spread
+from srcloc.bench.tables import accuracy_summary, cpu_name, precisions, saved_bytes, spread
 from srcloc.threads import torch_threads
 
 
