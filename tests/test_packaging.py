@@ -25,7 +25,8 @@ def test_wheel_builds_and_imports_on_its_own(tmp_path):
     (wheel,) = tmp_path.glob("srcloc-*.whl")
     names = zipfile.ZipFile(wheel).namelist()
     assert any(n.startswith("srcloc/_core.") and n.endswith(".so") for n in names), names
-    assert {"srcloc/__main__.py", "srcloc/cli.py", "srcloc/models/extractors.py"} <= set(names)
+    sources = {"srcloc/__main__.py", "srcloc/cli/__main__.py", "srcloc/models/extractors.py"}
+    assert sources <= set(names), names
     metadata = zipfile.ZipFile(wheel).read(next(n for n in names if n.endswith("METADATA")))
     assert b"Requires-Dist: torch" in metadata and b"Requires-Dist: numpy" in metadata
 

@@ -1,5 +1,6 @@
-"""The ``srcloc`` command line. It only parses arguments (:mod:`srcloc.cli_args`) and calls the
-pipeline modules; the many-scene commands are :mod:`srcloc.cli_many`."""
+"""The ``srcloc`` command line's parser and its one-scene commands. It only parses arguments
+(:mod:`srcloc.cli.args`) and calls the pipeline modules; the many-scene commands are
+:mod:`srcloc.cli.many`."""
 
 from __future__ import annotations
 
@@ -11,9 +12,9 @@ from pathlib import Path
 import numpy as np
 
 import srcloc
-from srcloc.cli_args import SUBCOMMANDS
-from srcloc.cli_many import cmd_eval_many, cmd_map_many
-from srcloc.cli_output import EXIT_ERROR, EXIT_INTERRUPTED, emit
+from srcloc.cli.args import SUBCOMMANDS
+from srcloc.cli.many import cmd_eval_many, cmd_map_many
+from srcloc.cli.output import EXIT_ERROR, EXIT_INTERRUPTED, emit
 from srcloc.errors import DataError, InputError, SrclocError
 
 
@@ -326,7 +327,3 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"srcloc {args.command}: interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -1,5 +1,5 @@
 """What every `srcloc` subcommand shares when it answers: the exit codes and the one way to
-print a result (JSON with `--json`, text otherwise). `cli` and `cli_many` both import it."""
+print a result (JSON with `--json`, text otherwise). `commands` and `many` both import it."""
 
 from __future__ import annotations
 

@@ -1,6 +1,7 @@
 """The arguments of every ``srcloc`` subcommand: one function a subcommand adds them to a
 parser, and :data:`SUBCOMMANDS`, the table :func:`srcloc.cli.build_parser` builds from.
-Running them is :mod:`srcloc.cli` (one scene) and :mod:`srcloc.cli_many` (many scenes)."""
+Running them is :mod:`srcloc.cli.commands` (one scene) and :mod:`srcloc.cli.many` (many
+scenes)."""
 
 from __future__ import annotations
 

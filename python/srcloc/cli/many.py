@@ -1,12 +1,12 @@
 """`srcloc map-many` and `srcloc eval-many`: the many-scene commands of :mod:`srcloc.cli`,
-parsed by :mod:`srcloc.cli_args` and run by :mod:`srcloc.distributed` (Ray)."""
+parsed by :mod:`srcloc.cli.args` and run by :mod:`srcloc.distributed` (Ray)."""
 
 from __future__ import annotations
 
 import argparse
 import sys
 
-from srcloc.cli_output import EXIT_ERROR, emit
+from srcloc.cli.output import EXIT_ERROR, emit
 
 
 def _many_result(args: argparse.Namespace, rows: list) -> int:
