@@ -1,5 +1,5 @@
-"""Ray underneath :mod:`srcloc.distributed`: start or join a Ray, run one task per job and
-hand the results over as they come; Ctrl-C cancels every task still running.
+"""Ray underneath :mod:`srcloc.distributed.scenes`: start or join a Ray, run one task per
+job and hand the results over as they come; Ctrl-C cancels every task still running.
 
 ``address=None`` starts a local Ray sized to this machine (loopback only, no dashboard) and
 shuts it down at the end; ``"auto"``, ``"HOST:PORT"`` or ``"ray://HOST:PORT"`` join a cluster

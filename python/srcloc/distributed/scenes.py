@@ -1,12 +1,9 @@
-"""Map and evaluate many scenes on a Ray cluster: one Ray task per scene (issue #19).
+"""The per-scene tasks and the drivers that run them, one Ray task per scene
+(:func:`map_scenes`, :func:`evaluate_scenes`).
 
 Workers never write into ``out_dir``: a task returns its model to the driver, which writes
 it atomically, so a cluster needs no shared file system and a cancelled or killed task
-leaves no partial file. Starting or joining the Ray and running the tasks is
-:mod:`srcloc.ray_tasks` (``address=None`` starts a local Ray, loopback only; ``"auto"``,
-``"HOST:PORT"`` or ``"ray://HOST:PORT"`` join a cluster started with ``ray start``); the
-summary rows and files are :mod:`srcloc.scene_rows`. Their public names are re-exported
-here.
+leaves no partial file.
 """
 
 from __future__ import annotations
@@ -18,10 +15,10 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
+from srcloc.distributed.cluster import check_cpus, run_tasks
+from srcloc.distributed.rows import EvalRow, MapRow, finite, map_row, write_summary
 from srcloc.errors import InputError, SrclocError
 from srcloc.fileio import atomic_write
-from srcloc.ray_tasks import MAX_RETRIES, WAIT_POLL_S, check_cpus, run_tasks
-from srcloc.scene_rows import SUMMARY_STEM, EvalRow, MapRow, finite, map_row, table, write_summary
 from srcloc.specs import expand_specs, parse_spec
 
 MODEL_SUFFIX = ".srcloc"
@@ -141,9 +138,9 @@ def _run_scenes(
     cpus_per_scene: int,
     progress: bool,
 ) -> list:
-    """Run ``jobs`` (:func:`srcloc.ray_tasks.run_tasks`), filling ``rows`` (scene → row):
-    ``on_result`` adds a finished scene's row, a failed scene gets a ``row_type`` row with
-    its error. Returns every scene's row in the order of ``named``, also written as the
+    """Run ``jobs`` (:func:`srcloc.distributed.cluster.run_tasks`), filling ``rows`` (scene →
+    row): ``on_result`` adds a finished scene's row, a failed scene gets a ``row_type`` row
+    with its error. Returns every scene's row in the order of ``named``, also written as the
     summary in ``summary_dir``."""
 
     def failed(scene: str, error: str) -> None:
@@ -259,15 +256,4 @@ def evaluate_scenes(
     )
 
 
-__all__ = [
-    "MAX_RETRIES",
-    "MODEL_SUFFIX",
-    "SUMMARY_STEM",
-    "WAIT_POLL_S",
-    "EvalRow",
-    "MapRow",
-    "evaluate_scenes",
-    "map_scenes",
-    "scene_name",
-    "table",
-]
+__all__ = ["MODEL_SUFFIX", "evaluate_scenes", "map_scenes", "scene_name"]
