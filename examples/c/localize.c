@@ -15,6 +15,7 @@
 #include <stdlib.h>
 #include <string.h>
 
+#include "common.h"
 #include "srcloc.h"
 
 #define MAX_CENTRE_ERROR_M 0.05
@@ -35,29 +36,12 @@ static void centre_of(const double m[16], double c[3]) {
     }
 }
 
-/* Angle of R_a^T R_b in degrees. */
-static double rotation_error_deg(const double a[16], const double b[16]) {
-    double trace = 0.0;
-    for (int i = 0; i < 3; i++) {
-        for (int k = 0; k < 3; k++) {
-            trace += a[k * 4 + i] * b[k * 4 + i];
-        }
-    }
-    double cosine = (trace - 1.0) / 2.0;
-    cosine = cosine > 1.0 ? 1.0 : (cosine < -1.0 ? -1.0 : cosine);
-    return acos(cosine) * 180.0 / acos(-1.0);
-}
-
 int main(int argc, char **argv) {
     if (argc != 2) {
         fprintf(stderr, "usage: %s PROBLEM_FILE\n", argv[0]);
         return 2;
     }
-    if (srcloc_capi_version() != SRCLOC_CAPI_VERSION) {
-        fprintf(stderr, "header is C ABI version %d, library %u\n", SRCLOC_CAPI_VERSION,
-                srcloc_capi_version());
-        return 1;
-    }
+    if (!abi_version_matches()) return 1;
 
     FILE *f = fopen(argv[1], "rb");
     if (!f) {

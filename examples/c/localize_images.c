@@ -14,6 +14,7 @@
 #include <stdlib.h>
 #include <string.h>
 
+#include "common.h"
 #include "srcloc.h"
 
 #define MAX_CENTRE_ERROR_M 0.02
@@ -56,27 +57,12 @@ static uint8_t *read_ppm(const char *path, size_t *height, size_t *width) {
     return pixels;
 }
 
-/* Angle in degrees between the rotations of two row-major 4 x 4 poses. */
-static double rotation_error_deg(const double a[16], const double b[16]) {
-    double trace = 0.0;
-    for (int i = 0; i < 3; i++) {
-        for (int k = 0; k < 3; k++) trace += a[k * 4 + i] * b[k * 4 + i];
-    }
-    double cosine = (trace - 1.0) / 2.0;
-    cosine = cosine > 1.0 ? 1.0 : (cosine < -1.0 ? -1.0 : cosine);
-    return acos(cosine) * 180.0 / acos(-1.0);
-}
-
 int main(int argc, char **argv) {
     if (argc < 4) {
         fprintf(stderr, "usage: %s EXPORT_DIR QUERY_DIR NAME...\n", argv[0]);
         return 2;
     }
-    if (srcloc_capi_version() != SRCLOC_CAPI_VERSION) {
-        fprintf(stderr, "header is C ABI version %d, library %u\n", SRCLOC_CAPI_VERSION,
-                srcloc_capi_version());
-        return 1;
-    }
+    if (!abi_version_matches()) return 1;
     int failures = 0;
 
     /* A folder that is not an export: the documented code, one line, no handle. */
