@@ -36,27 +36,29 @@ pub struct Stats {
     pub refine_ms: f64,
 }
 
+/// `[("field", stats.field), …]`: each field is named once, so its key cannot drift from it.
+macro_rules! by_name {
+    ($stats:expr, $($field:ident),+) => {
+        [$((stringify!($field), $stats.$field)),+]
+    };
+}
+
 impl Stats {
     /// The counters by name: the one list the bindings publish (Python's `stats` keys).
     pub fn counts(&self) -> [(&'static str, usize); 5] {
-        [
-            ("hypotheses_scored", self.hypotheses_scored),
-            ("hypotheses_failed", self.hypotheses_failed),
-            ("samples_drawn", self.samples_drawn),
-            ("samples_rejected", self.samples_rejected),
-            ("refine_iterations", self.refine_iterations),
-        ]
+        by_name!(
+            self,
+            hypotheses_scored,
+            hypotheses_failed,
+            samples_drawn,
+            samples_rejected,
+            refine_iterations
+        )
     }
 
     /// The wall times in milliseconds by name, the call's total first.
     pub fn times_ms(&self) -> [(&'static str, f64); 5] {
-        [
-            ("time_ms", self.time_ms),
-            ("sample_ms", self.sample_ms),
-            ("score_ms", self.score_ms),
-            ("polish_ms", self.polish_ms),
-            ("refine_ms", self.refine_ms),
-        ]
+        by_name!(self, time_ms, sample_ms, score_ms, polish_ms, refine_ms)
     }
 }
 
