@@ -128,6 +128,24 @@ pub(crate) unsafe fn output<'a, T>(
     Ok(unsafe { std::slice::from_raw_parts_mut(ptr, len) })
 }
 
+/// The output array at `ptr` (`arg`, non-null), whose length `len` (the argument
+/// `<arg>_len`) must be exactly `want` (`what` says why): every array getter's two checks.
+///
+/// # Safety
+/// As [`output`].
+pub(crate) unsafe fn output_exact<'a, T>(
+    ptr: *mut T,
+    len: usize,
+    arg: &str,
+    want: usize,
+    what: &str,
+) -> Result<&'a mut [T], Failure> {
+    // SAFETY: the caller's contract.
+    let out = unsafe { output(ptr, len, arg) }?;
+    check_len(&format!("{arg}_len"), len, want, what)?;
+    Ok(out)
+}
+
 /// Reinterprets a flat buffer of `W * rows` values as `rows` arrays of `W`.
 pub(crate) fn rows_of<const W: usize>(
     flat: &[f64],

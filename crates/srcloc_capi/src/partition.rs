@@ -6,8 +6,8 @@ use std::ffi::c_char;
 use kmeans_tree::{BuildOptions, PartitionTree};
 
 use crate::ffi::{
-    Failure, check_len, fill, free_handle, guard, handle_ref, input, new_handle, options_or,
-    output, path_arg, rows_of,
+    Failure, fill, free_handle, guard, handle_ref, input, new_handle, options_or, output,
+    output_exact, path_arg, rows_of,
 };
 use crate::{SRCLOC_MAX_LEVELS, SrclocStatus};
 
@@ -244,8 +244,9 @@ pub unsafe extern "C" fn srcloc_partition_leaf_of(
         // SAFETY: the caller's contract (all three).
         let tree = unsafe { tree_ref(tree) }?;
         let points = unsafe { points_arg(points, points_len) }?;
-        let out = unsafe { output(leaf_ids, leaf_ids_len, "leaf_ids") }?;
-        check_len("leaf_ids_len", leaf_ids_len, points.len(), "one per point")?;
+        let want = points.len();
+        let out =
+            unsafe { output_exact(leaf_ids, leaf_ids_len, "leaf_ids", want, "one per point") }?;
         for (o, id) in out.iter_mut().zip(tree.leaf_of(&points, exact != 0)?) {
             *o = i64::from(id);
         }
@@ -270,13 +271,8 @@ pub unsafe extern "C" fn srcloc_partition_path_of(
         // SAFETY: the caller's contract (all three).
         let tree = unsafe { tree_ref(tree) }?;
         let points = unsafe { points_arg(points, points_len) }?;
-        let out = unsafe { output(path, path_len, "path") }?;
-        check_len(
-            "path_len",
-            path_len,
-            points.len() * tree.n_levels(),
-            "P x n_levels",
-        )?;
+        let want = points.len() * tree.n_levels();
+        let out = unsafe { output_exact(path, path_len, "path", want, "P x n_levels") }?;
         for (o, c) in out.iter_mut().zip(tree.path_of(&points)?) {
             *o = i64::from(c);
         }
@@ -299,14 +295,9 @@ pub unsafe extern "C" fn srcloc_partition_candidates(
     guard(|| {
         // SAFETY: the caller's contract (both).
         let tree = unsafe { tree_ref(tree) }?;
-        let out = unsafe { output(candidates, candidates_len, "candidates") }?;
         let table = tree.candidates();
-        check_len(
-            "candidates_len",
-            candidates_len,
-            table.len() * 3,
-            "n_leaves x q x 3",
-        )?;
+        let (want, what) = (table.len() * 3, "n_leaves x q x 3");
+        let out = unsafe { output_exact(candidates, candidates_len, "candidates", want, what) }?;
         for (o, v) in out.iter_mut().zip(table.iter().flatten()) {
             *o = *v;
         }

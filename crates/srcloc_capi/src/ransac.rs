@@ -7,7 +7,7 @@ use ransac_core::{Correspondences, Estimate, Intrinsics, RansacOptions, RefineOp
 use crate::SrclocStatus;
 use crate::ffi::{
     Failure, check_len, fill, free_handle, guard, handle_ref, input, new_handle, options_or,
-    output, rows_of,
+    output_exact, rows_of,
 };
 
 /// Options of [`srcloc_ransac`]; fill with [`srcloc_ransac_options_default`]. The fields
@@ -406,8 +406,8 @@ pub unsafe extern "C" fn srcloc_estimate_inliers(
     guard(|| {
         // SAFETY: the caller's contract (both).
         let e = unsafe { estimate_ref(estimate) }?;
-        let out = unsafe { output(inliers, inliers_len, "inliers") }?;
-        check_len("inliers_len", inliers_len, e.inliers.len(), "one per pixel")?;
+        let want = e.inliers.len();
+        let out = unsafe { output_exact(inliers, inliers_len, "inliers", want, "one per pixel") }?;
         for (o, &b) in out.iter_mut().zip(&e.inliers) {
             *o = u8::from(b);
         }
@@ -429,13 +429,8 @@ pub unsafe extern "C" fn srcloc_estimate_best_candidates(
     guard(|| {
         // SAFETY: the caller's contract (both).
         let e = unsafe { estimate_ref(estimate) }?;
-        let out = unsafe { output(best, best_len, "best") }?;
-        check_len(
-            "best_len",
-            best_len,
-            e.best_candidate.len(),
-            "one per pixel",
-        )?;
+        let want = e.best_candidate.len();
+        let out = unsafe { output_exact(best, best_len, "best", want, "one per pixel") }?;
         out.copy_from_slice(&e.best_candidate);
         Ok(())
     })
