@@ -3,7 +3,7 @@
 
 use std::ffi::c_char;
 
-use kmeans_tree::{BuildOptions, PartitionTree};
+use kmeans_tree::{BuildOptions, KmeansError, PartitionTree, Point};
 
 use crate::ffi::{
     Failure, fill, free_handle, guard, handle_ref, input, new_handle, options_or, output,
@@ -226,6 +226,34 @@ pub unsafe extern "C" fn srcloc_partition_info(
     })
 }
 
+/// The body of [`srcloc_partition_leaf_of`] and [`srcloc_partition_path_of`]: checks the
+/// tree, the points (`points_len = 3 P`) and `out` (its pointer, length and name), which
+/// must hold `P ·` the width that `width` gives (and says why), then writes what `query`
+/// returns for the points to it as `int64_t`s.
+///
+/// # Safety
+/// As those two functions.
+unsafe fn per_point_query(
+    tree: *const SrclocPartitionTree,
+    points: *const f64,
+    points_len: usize,
+    (out, out_len, arg): (*mut i64, usize, &str),
+    width: impl FnOnce(&PartitionTree) -> (usize, &'static str),
+    query: impl FnOnce(&PartitionTree, &[Point]) -> Result<Vec<u32>, KmeansError>,
+) -> SrclocStatus {
+    guard(|| {
+        // SAFETY: the caller's contract (all three).
+        let tree = unsafe { tree_ref(tree) }?;
+        let points = unsafe { points_arg(points, points_len) }?;
+        let (per_point, what) = width(tree);
+        let out = unsafe { output_exact(out, out_len, arg, points.len() * per_point, what) }?;
+        for (o, id) in out.iter_mut().zip(query(tree, &points)?) {
+            *o = i64::from(id);
+        }
+        Ok(())
+    })
+}
+
 /// Per point (`points_len = 3 P`), its dense leaf id: by descending the tree, or with
 /// `exact != 0` the nearest leaf centre over all leaves. `leaf_ids_len` must be `P`.
 ///
@@ -240,18 +268,11 @@ pub unsafe extern "C" fn srcloc_partition_leaf_of(
     leaf_ids: *mut i64,
     leaf_ids_len: usize,
 ) -> SrclocStatus {
-    guard(|| {
-        // SAFETY: the caller's contract (all three).
-        let tree = unsafe { tree_ref(tree) }?;
-        let points = unsafe { points_arg(points, points_len) }?;
-        let want = points.len();
-        let out =
-            unsafe { output_exact(leaf_ids, leaf_ids_len, "leaf_ids", want, "one per point") }?;
-        for (o, id) in out.iter_mut().zip(tree.leaf_of(&points, exact != 0)?) {
-            *o = i64::from(id);
-        }
-        Ok(())
-    })
+    let out = (leaf_ids, leaf_ids_len, "leaf_ids");
+    let width = |_: &PartitionTree| (1, "one per point");
+    let query = |tree: &PartitionTree, points: &[Point]| tree.leaf_of(points, exact != 0);
+    // SAFETY: the caller's contract.
+    unsafe { per_point_query(tree, points, points_len, out, width, query) }
 }
 
 /// Per point, the child index taken at each level: `P × n_levels` row-major, so
@@ -267,17 +288,10 @@ pub unsafe extern "C" fn srcloc_partition_path_of(
     path: *mut i64,
     path_len: usize,
 ) -> SrclocStatus {
-    guard(|| {
-        // SAFETY: the caller's contract (all three).
-        let tree = unsafe { tree_ref(tree) }?;
-        let points = unsafe { points_arg(points, points_len) }?;
-        let want = points.len() * tree.n_levels();
-        let out = unsafe { output_exact(path, path_len, "path", want, "P x n_levels") }?;
-        for (o, c) in out.iter_mut().zip(tree.path_of(&points)?) {
-            *o = i64::from(c);
-        }
-        Ok(())
-    })
+    let out = (path, path_len, "path");
+    let width = |tree: &PartitionTree| (tree.n_levels(), "P x n_levels");
+    // SAFETY: the caller's contract.
+    unsafe { per_point_query(tree, points, points_len, out, width, PartitionTree::path_of) }
 }
 
 /// The candidate table: `n_leaves × q × 3` doubles, NaN-padded where a leaf has fewer
