@@ -88,6 +88,39 @@ def test_predict_never_returns_absent_children():
     assert torch.equal(leaf, torch.as_tensor(table)[path[:, 0], path[:, 1]])
 
 
+def test_a_coarse_level_1_sees_only_the_block_means_of_the_features():
+    # coarse_stride 2: level 1 runs on the 2 x 2 block means, so shuffling the cells inside
+    # each block leaves its logits as they are and changing a block's mean does not; level 2
+    # runs on every cell and sees the shuffle.
+    cfg = ClassifierConfig(
+        in_channels=16, branching=(4, 5), width=16, mlp_width=16, coarse_stride=2
+    )
+    net = _net(cfg)
+    feats = torch.randn(1, 16, 8, 10)
+    blocks = feats.reshape(1, 16, 4, 2, 5, 2)
+    shuffled = blocks.flip(3).flip(5).reshape(1, 16, 8, 10)
+    moved = feats.clone()
+    moved[..., :2, :2] += 1.0
+    paths = torch.zeros(1, 2, 8, 10, dtype=torch.int64)
+    with torch.no_grad():
+        base, same, other = (net(x, paths) for x in (feats, shuffled, moved))
+    torch.testing.assert_close(same[0], base[0])
+    assert (same[1] - base[1]).abs().max() > 1e-4
+    assert (other[0] - base[0]).abs().max() > 1e-4
+    # Odd sizes: the last block is partial, the logits keep the full grid.
+    leaf, _, _ = net.predict(torch.randn(1, 16, 7, 9), np.arange(20).reshape(4, 5))
+    assert leaf.shape == (1, 7, 9)
+
+
+def test_classifier_configs_without_coarse_stride_read_as_every_level_at_full_grid():
+    # Model files written before coarse_stride existed hold configs without it.
+    old = ClassifierConfig().to_dict()
+    del old["coarse_stride"]
+    assert ClassifierConfig.from_dict(old).coarse_stride == 1
+    with pytest.raises(InputError, match="coarse_stride"):
+        ClassifierConfig(coarse_stride=3).validate()  # does not divide the dilation 4
+
+
 def test_bad_inputs_are_input_errors():
     net = _net()
     with pytest.raises(InputError, match="features"):

@@ -27,6 +27,7 @@ TRAINING_FIELDS = {
     "mlp_width",
     "kernel_size",
     "dilations",
+    "coarse_stride",
     "steps",
     "batch_size",
     "crop",
@@ -51,12 +52,14 @@ def parse_variant(text: str) -> tuple[str, dict]:
 
 
 def forward_mflop_per_cell(cfg, in_channels: int) -> float:
-    """Multiply-adds ×2 of one grid cell through every level net (convs, hidden, logits)."""
+    """Multiply-adds ×2 of one grid cell through every level net (convs, hidden, logits);
+    level 1's at 1/coarse_stride² of the cells."""
     c = cfg.classifier_config(in_channels, cfg.branching)
     widths = [c.in_channels] + [c.width] * c.n_convs
     conv_macs = sum(c.kernel_size**2 * a * b for a, b in zip(widths[:-1], widths[1:], strict=True))
-    head_macs = sum(c.width * c.mlp_width + c.mlp_width * m for m in c.branching)
-    return 2 * (len(c.branching) * conv_macs + head_macs) / 1e6
+    level_macs = [conv_macs + c.width * c.mlp_width + c.mlp_width * m for m in c.branching]
+    level_macs[0] /= c.coarse_stride**2
+    return 2 * sum(level_macs) / 1e6
 
 
 def main() -> None:

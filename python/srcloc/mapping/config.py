@@ -43,6 +43,7 @@ class MapConfig:
     mlp_width: int = 128
     kernel_size: int = 3
     dilations: tuple[int, ...] = (4, 2)
+    coarse_stride: int = 1
     # training
     steps: int = 1200
     batch_size: int = 4
@@ -122,6 +123,7 @@ class MapConfig:
             "mlp_width": self.mlp_width,
             "kernel_size": self.kernel_size,
             "dilations": tuple(self.dilations),
+            "coarse_stride": self.coarse_stride,
         }
 
     def classifier_config(self, in_channels: int, branching: Sequence[int]) -> ClassifierConfig:

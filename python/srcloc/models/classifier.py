@@ -41,6 +41,10 @@ class ClassifierConfig:
     kernel_size: int = 3
     dilations: tuple[int, ...] = (4, 2)
     n_convs: int = 2
+    # Level 1's convolutions run on the features average-pooled by this many cells (its
+    # dilation divided by it, so the same context), its logits resized back: 1/stride² of
+    # its FLOPs. 1 = every level at the full grid (and what model files without it mean).
+    coarse_stride: int = 1
 
     def validate(self) -> ClassifierConfig:
         if self.in_channels < 1:
@@ -55,6 +59,11 @@ class ClassifierConfig:
             raise InputError(
                 f"dilations: give 1, 2 (level 1, deeper levels) or n_levels values >= 1, "
                 f"got {self.dilations}"
+            )
+        if self.coarse_stride < 1 or self.dilation_of(0) % self.coarse_stride:
+            raise InputError(
+                f"coarse_stride: must be >= 1 and divide level 1's dilation "
+                f"{self.dilation_of(0)}, got {self.coarse_stride}"
             )
         return self
 
@@ -82,7 +91,8 @@ class LevelNet(nn.Module):
 
     def __init__(self, cfg: ClassifierConfig, level: int) -> None:
         super().__init__()
-        k, d = cfg.kernel_size, cfg.dilation_of(level)
+        self.stride = cfg.coarse_stride if level == 0 else 1
+        k, d = cfg.kernel_size, cfg.dilation_of(level) // self.stride
         widths = [cfg.in_channels] + [cfg.width] * cfg.n_convs
         self.convs = nn.ModuleList(
             nn.Conv2d(cin, cout, k, padding=d * (k - 1) // 2, dilation=d)
@@ -126,6 +136,8 @@ class LevelNet(nn.Module):
     def forward(self, feats: torch.Tensor, parents_BLHW: torch.Tensor | None) -> torch.Tensor:
         film = self._film(parents_BLHW) if self.hyper is not None else None
         x = feats
+        if self.stride > 1:
+            x = F.avg_pool2d(x, self.stride, ceil_mode=True, count_include_pad=False)
         layers = list(self.convs) + [self.hidden]
         for i, (layer, norm) in enumerate(zip(layers, self.norms, strict=True)):
             x = norm(layer(x))
@@ -133,7 +145,12 @@ class LevelNet(nn.Module):
                 gamma, beta = film[i]
                 x = x * gamma.to(x.dtype) + beta.to(x.dtype)
             x = F.relu(x)
-        return self.out(x)
+        logits = self.out(x)
+        if self.stride > 1:
+            logits = F.interpolate(
+                logits, size=feats.shape[-2:], mode="bilinear", align_corners=False
+            )
+        return logits
 
 
 @functools.cache
