@@ -84,10 +84,11 @@ class SceneModel:
     # -- derived objects -------------------------------------------------------------------
 
     def classifier(self) -> HierarchicalClassifier:
-        """A fresh classifier in eval mode with the trained weights."""
+        """A fresh classifier in eval mode with the trained weights, channels-last as it
+        trained: oneDNN's fast float32 layout (docs/measurements.md, "Localization")."""
         net = HierarchicalClassifier(self.classifier_config)
         net.load_state_dict(self.classifier_state, strict=True)
-        return net.eval()
+        return net.to(memory_format=torch.channels_last).eval()
 
     def tree(self):
         """The :class:`srcloc.partition.PartitionTree` (deserialised from ``tree_bytes``)."""

@@ -79,7 +79,9 @@ class Extractor(nn.Module, abc.ABC):
                 f"got {h}x{w}"
             )
         x = torch.from_numpy(batch).permute(0, 3, 1, 2).float().div_(255.0)
-        out = self.forward_batch(x)
+        # Channels-last, as get_extractor's weights: oneDNN's fast float32 layout, without a
+        # reorder of every activation (docs/measurements.md, "Extractor").
+        out = self.forward_batch(x.contiguous(memory_format=torch.channels_last))
         return out[0] if single else out
 
 
@@ -230,10 +232,11 @@ def register_extractor(name: str, factory: Callable[[str | Path | None], Extract
 def get_extractor(
     name: str = DEFAULT_EXTRACTOR, weights_path: str | Path | None = None
 ) -> Extractor:
-    """Build the frozen extractor ``name`` in eval mode (weights from ``weights_path`` if given)."""
+    """Build the frozen extractor ``name`` in eval mode (weights from ``weights_path`` if
+    given), its convolution weights channels-last as :meth:`Extractor.extract` feeds them."""
     if name not in _REGISTRY:
         raise InputError(f"extractor: unknown name {name!r}; choose from {available_extractors()}")
-    return _REGISTRY[name](weights_path)
+    return _REGISTRY[name](weights_path).to(memory_format=torch.channels_last)
 
 
 __all__ = [
