@@ -118,7 +118,7 @@ def test_classifier_configs_without_coarse_stride_read_as_every_level_at_full_gr
     del old["coarse_stride"]
     assert ClassifierConfig.from_dict(old).coarse_stride == 1
     with pytest.raises(InputError, match="coarse_stride"):
-        ClassifierConfig(coarse_stride=3).validate()  # does not divide the dilation 4
+        ClassifierConfig(coarse_stride=0).validate()
 
 
 def test_bad_inputs_are_input_errors():
@@ -216,6 +216,9 @@ def _small_cfg(**kw) -> MapConfig:
         2,
         8,
         dilations=(2, 1),
+        # The tensor pools' labels change from cell to cell, which only a level 1 on the
+        # full grid can follow (a scene's level-1 regions span many cells).
+        coarse_stride=1,
         lr=3e-3,
         eval_every=50,
         patience=10,

@@ -3,12 +3,11 @@ model then reaches, per scene, thread count and precision."""
 
 from __future__ import annotations
 
-import dataclasses
 import os
 import time
 from collections.abc import Sequence
 
-from srcloc.bench.tables import accuracy_summary, cpu_name, precisions, saved_bytes, spread
+from srcloc.bench.tables import accuracy_summary, cpu_name, map_variants, saved_bytes, spread
 from srcloc.threads import torch_threads
 
 
@@ -21,7 +20,7 @@ def run_mapping_bench(
     progress: bool = True,
 ) -> list[str]:
     """`srcloc bench mapping`: wall time of map_scene on ``n_frames`` frames of each scene
-    (None = the synthetic room) at each thread count and in each of :func:`precisions`,
+    (None = the synthetic room) at each thread count and in each of :func:`map_variants`,
     the model file's size and the accuracy the model then reaches on other frames, over
     ``map_config`` (default: the defaults)."""
     from srcloc.demo import demo_frames
@@ -32,7 +31,7 @@ def run_mapping_bench(
     lines = [
         f"srcloc bench mapping: {n_frames} mapping frames per scene, {os.cpu_count()} CPUs "
         f"({cpu_name()}), load {os.getloadavg()[0]:.1f}",
-        "| scene | precision | threads | mapping frames | wall time (training) | steps | "
+        "| scene | classifier | threads | mapping frames | wall time (training) | steps | "
         "held-out leaf accuracy | model file | localization |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
@@ -46,8 +45,7 @@ def run_mapping_bench(
             for data in datas:
                 mapping, query_frames = splits[data]
                 query_frames = spread(query_frames, queries)
-                for label, bf16 in precisions():
-                    config = dataclasses.replace(base, bf16=bf16)
+                for label, config in map_variants(base):
                     t0 = time.perf_counter()
                     model = map_scene(mapping, config)
                     wall_s = time.perf_counter() - t0

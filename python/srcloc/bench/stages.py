@@ -14,8 +14,10 @@ from collections.abc import Sequence
 import numpy as np
 
 from srcloc.bench.tables import (
+    BEFORE_31,
     accuracy_summary,
     baseline_reports,
+    before_31,
     cpu_name,
     precisions,
     report_of,
@@ -106,9 +108,10 @@ def run_bench(
     ransac_trials: int = 20,
     progress: bool = True,
 ) -> list[str]:
-    """Run every measurement and return the table's lines. The scene is mapped once (at
-    the CPU's default precision, over ``map_config``); the model localizes the same queries
-    in each of :func:`precisions`."""
+    """Run every measurement and return the table's lines. The scene is mapped at the
+    CPU's default precision over ``map_config`` (default: the defaults), and as
+    :func:`~srcloc.bench.tables.before_31` where that differs; the first model localizes
+    the same queries in each of :func:`precisions`, the second in float32."""
     import torch
 
     from srcloc.demo import demo_frames
@@ -124,29 +127,35 @@ def run_bench(
         "| what | threads | result |",
         "|---|---|---|",
     ]
-    t0 = time.perf_counter()
-    model = map_scene(mapping, map_config or MapConfig(progress=progress))
-    lines.append(
-        f"| mapping ({'bf16' if model.map_config['bf16'] else 'float32'}) | "
-        f"{torch.get_num_threads()} | {time.perf_counter() - t0:.1f} s, "
-        f"{model.info['steps_run']} steps, held-out leaf accuracy "
-        f"{model.info['holdout_leaf_accuracy']:.2f} |"
-    )
-    lines.append(_model_size_row(model))
+    base = map_config or MapConfig(progress=progress)
+    before = before_31(base)
+    # (model, the precisions it localizes in): the model of `base`, then the A/B.
+    models = []
+    for config in [base] + ([before] if before is not None else []):
+        t0 = time.perf_counter()
+        model = map_scene(mapping, config)
+        label = BEFORE_31 if config is before else "bf16" if model.map_config["bf16"] else "float32"
+        lines.append(
+            f"| mapping ({label}) | {torch.get_num_threads()} | "
+            f"{time.perf_counter() - t0:.1f} s, {model.info['steps_run']} steps, held-out leaf "
+            f"accuracy {model.info['holdout_leaf_accuracy']:.2f} |"
+        )
+        models.append((model, [(BEFORE_31, False)] if config is before else precisions()))
+    lines.append(_model_size_row(models[0][0]))
     truths = [q.cam_to_world for q in query_frames]
     names = [q.name for q in query_frames]
     for n in threads:
-        for label, bf16 in precisions():
-            cfg = LocalizeConfig(num_threads=n, bf16=bf16)
-            report = report_of(
-                names, truths, [model.localize(q.image, q.K, cfg) for q in query_frames]
-            )
-            stages = report.median_timings_ms()
-            lines.append(
-                f"| srcloc localize ({label} classifier) | {n} | "
-                + ", ".join(f"{s} {ms:.0f} ms" for s, ms in stages.items())
-                + f"; {accuracy_summary(report)} |"
-            )
+        for model, model_precisions in models:
+            for label, bf16 in model_precisions:
+                cfg = LocalizeConfig(num_threads=n, bf16=bf16)
+                results = [model.localize(q.image, q.K, cfg) for q in query_frames]
+                report = report_of(names, truths, results)
+                stages = report.median_timings_ms()
+                lines.append(
+                    f"| srcloc localize ({label} classifier) | {n} | "
+                    + ", ".join(f"{s} {ms:.0f} ms" for s, ms in stages.items())
+                    + f"; {accuracy_summary(report)} |"
+                )
         lines.append(
             f"| RANSAC q=10, N=4800, 256 hypotheses, with refinement | {n} | "
             f"{_ransac_q10_ms(ransac_trials, n):.1f} ms |"

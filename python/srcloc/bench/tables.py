@@ -7,6 +7,7 @@ reports of srcloc's and the baselines' results, and the cells those reports fill
 
 from __future__ import annotations
 
+import dataclasses
 import io
 import math
 import platform
@@ -37,6 +38,26 @@ def precisions() -> list[tuple[str, bool]]:
     if onednn_runs_bf16():
         return [("float32", False), ("bf16 emulated, the default before #31", True)]
     return [("float32", False)]
+
+
+BEFORE_31 = "float32, level 1 on the full grid (before #31)"
+
+
+def before_31(base):
+    """``base`` as every model was mapped before issue #31 (float32 here, level 1 on the
+    full grid), or None where ``base`` is that already (``coarse_stride`` 1): the benches'
+    A/B, labelled :data:`BEFORE_31`."""
+    if base.coarse_stride == 1:
+        return None
+    return dataclasses.replace(base, bf16=False, coarse_stride=1)
+
+
+def map_variants(base) -> list[tuple[str, object]]:
+    """(label, MapConfig) of the mappings the benches time: ``base`` in each of
+    :func:`precisions`, then :func:`before_31` where there is one."""
+    variants = [(label, dataclasses.replace(base, bf16=bf16)) for label, bf16 in precisions()]
+    before = before_31(base)
+    return variants + ([(BEFORE_31, before)] if before is not None else [])
 
 
 def accuracy_summary(report: Report) -> str:

@@ -43,7 +43,7 @@ class MapConfig:
     mlp_width: int = 128
     kernel_size: int = 3
     dilations: tuple[int, ...] = (4, 2)
-    coarse_stride: int = 1
+    coarse_stride: int = 4
     # training
     steps: int = 1200
     batch_size: int = 4

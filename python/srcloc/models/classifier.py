@@ -1,11 +1,12 @@
 """The hierarchical scene-region classifier (SRC, §3.2 of the paper; docs/design.md §1 step 4).
 
 One network per tree level. Level 1: two dilated k×k convolutions and a 1×1 MLP → ``m_1``
-logits. Level ``l ≥ 2``: the same body, with every hidden layer modulated by FiLM
-(``F·γ + β``) whose ``γ, β`` a hyper-network computes from the one-hot labels of the levels
-above. The hyper-network is linear in the concatenated one-hots, i.e. a sum of one embedding
-per ancestor level, which is what a linear layer on the one-hot computes without the dense
-``(B, Σm, H, W)`` input. GroupNorm(1, C) + ReLU follow every layer but the last.
+logits, optionally on a coarser grid (``ClassifierConfig.coarse_stride``). Level ``l ≥ 2``:
+the same body, with every hidden layer modulated by FiLM (``F·γ + β``) whose ``γ, β`` a
+hyper-network computes from the one-hot labels of the levels above. The hyper-network is
+linear in the concatenated one-hots, i.e. a sum of one embedding per ancestor level, which
+is what a linear layer on the one-hot computes without the dense ``(B, Σm, H, W)`` input.
+GroupNorm(1, C) + ReLU follow every layer but the last.
 
 Training feeds the ground-truth parents (teacher forcing, all levels in parallel);
 :meth:`HierarchicalClassifier.predict` decodes level by level with the predicted parents.
@@ -31,7 +32,8 @@ class ClassifierConfig:
 
     The defaults are a configuration for 2 CPU cores: 3×3 convolutions 128 wide, dilation 4
     at level 1 and 2 below — the paper's 5×5 convs 256→512 wide (≈70 GFLOP per map) train
-    far too slowly there.
+    far too slowly there. ``MapConfig`` sets ``coarse_stride`` (default here 1, what model
+    files written before it mean).
     """
 
     in_channels: int = 128
@@ -42,8 +44,9 @@ class ClassifierConfig:
     dilations: tuple[int, ...] = (4, 2)
     n_convs: int = 2
     # Level 1's convolutions run on the features average-pooled by this many cells (its
-    # dilation divided by it, so the same context), its logits resized back: 1/stride² of
-    # its FLOPs. 1 = every level at the full grid (and what model files without it mean).
+    # dilation divided by it, at least 1: about the same context), its logits resized back:
+    # 1/stride² of its FLOPs. 1 = every level at the full grid (what model files without it
+    # mean).
     coarse_stride: int = 1
 
     def validate(self) -> ClassifierConfig:
@@ -60,11 +63,8 @@ class ClassifierConfig:
                 f"dilations: give 1, 2 (level 1, deeper levels) or n_levels values >= 1, "
                 f"got {self.dilations}"
             )
-        if self.coarse_stride < 1 or self.dilation_of(0) % self.coarse_stride:
-            raise InputError(
-                f"coarse_stride: must be >= 1 and divide level 1's dilation "
-                f"{self.dilation_of(0)}, got {self.coarse_stride}"
-            )
+        if self.coarse_stride < 1:
+            raise InputError(f"coarse_stride: must be >= 1, got {self.coarse_stride}")
         return self
 
     def dilation_of(self, level: int) -> int:
@@ -92,7 +92,8 @@ class LevelNet(nn.Module):
     def __init__(self, cfg: ClassifierConfig, level: int) -> None:
         super().__init__()
         self.stride = cfg.coarse_stride if level == 0 else 1
-        k, d = cfg.kernel_size, cfg.dilation_of(level) // self.stride
+        # The same context on the coarse grid, as near as a whole dilation gets.
+        k, d = cfg.kernel_size, max(1, round(cfg.dilation_of(level) / self.stride))
         widths = [cfg.in_channels] + [cfg.width] * cfg.n_convs
         self.convs = nn.ModuleList(
             nn.Conv2d(cin, cout, k, padding=d * (k - 1) // 2, dilation=d)
