@@ -38,11 +38,12 @@ class MapConfig:
     voxel_m: float = 0.02
     branching: tuple[int, ...] = (64, 64)
     leaf_centers: int = 10
-    # classifier shape (see ClassifierConfig)
-    width: int = 128
-    mlp_width: int = 128
-    kernel_size: int = 3
-    dilations: tuple[int, ...] = (4, 2)
+    # classifier shape: ClassifierConfig's fields and defaults, but for coarse_stride (1
+    # there, what model files written before it mean)
+    width: int = ClassifierConfig.width
+    mlp_width: int = ClassifierConfig.mlp_width
+    kernel_size: int = ClassifierConfig.kernel_size
+    dilations: tuple[int, ...] = ClassifierConfig.dilations
     coarse_stride: int = 4
     # training
     steps: int = 1200
