@@ -165,9 +165,9 @@ def run_bench(
             f"| RANSAC q=1, N=4800 | {n} | srcloc {ours:.1f} ms, PoseLib "
             f"{theirs:.1f} ms ({theirs / ours:.2f}x) |"
         )
-        for name, base, total, _ in baseline_reports(mapping, query_frames, n):
+        for name, peer, total, _ in baseline_reports(mapping, query_frames, n):
             lines.append(
-                f"| {name} baseline | {n} | {total:.0f} ms/query; {accuracy_summary(base)} |"
+                f"| {name} baseline | {n} | {total:.0f} ms/query; {accuracy_summary(peer)} |"
             )
     return lines
 

@@ -80,7 +80,7 @@ class Extractor(nn.Module, abc.ABC):
             )
         x = torch.from_numpy(batch).permute(0, 3, 1, 2).float().div_(255.0)
         # Channels-last, as get_extractor's weights: oneDNN's fast float32 layout, without a
-        # reorder of every activation (docs/measurements.md, "Extractor").
+        # reorder of every activation (docs/measurements.md, "Localization").
         out = self.forward_batch(x.contiguous(memory_format=torch.channels_last))
         return out[0] if single else out
 
