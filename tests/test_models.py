@@ -112,6 +112,43 @@ def test_a_coarse_level_1_sees_only_the_block_means_of_the_features():
     assert leaf.shape == (1, 7, 9)
 
 
+def test_deeper_levels_with_a_deep_stride_see_cells_only_through_their_projection():
+    # deep_stride 2: level 2's 3 x 3 convolutions run on the 2 x 2 block means; each cell
+    # reaches its 1 x 1 layers only through the projection of its own features. With that
+    # projection zeroed, shuffling the cells inside each block leaves level 2's logits as
+    # they are (level 1, on the full grid, sees it); with it, level 2 sees the shuffle.
+    cfg = ClassifierConfig(in_channels=16, branching=(4, 5), width=16, mlp_width=16, deep_stride=2)
+    net = _net(cfg)
+    assert net.levels[0].skip is None
+    feats = torch.randn(1, 16, 8, 10)
+    shuffled = feats.reshape(1, 16, 4, 2, 5, 2).flip(3).flip(5).reshape(1, 16, 8, 10)
+    paths = torch.randint(0, 4, (1, 2, 8, 10))
+    with torch.no_grad():
+        base, same = (net(x, paths) for x in (feats, shuffled))
+        assert (same[0] - base[0]).abs().max() > 1e-4
+        assert (same[1] - base[1]).abs().max() > 1e-4
+        net.levels[1].skip.weight.zero_()
+        base, same = (net(x, paths) for x in (feats, shuffled))
+    torch.testing.assert_close(same[1], base[1])
+    # The parents still act per cell in the 1 x 1 layers: another parent at one cell
+    # changes that cell's level-2 logits.
+    other = paths.clone()
+    other[0, 0, 3, 3] = (other[0, 0, 3, 3] + 1) % 4
+    with torch.no_grad():
+        moved = net(feats, other)[1]
+    assert (moved[0, :, 3, 3] - base[1][0, :, 3, 3]).abs().max() > 1e-4
+    leaf, _, _ = net.predict(torch.randn(1, 16, 7, 9), np.arange(20).reshape(4, 5))
+    assert leaf.shape == (1, 7, 9)
+
+
+def test_classifier_configs_without_deep_stride_read_as_deeper_levels_at_full_grid():
+    old = ClassifierConfig().to_dict()
+    del old["deep_stride"]
+    assert ClassifierConfig.from_dict(old).deep_stride == 1
+    with pytest.raises(InputError, match="deep_stride"):
+        ClassifierConfig(deep_stride=0).validate()
+
+
 def test_classifier_configs_without_coarse_stride_read_as_every_level_at_full_grid():
     # Model files written before coarse_stride existed hold configs without it.
     old = ClassifierConfig().to_dict()

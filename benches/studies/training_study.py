@@ -28,6 +28,7 @@ TRAINING_FIELDS = {
     "kernel_size",
     "dilations",
     "coarse_stride",
+    "deep_stride",
     "steps",
     "batch_size",
     "crop",
@@ -37,6 +38,8 @@ TRAINING_FIELDS = {
     "eval_every",
     "patience",
     "target_accuracy",
+    # Here only the training's initialisation and batches: the pool is prepared with seed 0.
+    "seed",
 }
 
 
@@ -53,12 +56,18 @@ def parse_variant(text: str) -> tuple[str, dict]:
 
 def forward_mflop_per_cell(cfg, in_channels: int) -> float:
     """Multiply-adds ×2 of one grid cell through every level net (convs, hidden, logits);
-    level 1's at 1/coarse_stride² of the cells."""
+    level 1's at 1/coarse_stride² of the cells, the deeper levels' k×k convolutions at
+    1/deep_stride² (plus their 1×1 projection of the features)."""
     c = cfg.classifier_config(in_channels, cfg.branching)
     widths = [c.in_channels] + [c.width] * c.n_convs
     conv_macs = sum(c.kernel_size**2 * a * b for a, b in zip(widths[:-1], widths[1:], strict=True))
-    level_macs = [conv_macs + c.width * c.mlp_width + c.mlp_width * m for m in c.branching]
-    level_macs[0] /= c.coarse_stride**2
+    head_macs = [c.width * c.mlp_width + c.mlp_width * m for m in c.branching]
+    level_macs = [(conv_macs + head_macs[0]) / c.coarse_stride**2]
+    for head in head_macs[1:]:
+        if c.deep_stride > 1:
+            level_macs.append(conv_macs / c.deep_stride**2 + c.in_channels * c.width + head)
+        else:
+            level_macs.append(conv_macs + head)
     return 2 * sum(level_macs) / 1e6
 
 

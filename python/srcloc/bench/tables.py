@@ -40,16 +40,16 @@ def precisions() -> list[tuple[str, bool]]:
     return [("float32", False)]
 
 
-BEFORE_31 = "float32, level 1 on the full grid (before #31)"
+BEFORE_31 = "float32, every level on the full grid (before #31)"
 
 
 def before_31(base):
-    """``base`` as every model was mapped before issue #31 (float32 here, level 1 on the
-    full grid), or None where ``base`` is that already (``coarse_stride`` 1): the benches'
-    A/B, labelled :data:`BEFORE_31`."""
-    if base.coarse_stride == 1:
+    """``base`` as every model was mapped before issue #31 (float32 here, every level on the
+    full grid), or None where ``base`` is that already (``coarse_stride`` and
+    ``deep_stride`` 1): the benches' A/B, labelled :data:`BEFORE_31`."""
+    if base.coarse_stride == 1 and base.deep_stride == 1:
         return None
-    return dataclasses.replace(base, bf16=False, coarse_stride=1)
+    return dataclasses.replace(base, bf16=False, coarse_stride=1, deep_stride=1)
 
 
 def map_variants(base) -> list[tuple[str, object]]:

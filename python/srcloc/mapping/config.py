@@ -38,13 +38,14 @@ class MapConfig:
     voxel_m: float = 0.02
     branching: tuple[int, ...] = (64, 64)
     leaf_centers: int = 10
-    # classifier shape: ClassifierConfig's fields and defaults, but for coarse_stride (1
-    # there, what model files written before it mean)
+    # classifier shape: ClassifierConfig's fields and defaults, but for coarse_stride and
+    # deep_stride (1 there, what model files written before them mean)
     width: int = ClassifierConfig.width
     mlp_width: int = ClassifierConfig.mlp_width
     kernel_size: int = ClassifierConfig.kernel_size
     dilations: tuple[int, ...] = ClassifierConfig.dilations
     coarse_stride: int = 4
+    deep_stride: int = 2
     # training
     steps: int = 1200
     batch_size: int = 4
@@ -125,6 +126,7 @@ class MapConfig:
             "kernel_size": self.kernel_size,
             "dilations": tuple(self.dilations),
             "coarse_stride": self.coarse_stride,
+            "deep_stride": self.deep_stride,
         }
 
     def classifier_config(self, in_channels: int, branching: Sequence[int]) -> ClassifierConfig:

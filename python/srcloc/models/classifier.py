@@ -3,7 +3,8 @@
 One network per tree level. Level 1: two dilated k×k convolutions and a 1×1 MLP → ``m_1``
 logits, optionally on a coarser grid (``ClassifierConfig.coarse_stride``). Level ``l ≥ 2``:
 the same body, with every hidden layer modulated by FiLM (``F·γ + β``) whose ``γ, β`` a
-hyper-network computes from the one-hot labels of the levels above. The hyper-network is
+hyper-network computes from the one-hot labels of the levels above; its k×k convolutions
+optionally on a coarser grid (``ClassifierConfig.deep_stride``). The hyper-network is
 linear in the concatenated one-hots, i.e. a sum of one embedding per ancestor level, which
 is what a linear layer on the one-hot computes without the dense ``(B, Σm, H, W)`` input.
 GroupNorm(1, C) + ReLU follow every layer but the last.
@@ -32,8 +33,8 @@ class ClassifierConfig:
 
     The defaults are a configuration for 2 CPU cores: 3×3 convolutions 128 wide, dilation 4
     at level 1 and 2 below — the paper's 5×5 convs 256→512 wide (≈70 GFLOP per map) train
-    far too slowly there. ``MapConfig`` sets ``coarse_stride`` (default here 1, what model
-    files written before it mean).
+    far too slowly there. ``MapConfig`` sets ``coarse_stride`` and ``deep_stride`` (default
+    here 1, what model files written before them mean).
     """
 
     in_channels: int = 128
@@ -48,6 +49,13 @@ class ClassifierConfig:
     # 1/stride² of its FLOPs. 1 = every level at the full grid (what model files without it
     # mean).
     coarse_stride: int = 1
+    # Levels >= 2 run their k×k convolutions on the features average-pooled by this many
+    # cells (dilation divided by it, at least 1), FiLM-modulated by the pooled parent
+    # embeddings; their output is resized back and added to a 1×1 projection of the
+    # full-grid features, so the 1×1 layers still see each cell: the leaves change at every
+    # region border, level 1's labels rarely. 1 = full grid, no projection (model files
+    # without it).
+    deep_stride: int = 1
 
     def validate(self) -> ClassifierConfig:
         if self.in_channels < 1:
@@ -65,6 +73,8 @@ class ClassifierConfig:
             )
         if self.coarse_stride < 1:
             raise InputError(f"coarse_stride: must be >= 1, got {self.coarse_stride}")
+        if self.deep_stride < 1:
+            raise InputError(f"deep_stride: must be >= 1, got {self.deep_stride}")
         return self
 
     def dilation_of(self, level: int) -> int:
@@ -91,15 +101,21 @@ class LevelNet(nn.Module):
 
     def __init__(self, cfg: ClassifierConfig, level: int) -> None:
         super().__init__()
+        # Level 1 runs whole on the coarse grid; deeper levels only their k×k convolutions.
         self.stride = cfg.coarse_stride if level == 0 else 1
+        self.conv_stride = cfg.deep_stride if level > 0 else 1
         # The same context on the coarse grid, as near as a whole dilation gets.
-        k, d = cfg.kernel_size, max(1, round(cfg.dilation_of(level) / self.stride))
+        pooled_by = self.stride * self.conv_stride
+        k, d = cfg.kernel_size, max(1, round(cfg.dilation_of(level) / pooled_by))
         widths = [cfg.in_channels] + [cfg.width] * cfg.n_convs
         self.convs = nn.ModuleList(
             nn.Conv2d(cin, cout, k, padding=d * (k - 1) // 2, dilation=d)
             for cin, cout in zip(widths[:-1], widths[1:], strict=True)
         )
         self.hidden = nn.Conv2d(cfg.width, cfg.mlp_width, 1)
+        self.skip = (
+            nn.Conv2d(cfg.in_channels, cfg.width, 1, bias=False) if self.conv_stride > 1 else None
+        )
         self.out = nn.Conv2d(cfg.mlp_width, cfg.branching[level], 1)
         hidden_widths = [cfg.width] * cfg.n_convs + [cfg.mlp_width]
         self.norms = nn.ModuleList(nn.GroupNorm(1, c) for c in hidden_widths)
@@ -138,20 +154,36 @@ class LevelNet(nn.Module):
         film = self._film(parents_BLHW) if self.hyper is not None else None
         x = feats
         if self.stride > 1:
-            x = F.avg_pool2d(x, self.stride, ceil_mode=True, count_include_pad=False)
+            x = _pool(x, self.stride)
+        if self.conv_stride > 1:
+            x = _pool(x, self.conv_stride)
         layers = list(self.convs) + [self.hidden]
         for i, (layer, norm) in enumerate(zip(layers, self.norms, strict=True)):
+            pooled = self.conv_stride > 1 and i < len(self.convs)
+            if self.conv_stride > 1 and i == len(self.convs):
+                x = _resize(x, feats.shape[-2:]) + self.skip(feats)
             x = norm(layer(x))
             if film is not None:
                 gamma, beta = film[i]
+                if pooled:
+                    # The mean of the block's parent embeddings: FiLM is linear in them.
+                    gamma, beta = _pool(gamma, self.conv_stride), _pool(beta, self.conv_stride)
                 x = x * gamma.to(x.dtype) + beta.to(x.dtype)
             x = F.relu(x)
         logits = self.out(x)
         if self.stride > 1:
-            logits = F.interpolate(
-                logits, size=feats.shape[-2:], mode="bilinear", align_corners=False
-            )
+            logits = _resize(logits, feats.shape[-2:])
         return logits
+
+
+def _pool(x: torch.Tensor, stride: int) -> torch.Tensor:
+    """Means over ``stride`` × ``stride`` cells; a partial block at the border is the mean
+    of the cells it has."""
+    return F.avg_pool2d(x, stride, ceil_mode=True, count_include_pad=False)
+
+
+def _resize(x: torch.Tensor, size: torch.Size) -> torch.Tensor:
+    return F.interpolate(x, size=size, mode="bilinear", align_corners=False)
 
 
 @functools.cache
