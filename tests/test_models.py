@@ -141,21 +141,14 @@ def test_deeper_levels_with_a_deep_stride_see_cells_only_through_their_projectio
     assert leaf.shape == (1, 7, 9)
 
 
-def test_classifier_configs_without_deep_stride_read_as_deeper_levels_at_full_grid():
+@pytest.mark.parametrize("field", ["coarse_stride", "deep_stride"])
+def test_classifier_configs_without_a_stride_read_as_the_full_grid(field):
+    # Model files written before the field existed hold configs without it.
     old = ClassifierConfig().to_dict()
-    del old["deep_stride"]
-    assert ClassifierConfig.from_dict(old).deep_stride == 1
-    with pytest.raises(InputError, match="deep_stride"):
-        ClassifierConfig(deep_stride=0).validate()
-
-
-def test_classifier_configs_without_coarse_stride_read_as_every_level_at_full_grid():
-    # Model files written before coarse_stride existed hold configs without it.
-    old = ClassifierConfig().to_dict()
-    del old["coarse_stride"]
-    assert ClassifierConfig.from_dict(old).coarse_stride == 1
-    with pytest.raises(InputError, match="coarse_stride"):
-        ClassifierConfig(coarse_stride=0).validate()
+    del old[field]
+    assert getattr(ClassifierConfig.from_dict(old), field) == 1
+    with pytest.raises(InputError, match=field):
+        ClassifierConfig(**{field: 0}).validate()
 
 
 def test_bad_inputs_are_input_errors():
