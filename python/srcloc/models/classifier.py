@@ -104,9 +104,10 @@ class LevelNet(nn.Module):
         # Level 1 runs whole on the coarse grid; deeper levels only their k×k convolutions.
         self.stride = cfg.coarse_stride if level == 0 else 1
         self.conv_stride = cfg.deep_stride if level > 0 else 1
+        # The grid the k×k convolutions see (one of the two strides is 1).
+        self.pooled_by = self.stride * self.conv_stride
         # The same context on the coarse grid, as near as a whole dilation gets.
-        pooled_by = self.stride * self.conv_stride
-        k, d = cfg.kernel_size, max(1, round(cfg.dilation_of(level) / pooled_by))
+        k, d = cfg.kernel_size, max(1, round(cfg.dilation_of(level) / self.pooled_by))
         widths = [cfg.in_channels] + [cfg.width] * cfg.n_convs
         self.convs = nn.ModuleList(
             nn.Conv2d(cin, cout, k, padding=d * (k - 1) // 2, dilation=d)
@@ -152,28 +153,34 @@ class LevelNet(nn.Module):
 
     def forward(self, feats: torch.Tensor, parents_BLHW: torch.Tensor | None) -> torch.Tensor:
         film = self._film(parents_BLHW) if self.hyper is not None else None
-        x = feats
-        if self.stride > 1:
-            x = _pool(x, self.stride)
-        if self.conv_stride > 1:
-            x = _pool(x, self.conv_stride)
-        layers = list(self.convs) + [self.hidden]
-        for i, (layer, norm) in enumerate(zip(layers, self.norms, strict=True)):
-            pooled = self.conv_stride > 1 and i < len(self.convs)
-            if self.conv_stride > 1 and i == len(self.convs):
-                x = _resize(x, feats.shape[-2:]) + self.skip(feats)
-            x = norm(layer(x))
-            if film is not None:
-                gamma, beta = film[i]
-                if pooled:
-                    # The mean of the block's parent embeddings: FiLM is linear in them.
-                    gamma, beta = _pool(gamma, self.conv_stride), _pool(beta, self.conv_stride)
-                x = x * gamma.to(x.dtype) + beta.to(x.dtype)
-            x = F.relu(x)
+        x = _pool(feats, self.pooled_by) if self.pooled_by > 1 else feats
+        for i, conv in enumerate(self.convs):
+            x = self._norm_film_relu(i, conv(x), film, self.conv_stride)
+        if self.skip is not None:
+            x = _resize(x, feats.shape[-2:]) + self.skip(feats)
+        x = self._norm_film_relu(len(self.convs), self.hidden(x), film, 1)
         logits = self.out(x)
         if self.stride > 1:
             logits = _resize(logits, feats.shape[-2:])
         return logits
+
+    def _norm_film_relu(
+        self,
+        i: int,
+        x: torch.Tensor,
+        film: list[tuple[torch.Tensor, torch.Tensor]] | None,
+        film_pool: int,
+    ) -> torch.Tensor:
+        """Layer ``i``'s norm, FiLM (its γ, β averaged over ``film_pool`` × ``film_pool``
+        cells where the layer runs on that coarser grid) and ReLU."""
+        x = self.norms[i](x)
+        if film is not None:
+            gamma, beta = film[i]
+            if film_pool > 1:
+                # The mean of the block's parent embeddings: FiLM is linear in them.
+                gamma, beta = _pool(gamma, film_pool), _pool(beta, film_pool)
+            x = x * gamma.to(x.dtype) + beta.to(x.dtype)
+        return F.relu(x)
 
 
 def _pool(x: torch.Tensor, stride: int) -> torch.Tensor:
