@@ -141,6 +141,35 @@ def test_deeper_levels_with_a_deep_stride_see_cells_only_through_their_projectio
     assert leaf.shape == (1, 7, 9)
 
 
+def test_pooled_film_is_the_block_mean_of_the_cells_film():
+    # With deep_stride 2 the k x k layers' gamma, beta come from each 2 x 2 block's parent
+    # shares; FiLM being linear in the one-hot parents, that must equal the mean of the
+    # block's per-cell embeddings, also for the partial blocks of an odd grid (7 x 9) and
+    # under two ancestor levels. The 1 x 1 hidden layer keeps each cell's own.
+    cfg = ClassifierConfig(in_channels=8, branching=(3, 4, 5), width=8, mlp_width=6, deep_stride=2)
+    level = _net(cfg).levels[2]
+    for emb in level.hyper:
+        torch.nn.init.normal_(emb.weight)
+    # -1 (unlabelled) reads as child 0, as in the per-cell embedding.
+    parents = torch.stack([torch.randint(-1, m, (2, 7, 9)) for m in (3, 4)], 1)
+    with torch.no_grad():
+        film = level._film(parents)
+        labels = parents.clamp(min=0)
+        cell = sum(emb(labels[:, i]) for i, emb in enumerate(level.hyper)).permute(0, 3, 1, 2)
+    start = 0
+    for i, w in enumerate(level.film_widths):
+        want_gamma, want_beta = 1.0 + cell[:, start : start + w], cell[:, start + w : start + 2 * w]
+        if i < len(level.convs):
+            want_gamma, want_beta = (
+                torch.nn.functional.avg_pool2d(t, 2, ceil_mode=True, count_include_pad=False)
+                for t in (want_gamma, want_beta)
+            )
+            assert film[i][0].shape[-2:] == (4, 5)
+        torch.testing.assert_close(film[i][0], want_gamma)
+        torch.testing.assert_close(film[i][1], want_beta)
+        start += 2 * w
+
+
 @pytest.mark.parametrize("field", ["coarse_stride", "deep_stride"])
 def test_classifier_configs_without_a_stride_read_as_the_full_grid(field):
     # Model files written before the field existed hold configs without it.

@@ -132,22 +132,40 @@ class LevelNet(nn.Module):
             self.hyper = None
 
     def _film(self, parents_BLHW: torch.Tensor) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        """Each hidden layer's ``(γ, β)``, ``(B, w, H, W)`` on the grid the layer runs on."""
         labels = [parents_BLHW[:, i].clamp(min=0) for i in range(len(self.hyper))]
+        shares = None
+        if self.conv_stride > 1:
+            # Each block's share of every parent, (B, H/s, W/s, m): FiLM is linear in the
+            # one-hot parents, so the block's mean γ, β are these shares times the
+            # embeddings: one small matrix product instead of an embedding per cell, pooled.
+            shares = [
+                _pool(
+                    F.one_hot(y, emb.num_embeddings).permute(0, 3, 1, 2).to(emb.weight.dtype),
+                    self.conv_stride,
+                ).permute(0, 2, 3, 1)
+                for y, emb in zip(labels, self.hyper, strict=True)
+            ]
 
-        def gathered(start: int, stop: int) -> torch.Tensor:
+        def summed(start: int, stop: int, pooled: bool) -> torch.Tensor:
             # Columns start:stop of the summed embeddings, (B, stop - start, H, W). Slicing
             # the (m, 2 Σw) weights, not the (B, H, W, 2 Σw) output, keeps the backward
             # from zero-filling an output-sized gradient per slice.
             parts = [
-                F.embedding(y, emb.weight[:, start:stop])
-                for y, emb in zip(labels, self.hyper, strict=True)
+                share @ emb.weight[:, start:stop]
+                if pooled
+                else F.embedding(y, emb.weight[:, start:stop])
+                for y, share, emb in zip(labels, shares or labels, self.hyper, strict=True)
             ]
             return sum(parts[1:], parts[0]).permute(0, 3, 1, 2)
 
         out, start = [], 0
-        for w in self.film_widths:
+        for i, w in enumerate(self.film_widths):
+            pooled = shares is not None and i < len(self.convs)
             # gamma = 1 + delta: at initialisation FiLM is the identity.
-            out.append((1.0 + gathered(start, start + w), gathered(start + w, start + 2 * w)))
+            out.append(
+                (1.0 + summed(start, start + w, pooled), summed(start + w, start + 2 * w, pooled))
+            )
             start += 2 * w
         return out
 
@@ -155,30 +173,22 @@ class LevelNet(nn.Module):
         film = self._film(parents_BLHW) if self.hyper is not None else None
         x = _pool(feats, self.pooled_by) if self.pooled_by > 1 else feats
         for i, conv in enumerate(self.convs):
-            x = self._norm_film_relu(i, conv(x), film, self.conv_stride)
+            x = self._norm_film_relu(i, conv(x), film)
         if self.skip is not None:
             x = _resize(x, feats.shape[-2:]) + self.skip(feats)
-        x = self._norm_film_relu(len(self.convs), self.hidden(x), film, 1)
+        x = self._norm_film_relu(len(self.convs), self.hidden(x), film)
         logits = self.out(x)
         if self.stride > 1:
             logits = _resize(logits, feats.shape[-2:])
         return logits
 
     def _norm_film_relu(
-        self,
-        i: int,
-        x: torch.Tensor,
-        film: list[tuple[torch.Tensor, torch.Tensor]] | None,
-        film_pool: int,
+        self, i: int, x: torch.Tensor, film: list[tuple[torch.Tensor, torch.Tensor]] | None
     ) -> torch.Tensor:
-        """Layer ``i``'s norm, FiLM (its γ, β averaged over ``film_pool`` × ``film_pool``
-        cells where the layer runs on that coarser grid) and ReLU."""
+        """Layer ``i``'s norm, FiLM and ReLU."""
         x = self.norms[i](x)
         if film is not None:
             gamma, beta = film[i]
-            if film_pool > 1:
-                # The mean of the block's parent embeddings: FiLM is linear in them.
-                gamma, beta = _pool(gamma, film_pool), _pool(beta, film_pool)
             x = x * gamma.to(x.dtype) + beta.to(x.dtype)
         return F.relu(x)
 
