@@ -112,3 +112,4 @@ def test_bench_viewpoints_and_temporal_say_which_data_they_take(tmp_path):
     result = run_cli("bench", "temporal", "--data", str(tmp_path / "nowhere"))
     _one_line_error(result, 1, "nowhere", "not a folder")
     _one_line_error(run_cli("bench", "viewpoints", "--queries", "0"), 1, "--queries")
+    _one_line_error(run_cli("bench", "temporal", "--degrade", "both"), 1, "--degrade")

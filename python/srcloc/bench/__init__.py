@@ -10,6 +10,8 @@ from srcloc.bench.mapping import run_mapping_bench
 from srcloc.bench.stages import POSELIB_RANSAC, SYNTHETIC_PROBLEM_SIZE_WH, run_bench
 from srcloc.bench.tables import cpu_name, precisions
 from srcloc.bench.views import (
+    DEGRADE_CONDITIONS,
+    FAR_VIEWPOINT_CELLS,
     VIEWPOINT_SHIFTS_M,
     VIEWPOINT_YAWS_DEG,
     run_temporal_bench,
@@ -18,6 +20,8 @@ from srcloc.bench.views import (
 )
 
 __all__ = [
+    "DEGRADE_CONDITIONS",
+    "FAR_VIEWPOINT_CELLS",
     "POSELIB_RANSAC",
     "SYNTHETIC_PROBLEM_SIZE_WH",
     "VIEWPOINT_SHIFTS_M",

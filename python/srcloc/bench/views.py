@@ -14,6 +14,15 @@ from srcloc.threads import torch_threads
 
 VIEWPOINT_SHIFTS_M = (0.0, 0.25, 0.5)
 VIEWPOINT_YAWS_DEG = (0.0, 15.0, 30.0)
+# (shift m, yaw °) cells beyond the grid above: the hardest displacement asked for.
+FAR_VIEWPOINT_CELLS = ((1.0, 45.0),)
+# --degrade's conditions: (the mapping frames degraded, the queries degraded), and the label.
+DEGRADE_CONDITIONS = {
+    "none": (False, False, "clean"),
+    "queries": (False, True, "degraded queries"),
+    "mapping": (True, False, "degraded mapping"),
+    "both": (True, True, "degraded both"),
+}
 
 
 def run_viewpoints_bench(
@@ -21,52 +30,79 @@ def run_viewpoints_bench(
     queries: int = 20,
     shifts_m: Sequence[float] = VIEWPOINT_SHIFTS_M,
     yaws_deg: Sequence[float] = VIEWPOINT_YAWS_DEG,
+    far_cells: Sequence[tuple[float, float]] = FAR_VIEWPOINT_CELLS,
+    degrade: Sequence[str] = ("none",),
     map_config=None,
     localize_config=None,
     progress: bool = True,
 ) -> list[str]:
     """`srcloc bench viewpoints`: each synthetic room mapped from its demo's 20 views on the
     walk, then localizing ``queries`` views per (shift, yaw) displaced from the walk
-    (:func:`srcloc.data.synthetic.off_path_frames`). Per displacement: median error, recalls
-    at 2 cm/2° and 5 cm/5°, no-pose count, median time and the classifier's leaf accuracy,
-    and the HLoc-style peer's row on the same queries, judged by the same exact poses (its
-    mapping features extracted once per room, at ``localize_config.num_threads``).
-    ``map_config`` (default: the defaults) maps every room with the room's seed."""
+    (:func:`srcloc.data.synthetic.off_path_frames`): the ``shifts_m`` × ``yaws_deg`` grid,
+    then ``far_cells``. Per displacement: median error, recalls at 2 cm/2° and 5 cm/5°,
+    no-pose count, median time and the classifier's leaf accuracy, and the HLoc-style
+    peer's row on the same queries, judged by the same exact poses (its mapping features
+    extracted once per mapping, at ``localize_config.num_threads``).
+
+    ``degrade``: the conditions of :data:`DEGRADE_CONDITIONS` to run, each a table block —
+    "none" (clean renders), "queries", "mapping" or "both" degraded as a real RGB-D camera
+    would (:func:`srcloc.data.degrade.degrade_frames`, default :class:`Degradation`; the
+    mapping frames drawn from the room's seed, the queries from another). The leaf accuracy
+    of degraded queries is judged on their clean depth (exact labels). ``map_config``
+    (default: the defaults) maps every room with the room's seed."""
     from srcloc.baselines import HlocBaseline
-    from srcloc.data import synthetic
+    from srcloc.data import Frame, synthetic
+    from srcloc.data.degrade import degrade_frames
     from srcloc.demo import demo_frames
+    from srcloc.errors import InputError
     from srcloc.evaluation import evaluate, query_leaf_accuracy
     from srcloc.localize import LocalizeConfig
     from srcloc.mapping import MapConfig, map_scene
 
+    unknown = [d for d in degrade if d not in DEGRADE_CONDITIONS]
+    if unknown or not degrade:
+        raise InputError(f"degrade: choose from {list(DEGRADE_CONDITIONS)}, got {list(degrade)}")
+    conditions = [DEGRADE_CONDITIONS[d] for d in dict.fromkeys(degrade)]
+    cells = [(s, y) for s in shifts_m for y in yaws_deg] + [tuple(c) for c in far_cells]
     threads = (localize_config or LocalizeConfig()).num_threads
     lines = [
         f"srcloc bench viewpoints: rooms {list(seeds)}, {queries} queries per displacement, "
         f"{os.cpu_count()} CPUs, load {os.getloadavg()[0]:.1f}",
-        "| room | shift | yaw | method | median | recall 2cm2deg | recall 5cm5deg | no pose | "
-        "ms/query | leaf accuracy |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| room | shift | yaw | frames | method | median | recall 2cm2deg | recall 5cm5deg | "
+        "no pose | ms/query | leaf accuracy |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for seed in seeds:
-        mapping, _ = demo_frames(None, seed)
-        t0 = time.perf_counter()
-        config = dataclasses.replace(map_config or MapConfig(progress=progress), seed=seed)
-        model = map_scene(mapping, config)
-        lines.append(
-            f"| {seed} | mapping | | srcloc | {time.perf_counter() - t0:.0f} s, "
-            f"{len(model.info['frame_names'])} views | | | | | "
-            f"held-out {model.info['holdout_leaf_accuracy']:.2f} |"
-        )
-        peer = HlocBaseline(mapping, num_threads=threads)
-        for shift in shifts_m:
-            for yaw in yaws_deg:
-                frames = synthetic.off_path_frames(queries, seed, shift_m=shift, yaw_deg=yaw)
+        clean, _ = demo_frames(None, seed)
+        mapped = {}
+        for degraded_map in sorted({c[0] for c in conditions}):
+            mapping = degrade_frames(clean, seed=seed) if degraded_map else clean
+            t0 = time.perf_counter()
+            config = dataclasses.replace(map_config or MapConfig(progress=progress), seed=seed)
+            model = map_scene(mapping, config)
+            label = "degraded" if degraded_map else "clean"
+            lines.append(
+                f"| {seed} | mapping | | {label} | srcloc | {time.perf_counter() - t0:.0f} s, "
+                f"{len(model.info['frame_names'])} views | | | | | "
+                f"held-out {model.info['holdout_leaf_accuracy']:.2f} |"
+            )
+            mapped[degraded_map] = (model, HlocBaseline(mapping, num_threads=threads))
+        for shift, yaw in cells:
+            exact = synthetic.off_path_frames(queries, seed, shift_m=shift, yaw_deg=yaw)
+            degraded = degrade_frames(exact, seed=1000 + seed)
+            for degraded_map, degraded_queries, label in conditions:
+                model, peer = mapped[degraded_map]
+                frames = degraded if degraded_queries else exact
+                judged = [
+                    Frame(f.image, e.depth, e.K, e.cam_to_world, f.name)
+                    for f, e in zip(frames, exact, strict=True)
+                ]
                 report = evaluate(model, frames, localize_config, progress=False)
-                cell = f"| {seed} | {shift:g} m | {yaw:g} deg"
+                cell = f"| {seed} | {shift:g} m | {yaw:g} deg | {label}"
                 lines.append(
                     f"{cell} | srcloc | {accuracy_cells(report)} | "
                     f"{report.median_timings_ms()['total']:.0f} | "
-                    f"{query_leaf_accuracy(model, frames, localize_config):.2f} |"
+                    f"{query_leaf_accuracy(model, judged, localize_config):.2f} |"
                 )
                 results = [peer.localize(f.image, f.K, f.name) for f in frames]
                 base = report_of(

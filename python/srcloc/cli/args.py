@@ -112,6 +112,15 @@ def _bench_args(p: argparse.ArgumentParser) -> None:
         "--seeds", type=int, nargs="+", default=[0, 3], help="rooms of `bench viewpoints` (0 3)"
     )
     p.add_argument(
+        "--degrade",
+        nargs="+",
+        choices=["none", "queries", "mapping", "both"],
+        default=["none"],
+        help="`bench viewpoints`: which frames look like a real RGB-D camera's (depth noise and "
+        "holes, RGB/depth time offset, blur, exposure, JPEG), one table block each: none "
+        "(clean renders, the default), queries, mapping or both",
+    )
+    p.add_argument(
         "--threads", type=int, nargs="+", default=[1, 2], help="thread counts to time (default 1 2)"
     )
 

@@ -210,12 +210,15 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         raise InputError(f"--threads: must be >= 1, got {min(args.threads)}")
     if args.queries is not None and args.queries < 1:
         raise InputError(f"--queries: must be >= 1, got {args.queries}")
+    if args.degrade != ["none"] and args.what != "viewpoints":
+        raise InputError("--degrade: only `bench viewpoints` degrades its frames")
     if args.what == "viewpoints":
         if args.data:
             raise InputError("--data: `bench viewpoints` renders synthetic rooms; use --seeds")
         lines = run_viewpoints_bench(
             args.seeds,
             args.queries or 20,
+            degrade=args.degrade,
             localize_config=LocalizeConfig(num_threads=max(args.threads)),
             progress=not args.json,
         )
