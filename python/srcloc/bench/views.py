@@ -35,6 +35,7 @@ def run_viewpoints_bench(
     map_config=None,
     localize_config=None,
     progress: bool = True,
+    peer: bool = True,
 ) -> list[str]:
     """`srcloc bench viewpoints`: each synthetic room mapped from its demo's 20 views on the
     walk, then localizing ``queries`` views per (shift, yaw) displaced from the walk
@@ -49,7 +50,8 @@ def run_viewpoints_bench(
     would (:func:`srcloc.data.degrade.degrade_frames`, default :class:`Degradation`; the
     mapping frames drawn from the room's seed, the queries from another). The leaf accuracy
     of degraded queries is judged on their clean depth (exact labels). ``map_config``
-    (default: the defaults) maps every room with the room's seed."""
+    (default: the defaults) maps every room with the room's seed. ``peer=False`` leaves the
+    HLoc-style rows out (srcloc's alone, in a fraction of the time)."""
     from srcloc.baselines import HlocBaseline
     from srcloc.data import Frame, synthetic
     from srcloc.data.degrade import degrade_frames
@@ -86,12 +88,15 @@ def run_viewpoints_bench(
                 f"{len(model.info['frame_names'])} views | | | | | "
                 f"held-out {model.info['holdout_leaf_accuracy']:.2f} |"
             )
-            mapped[degraded_map] = (model, HlocBaseline(mapping, num_threads=threads))
+            mapped[degraded_map] = (
+                model,
+                HlocBaseline(mapping, num_threads=threads) if peer else None,
+            )
         for shift, yaw in cells:
             exact = synthetic.off_path_frames(queries, seed, shift_m=shift, yaw_deg=yaw)
             degraded = degrade_frames(exact, seed=1000 + seed)
             for degraded_map, degraded_queries, label in conditions:
-                model, peer = mapped[degraded_map]
+                model, baseline = mapped[degraded_map]
                 frames = degraded if degraded_queries else exact
                 judged = [
                     Frame(f.image, e.depth, e.K, e.cam_to_world, f.name)
@@ -104,7 +109,9 @@ def run_viewpoints_bench(
                     f"{report.median_timings_ms()['total']:.0f} | "
                     f"{query_leaf_accuracy(model, judged, localize_config):.2f} |"
                 )
-                results = [peer.localize(f.image, f.K, f.name) for f in frames]
+                if baseline is None:
+                    continue
+                results = [baseline.localize(f.image, f.K, f.name) for f in frames]
                 base = report_of(
                     [f.name for f in frames], [f.cam_to_world for f in frames], results
                 )

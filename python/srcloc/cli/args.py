@@ -121,6 +121,11 @@ def _bench_args(p: argparse.ArgumentParser) -> None:
         "(clean renders, the default), queries, mapping or both",
     )
     p.add_argument(
+        "--no-peer",
+        action="store_true",
+        help="`bench viewpoints`: srcloc's rows only, without the HLoc-style peer's",
+    )
+    p.add_argument(
         "--threads", type=int, nargs="+", default=[1, 2], help="thread counts to time (default 1 2)"
     )
 

@@ -219,6 +219,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
             args.seeds,
             args.queries or 20,
             degrade=args.degrade,
+            peer=not args.no_peer,
             localize_config=LocalizeConfig(num_threads=max(args.threads)),
             progress=not args.json,
         )
