@@ -124,14 +124,15 @@ def test_missing_poselib_is_a_one_line_error_saying_how_to_install_it(monkeypatc
 class _ThreadProbe:
     """Stands in for the extractor and the classifier: records torch's thread count."""
 
+    fine_stride_px = 0  # no fine map
+
     def __init__(self) -> None:
         self.seen: list[int] = []
 
-    def extract(self, image):
+    def extract_levels(self, image):
         self.seen.append(torch.get_num_threads())
-        return torch.nn.functional.normalize(
-            torch.randn(8, image.shape[0] // 8, image.shape[1] // 8), dim=0
-        )
+        grid = torch.randn(8, image.shape[0] // 8, image.shape[1] // 8)
+        return torch.nn.functional.normalize(grid, dim=0), None
 
     def predict(self, feats, table):
         self.seen.append(torch.get_num_threads())

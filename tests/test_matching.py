@@ -10,6 +10,7 @@ from srcloc.matching import (
     BANK_DIMENSIONS,
     CODE_MAX,
     DescriptorBank,
+    fine_rows_at_grid,
     quantize_rows,
 )
 from srcloc.partition import PartitionTree
@@ -49,6 +50,42 @@ def test_bank_groups_cells_by_leaf_and_drops_cells_without_depth():
         bank.check(5, 17)
     with pytest.raises(ModelFileError, match="does not cover"):
         bank.check(6, 16)
+
+
+def test_fine_descriptors_are_the_unit_map_at_each_grid_pixel_and_follow_their_cells():
+    # Stride 2: grid cell (i, j) sees image pixel (4 + 8 j, 4 + 8 i), i.e. fine-map position
+    # 1.75 + 4 j: a quarter of map pixel 1 + 4 j and three quarters of 2 + 4 j per axis.
+    g = torch.Generator().manual_seed(3)
+    unit = torch.nn.functional.normalize(torch.randn(12, 16, 5, generator=g), dim=2)
+    rows = fine_rows_at_grid(unit, 2)
+    assert rows.shape == (3, 4, 5)
+    unit = unit.numpy()
+    i, j = 2, 3
+    r0, r1, c0, c1 = 1 + 4 * i, 2 + 4 * i, 1 + 4 * j, 2 + 4 * j
+    want = 0.25 * (0.25 * unit[r0, c0] + 0.75 * unit[r0, c1]) + 0.75 * (
+        0.25 * unit[r1, c0] + 0.75 * unit[r1, c1]
+    )
+    np.testing.assert_allclose(rows[i, j], want, atol=1e-6)
+    # In the bank each row keeps its own cell's fine descriptor, as int8 of its direction.
+    rng = np.random.default_rng(0)
+    feats, points = _views(rng, c=16, h=3, w=4)
+    fines = [rng.normal(size=(3, 4, 5)).astype(np.float32) for _ in feats]
+    bank = DescriptorBank.build(feats, points, _Grid(), 5, fines, fine_stride_px=2)
+    bank.check(5, 16)
+    cells = np.concatenate([p.reshape(-1, 3) for p in points])
+    flat = np.concatenate([f.reshape(-1, 5) for f in fines])
+    ok = np.isfinite(cells).all(1)
+    for row in (0, 7, len(bank) - 1):
+        (src,) = np.flatnonzero(ok & (np.abs(cells - bank.points_M3[row]).max(1) < 1e-6))
+        code = bank.fine_codes_MC[row].float().numpy()
+        cosine = code @ flat[src] / np.linalg.norm(code) / np.linalg.norm(flat[src])
+        assert cosine > 0.9999
+    restored = DescriptorBank.from_dict(bank.to_dict())
+    assert torch.equal(restored.fine_codes_MC, bank.fine_codes_MC)
+    assert restored.fine_stride_px == 2
+    restored.fine_codes_MC = restored.fine_codes_MC[:-1]
+    with pytest.raises(ModelFileError, match="fine codes"):
+        restored.check(5, 16)
 
 
 def test_match_equals_a_brute_force_loop():

@@ -53,6 +53,15 @@ def test_aliked_grid_features_match_kornia_dense_map_pooled():
     ref = F.normalize(F.avg_pool2d(dense, 4), dim=1)[0]
     cos = (ref * feats).sum(0)
     assert float(cos.mean()) > 0.9, float(cos.mean())
+    # The fine map is kornia's first level (its dense map's first 32 channels) at half
+    # resolution, each pixel's direction, as (H/2, W/2, 32) rows (kornia pads the image its
+    # own way, so pixels near the border differ); the grid is extract()'s.
+    grid, fine = ex.extract_levels(img)
+    torch.testing.assert_close(grid, feats)
+    assert ex.fine_stride_px == 2 and fine.shape == (120, 160, ex.fine_channels) == (120, 160, 32)
+    torch.testing.assert_close(fine.norm(dim=2), torch.ones(120, 160), atol=1e-4, rtol=0)
+    cos = (F.normalize(dense[0, :32], dim=0).permute(1, 2, 0) * fine).sum(2)
+    assert float(cos[4:-4, 4:-4].min()) > 0.999 and float(cos.mean()) > 0.97, float(cos.mean())
     # Batch and single-image paths agree; bad images are input errors.
     batch = ex.extract([img, img[::-1].copy()])
     torch.testing.assert_close(batch[0], feats)

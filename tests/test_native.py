@@ -76,6 +76,7 @@ def test_the_export_holds_the_model(native):
     np.testing.assert_array_equal(read.arrays["bank_codes"], model.bank.codes_MK.numpy())
     np.testing.assert_array_equal(read.arrays["bank_points"], model.bank.points_M3)
     np.testing.assert_array_equal(read.arrays["bank_leaf_starts"], model.bank.leaf_starts)
+    np.testing.assert_array_equal(read.arrays["bank_fine"], model.bank.fine_codes_MC.numpy())
     assert set(read.manifest["files"]) >= {"extractor.onnx", "classifier.onnx"}
 
 
@@ -85,12 +86,14 @@ def test_the_graphs_compute_what_the_modules_do(native):
     frames, model, export, _, _, _ = native
     image = np.asarray(frames[1].image)
     localizer = model.localizer()
-    features = localizer.extractor.extract(image)
+    features, fine = localizer.extractor.extract_levels(image)
     options = onnxruntime.SessionOptions()
     options.intra_op_num_threads = 2
     extractor = onnxruntime.InferenceSession(str(export / "extractor.onnx"), options)
-    (onnx_features,) = extractor.run(None, {"image_HW3": image})
+    onnx_features, onnx_fine = extractor.run(None, {"image_HW3": image})
     np.testing.assert_allclose(onnx_features, features.numpy(), atol=1e-5)
+    assert read_export(export).manifest["fine_stride_px"] == model.bank.fine_stride_px == 2
+    np.testing.assert_allclose(onnx_fine, fine.numpy(), atol=1e-4)
     classifier = onnxruntime.InferenceSession(str(export / "classifier.onnx"), options)
     leaf, prob = classifier.run(None, {"features_CHW": features.numpy()})
     leaf_BHW, prob_BHW, _ = localizer.classifier.predict(features[None], model.leaf_id_table)
@@ -213,7 +216,10 @@ def test_the_same_network_outputs_give_the_same_pose_bit_for_bit(native, project
 
 def test_a_query_of_another_size_is_resized_as_python_does(native, tmp_path):
     # 2x larger (INTER_AREA, whole ratio), 0.8x (INTER_AREA, fractional weights) and 2x
-    # smaller (INTER_LINEAR up): the pose equals Python's resize + localize.
+    # smaller (INTER_LINEAR up): the pose equals Python's resize + localize. Without the
+    # feature-metric refinement: on the blurred up-sampled image it moves the pose by
+    # ~0.6 cm between two resizes one grey level apart (issue #32's closing note), which
+    # would hide what this checks, the resize.
     frames, model, export, _, binary, env = native
     frame = frames[1]
     for h, w in [(960, 1280), (600, 800), (240, 320)]:
@@ -231,6 +237,7 @@ def test_a_query_of_another_size_is_resized_as_python_does(native, tmp_path):
                 str(tmp_path / f"{query.name}.K.txt"),
                 "--threads",
                 "2",
+                "--no-featuremetric",
                 str(ppm),
             ],
             capture_output=True,
@@ -240,7 +247,8 @@ def test_a_query_of_another_size_is_resized_as_python_does(native, tmp_path):
             check=True,
         )
         rust = json.loads(result.stdout)
-        python = model.localize(query.image, query.K, LocalizeConfig(num_threads=2, bf16=False))
+        cfg = LocalizeConfig(num_threads=2, bf16=False, featuremetric=False)
+        python = model.localize(query.image, query.K, cfg)
         apart_cm, apart_deg = pose_errors_cm_deg(
             np.array(rust["estimated_cam_to_world"]), python.estimated_cam_to_world
         )

@@ -138,11 +138,34 @@ def test_the_projected_match_sharpens_poses_off_the_walk(synthetic_mapped):
     frames = synthetic.off_path_frames(10, 0, shift_m=0.25, yaw_deg=30.0)
     medians = {}
     for projected in (False, True):
-        cfg = LocalizeConfig(num_threads=2, match_projected=projected, min_confidence=0.0)
+        # Without the feature-metric refinement after it, which would sharpen both.
+        cfg = LocalizeConfig(
+            num_threads=2, match_projected=projected, min_confidence=0.0, featuremetric=False
+        )
         report = evaluate(model, frames, cfg, progress=False)
         assert report.recall(5, 5) == 1.0, projected
         medians[projected] = report.median_t_cm
     assert medians[True] < 0.85 * medians[False], medians
+
+
+def test_the_featuremetric_refinement_makes_poses_several_times_more_precise(synthetic_mapped):
+    # The room's exact poses judge it: off the walk (0.5 m, 30 deg) and between mapping
+    # views, the medians with the refinement must be well under half of those without
+    # (docs/measurements.md, "Feature-metric refinement": ~4-6x), with no pose lost.
+    from srcloc.evaluation import evaluate
+    from srcloc.localize import LocalizeConfig
+
+    _, queries, model = synthetic_mapped
+    assert model.bank.fine_codes_MC is not None and model.bank.fine_stride_px == 2
+    off_path = synthetic.off_path_frames(10, 0, shift_m=0.5, yaw_deg=30.0)
+    for frames in (off_path, queries[:10]):
+        medians = {}
+        for refine in (False, True):
+            cfg = LocalizeConfig(num_threads=2, min_confidence=0.0, featuremetric=refine)
+            report = evaluate(model, frames, cfg, progress=False)
+            assert report.recall(5, 5) == 1.0, refine
+            medians[refine] = report.median_t_cm
+        assert medians[True] < 0.5 * medians[False], medians
 
 
 def test_the_projected_match_rescues_right_poses_far_from_the_walk(synthetic_mapped):

@@ -115,6 +115,8 @@ class QueryScene:
         bank_basis_CK: npt.ArrayLike | None = None,
         bank_points_M3: npt.ArrayLike | None = None,
         bank_leaf_starts: npt.ArrayLike | None = None,
+        bank_fine_MC: npt.ArrayLike | None = None,
+        fine_stride_px: int = 0,
     ) -> None: ...
     @property
     def n_leaves(self) -> int: ...
@@ -126,8 +128,15 @@ def localize_grid(
     prob_N: npt.ArrayLike,
     K_33: npt.ArrayLike,
     config: object,
+    fine_HWC: npt.ArrayLike | None = None,
+    fine_stride_px: int = 0,
 ) -> dict[str, object]:
     """The pose of one query from its network outputs; keys as srcloc.localize.Localization."""
+
+def sample_fine_map(
+    fine_HWC: npt.ArrayLike, stride_px: int, pixels_N2: npt.ArrayLike
+) -> npt.NDArray[np.float32]:
+    """(N, C) a fine map's unit vectors bilinearly sampled at image pixels (u, v)."""
 
 def decode_bank_rows(codes_MK: npt.ArrayLike, basis_CK: npt.ArrayLike) -> npt.NDArray[np.float32]:
     """(M, C) unit descriptors of a bank's int8 codes in its orthonormal basis."""

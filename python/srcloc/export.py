@@ -4,7 +4,9 @@
 without Python or torch:
 
 - ``extractor.onnx``: the model's extractor, ``image_HW3`` uint8 ``(H, W, 3)`` RGB at the
-  working size → ``features_CHW`` float32 ``(C, H/8, W/8)`` (:meth:`Extractor.extract`);
+  working size → ``features_CHW`` float32 ``(C, H/8, W/8)`` and, when the extractor has
+  one, its fine map ``fine_HWC`` float32 ``(H/s, W/s, c)`` of unit vectors
+  (:meth:`Extractor.extract_levels`);
 - ``classifier.onnx``: :meth:`HierarchicalClassifier.predict`'s level-by-level decoding,
   ``features_CHW`` → ``leaf_N`` int64 (−1: no leaf) and ``prob_N`` float32 per grid pixel,
   row-major — the classifier in float32, i.e. ``LocalizeConfig(bf16=False)``;
@@ -12,12 +14,14 @@ without Python or torch:
   ``leaf_id_table``, ``leaf_candidates`` ``(n_leaves, q, 3)`` float64 world points
   (NaN-padded) and, when the model has a descriptor bank, ``bank_codes`` ``(M, K)`` int8,
   ``bank_basis`` ``(C, K)`` float32, ``bank_points`` ``(M, 3)`` float32 world points and
-  ``bank_leaf_starts`` ``(n_leaves + 1,)`` int64 (:class:`srcloc.matching.DescriptorBank`);
+  ``bank_leaf_starts`` ``(n_leaves + 1,)`` int64 and, when it has them, ``bank_fine``
+  ``(M, c)`` int8, the rows' fine descriptors (:class:`srcloc.matching.DescriptorBank`);
 - ``manifest.json``: magic, ``format_version``, the srcloc version, the ONNX opset, the
   working ``image_size`` ``[H, W]`` px, the extractor's name and weights digest, the
   confidence calibrations (:mod:`srcloc.confidence`: ``confidence`` of the match
-  refinement, ``projected_confidence`` of the projected match, from format 2 on), and the
-  byte size and SHA-256 of every other file.
+  refinement, ``projected_confidence`` of the projected match, from format 2 on), the fine
+  map's ``fine_stride_px`` (from format 3 on; 0: none, and the feature-metric refinement
+  skips), and the byte size and SHA-256 of every other file.
 
 The folder is written beside the target and renamed over it. :func:`read_export` (and the
 Rust ``Localizer::open``) fails with one line on a missing, foreign, newer, truncated or
@@ -42,8 +46,9 @@ import numpy as np
 
 from srcloc.errors import InputError, ModelFileError
 
-# 2: the projected match's calibration, `projected_confidence`.
-EXPORT_FORMAT_VERSION = 2
+# 2: the projected match's calibration, `projected_confidence`. 3: the fine map
+# (`fine_HWC`, `bank_fine`, `fine_stride_px`) of the feature-metric refinement.
+EXPORT_FORMAT_VERSION = 3
 EXPORT_MAGIC = "srcloc-native-export"
 MANIFEST = "manifest.json"
 # 18: the first opset whose Resize has `antialias` (the extractor's half-size input).
@@ -65,15 +70,17 @@ def _graphs(model):
     from torch import nn
 
     class ExtractorGraph(nn.Module):
-        """``(H, W, 3)`` uint8 → ``(C, H/8, W/8)``, as :meth:`Extractor.extract`."""
+        """``(H, W, 3)`` uint8 → ``(C, H/8, W/8)`` and the fine map (when the extractor has
+        one), as :meth:`Extractor.extract_levels`."""
 
         def __init__(self, extractor) -> None:
             super().__init__()
             self.extractor = extractor
 
-        def forward(self, image_HW3: torch.Tensor) -> torch.Tensor:
+        def forward(self, image_HW3: torch.Tensor):
             x = image_HW3.permute(2, 0, 1)[None].float() / 255.0
-            return self.extractor.forward_batch(x)[0]
+            grid, fine = self.extractor.forward_levels(x)
+            return grid[0] if fine is None else (grid[0], fine[0])
 
     class DecoderGraph(nn.Module):
         """:meth:`HierarchicalClassifier.predict` on one map, flattened: ``(C, h, w)`` →
@@ -179,6 +186,11 @@ def export_model(model, output: str | os.PathLike) -> dict[str, Any]:
             "bank_points": np.asarray(bank.points_M3, np.float32),
             "bank_leaf_starts": np.asarray(bank.leaf_starts, np.int64),
         }
+    fine_stride_px = 0
+    if model.bank is not None and model.bank.fine_codes_MC is not None:
+        arrays["bank_fine"] = model.bank.fine_codes_MC.numpy().astype(np.int8)
+        fine_stride_px = int(model.bank.fine_stride_px)
+    extractor_outputs = ["features_CHW", "fine_HWC"] if fine_stride_px else ["features_CHW"]
     tmp = Path(tempfile.mkdtemp(dir=target.parent, prefix=f".{target.name}.", suffix=".tmp"))
     try:
         umask = os.umask(0)
@@ -189,7 +201,7 @@ def export_model(model, output: str | os.PathLike) -> dict[str, Any]:
             torch.zeros((h, w, 3), dtype=torch.uint8),
             tmp / "extractor.onnx",
             ["image_HW3"],
-            ["features_CHW"],
+            extractor_outputs,
         )
         _export_onnx(
             decoder,
@@ -227,6 +239,7 @@ def export_model(model, output: str | os.PathLike) -> dict[str, Any]:
                 "features": list(PROJECTED_FEATURES),
                 "coefficients": dict(PROJECTED_COEFFICIENTS),
             },
+            "fine_stride_px": fine_stride_px,
             "files": {
                 name: {"bytes": (tmp / name).stat().st_size, "sha256": _sha256(tmp / name)}
                 for name in files

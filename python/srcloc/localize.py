@@ -55,6 +55,16 @@ class LocalizeConfig:
     because it costs a second search and refinement and did not help on every scene
     (docs/measurements.md, "New viewpoints").
 
+    ``featuremetric``: last, move the pose so that the query's fine feature map (the
+    extractor's half-resolution level), sampled bilinearly where each visible bank point
+    projects, agrees with that point's fine descriptor from its mapping frame
+    (``query_core::featuremetric``: Levenberg–Marquardt on a Cauchy loss; the points are the
+    bank's whose projection the query's grid descriptor agrees with). It uses every such
+    point at a sub-pixel position where the match stages pair 8 px cells, so it is what
+    makes poses precise to the millimetre on exact synthetic poses (docs/measurements.md,
+    "Feature-metric refinement"); models mapped before it have no fine descriptors and
+    skip it.
+
     ``seed`` makes the RANSAC deterministic; ``num_threads`` (None: torch's and rayon's
     defaults) applies to this query only. The measurements behind ``max_pixels`` and
     ``match_threshold_px`` are in ``docs/measurements.md`` ("Localization").
@@ -82,6 +92,7 @@ class LocalizeConfig:
     match_projected: bool | None = _D["match_projected"]
     projected_radius_cells: int = _D["projected_radius_cells"]
     projected_threshold_px: float = _D["projected_threshold_px"]
+    featuremetric: bool = _D["featuremetric"]
     bf16: bool | None = None
     min_confidence: float = _D["min_confidence"]
     seed: int = _D["seed"]
@@ -174,6 +185,10 @@ class Localizer:
                 bank_points_M3=bank.points_M3,
                 bank_leaf_starts=bank.leaf_starts,
             )
+            if bank.fine_codes_MC is not None:
+                arrays.update(
+                    bank_fine_MC=bank.fine_codes_MC.numpy(), fine_stride_px=bank.fine_stride_px
+                )
         self.scene = _core.QueryScene(np.asarray(model.leaf_candidates, np.float64), **arrays)
 
     def localize(
@@ -186,8 +201,9 @@ class Localizer:
         t0 = time.perf_counter()
         image, K = to_working_size(image_HW3, K_33, self.image_size)
         with torch_threads(cfg.num_threads):
-            features = self.extractor.extract(image)
-            return self.localize_features(features, K, cfg, 1e3 * (time.perf_counter() - t0))
+            features, fine = self.extractor.extract_levels(image)
+            extractor_ms = 1e3 * (time.perf_counter() - t0)
+            return self.localize_features(features, K, cfg, extractor_ms, fine)
 
     def leaves(self, features, cfg: LocalizeConfig) -> tuple[np.ndarray, np.ndarray]:
         """The classifier's leaf (int64, -1: none) and its probability (float32) for each
@@ -203,15 +219,26 @@ class Localizer:
         return leaf_BHW[0].numpy().ravel(), prob_BHW[0].numpy().ravel()
 
     def localize_features(
-        self, features, K: np.ndarray, cfg: LocalizeConfig, extractor_ms: float
+        self, features, K: np.ndarray, cfg: LocalizeConfig, extractor_ms: float, fine=None
     ) -> Localization:
         """:meth:`localize` from the query's (C, H/8, W/8) float32 features at the working
-        size, K scaled to it; torch runs on the threads the caller set."""
+        size and the extractor's ``(H/s, W/s, c)`` fine map (None: no feature-metric
+        refinement), K scaled to it; torch runs on the threads the caller set."""
         t1 = time.perf_counter()
         leaf, prob = self.leaves(features, cfg)
         t2 = time.perf_counter()
         # float() is free for the float32 the extractors return, and reads any other dtype.
-        found = _core.localize_grid(self.scene, features.float().numpy(), leaf, prob, K, cfg)
+        fine_map = None if fine is None else fine.float().numpy()
+        found = _core.localize_grid(
+            self.scene,
+            features.float().numpy(),
+            leaf,
+            prob,
+            K,
+            cfg,
+            fine_map,
+            self.extractor.fine_stride_px,
+        )
         timings = {
             "extractor": extractor_ms,
             "classifier": 1e3 * (t2 - t1),

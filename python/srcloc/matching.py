@@ -22,7 +22,7 @@ import torch.nn.functional as F
 
 from srcloc import _core
 from srcloc.errors import InputError, ModelFileError
-from srcloc.geometry import GRID_STRIDE
+from srcloc.geometry import GRID_OFFSET, GRID_STRIDE
 
 # The bank stores each descriptor as int8 codes of its coordinates in a basis of
 # BANK_DIMENSIONS directions, the scene's principal ones: ALIKED's 128 channels are nearly
@@ -54,16 +54,35 @@ def principal_basis(descriptors_MC: torch.Tensor, dimensions: int) -> torch.Tens
     return vectors[:, -k:].flip(1).float().contiguous()
 
 
+def fine_rows_at_grid(fine_HWC: torch.Tensor, stride_px: int) -> np.ndarray:
+    """``(h, w, c)`` float32: a view's fine map (``(H/s, W/s, c)`` unit vectors) sampled at
+    its grid pixels (cell ``(i, j)`` at image pixel ``(GRID_OFFSET + 8 j, GRID_OFFSET + 8 i)``,
+    the pixel whose depth gives the cell's world point), by the Rust query core's sampler of
+    the query's map."""
+    fh, fw, c = fine_HWC.shape
+    h, w = fh * stride_px // GRID_STRIDE, fw * stride_px // GRID_STRIDE
+    u, v = np.meshgrid(
+        GRID_OFFSET + GRID_STRIDE * np.arange(w), GRID_OFFSET + GRID_STRIDE * np.arange(h)
+    )
+    pixels = np.stack([u.ravel(), v.ravel()], axis=1).astype(np.float64)
+    fine = np.ascontiguousarray(fine_HWC.float().numpy())
+    return _core.sample_fine_map(fine, stride_px, pixels).reshape(h, w, c)
+
+
 @dataclass
 class DescriptorBank:
     """Mapping-frame grid cells sorted by leaf: cells ``leaf_starts[l]:leaf_starts[l + 1]``
     lie in leaf ``l``. Row ``i``'s unit descriptor is ``basis_CK @ codes_MK[i]`` normalised
-    (:meth:`from_descriptors`)."""
+    (:meth:`from_descriptors`). ``fine_codes_MC``: each row's direction on the extractor's
+    fine map of ``fine_stride_px`` (int8, :func:`quantize_rows`), for the feature-metric
+    refinement; None in models mapped before it or with an extractor without one."""
 
     codes_MK: torch.Tensor  # int8
     basis_CK: torch.Tensor  # float32, orthonormal columns
     points_M3: np.ndarray  # float32 world points
     leaf_starts: np.ndarray  # (n_leaves + 1,) int64
+    fine_codes_MC: torch.Tensor | None = None  # int8
+    fine_stride_px: int = 0
 
     @classmethod
     def from_descriptors(
@@ -76,39 +95,56 @@ class DescriptorBank:
 
     @classmethod
     def build(
-        cls, feats: Sequence[torch.Tensor], points: Sequence[np.ndarray], tree, n_leaves: int
+        cls,
+        feats: Sequence[torch.Tensor],
+        points: Sequence[np.ndarray],
+        tree,
+        n_leaves: int,
+        fine: Sequence[np.ndarray] | None = None,
+        fine_stride_px: int = 0,
     ) -> DescriptorBank:
         """Bank of the cells with depth of views given as ``(C, h, w)`` descriptor maps and
-        their ``(h, w, 3)`` grid world points (NaN = no depth)."""
-        descs, pts = [], []
-        for f, p in zip(feats, points, strict=True):
+        their ``(h, w, 3)`` grid world points (NaN = no depth); ``fine``: each view's
+        ``(h, w, c)`` fine descriptors at its grid pixels (:func:`fine_rows_at_grid`)."""
+        descs, pts, fines = [], [], []
+        for i, (f, p) in enumerate(zip(feats, points, strict=True)):
             if tuple(f.shape[1:]) != tuple(p.shape[:2]):
                 raise InputError(f"feats {tuple(f.shape)} and points {p.shape} grids differ")
             p = p.reshape(-1, 3)
             ok = np.isfinite(p).all(axis=1)
             descs.append(f.reshape(f.shape[0], -1).T[torch.from_numpy(ok)].float())
             pts.append(p[ok])
+            if fine is not None:
+                fines.append(fine[i].reshape(-1, fine[i].shape[-1])[ok])
         points_M3 = np.concatenate(pts) if pts else np.zeros((0, 3))
         channels = feats[0].shape[0] if len(feats) else 0
         descriptors = torch.cat(descs) if descs else torch.zeros(0, channels)
         leaf = np.asarray(tree.leaf_of(points_M3), dtype=np.int64) if len(points_M3) else []
         order = np.argsort(leaf, kind="stable")
-        return cls.from_descriptors(
+        bank = cls.from_descriptors(
             descriptors[torch.from_numpy(order)],
             points_M3[order].astype(np.float32),
             np.searchsorted(np.asarray(leaf)[order], np.arange(n_leaves + 1)),
         )
+        if fines:
+            bank.fine_codes_MC = quantize_rows(np.concatenate(fines)[order])
+            bank.fine_stride_px = int(fine_stride_px)
+        return bank
 
     def __len__(self) -> int:
         return len(self.points_M3)
 
     def to_dict(self) -> dict:
-        return {
+        d = {
             "codes": self.codes_MK.contiguous(),
             "basis": self.basis_CK.contiguous(),
             "points": torch.from_numpy(np.ascontiguousarray(self.points_M3)),
             "leaf_starts": torch.from_numpy(np.ascontiguousarray(self.leaf_starts, np.int64)),
         }
+        if self.fine_codes_MC is not None:
+            d["fine_codes"] = self.fine_codes_MC.contiguous()
+            d["fine_stride_px"] = int(self.fine_stride_px)
+        return d
 
     @classmethod
     def from_dict(cls, d: dict) -> DescriptorBank:
@@ -117,7 +153,8 @@ class DescriptorBank:
         points, starts = d["points"].numpy(), d["leaf_starts"].numpy()
         if "codes" not in d:
             return cls.from_descriptors(d["descriptors"], points, starts)
-        return cls(d["codes"], d["basis"], points, starts)
+        fine = d.get("fine_codes")
+        return cls(d["codes"], d["basis"], points, starts, fine, int(d.get("fine_stride_px", 0)))
 
     def check(self, n_leaves: int, channels: int, where: str = "descriptor bank") -> None:
         """Raise :class:`ModelFileError` (prefixed with ``where``, e.g. the model file) unless
@@ -146,6 +183,14 @@ class DescriptorBank:
             )
         if np.any(np.diff(starts) < 0):
             raise ModelFileError(f"{where}: bank leaf_starts is not sorted")
+        fine = self.fine_codes_MC
+        if fine is not None and (
+            fine.dtype != torch.int8 or fine.ndim != 2 or len(fine) != m or self.fine_stride_px < 1
+        ):
+            raise ModelFileError(
+                f"{where}: bank fine codes {tuple(fine.shape)} {fine.dtype} at stride "
+                f"{self.fine_stride_px} px are not int8 rows of its {m} cells"
+            )
 
     @cached_property
     def _rows_MC(self) -> np.ndarray:

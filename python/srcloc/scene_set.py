@@ -78,20 +78,20 @@ class SceneSet:
                 if key not in shared:
                     t = time.perf_counter()
                     image, K = to_working_size(image_HW3, K_33, localizer.image_size)
-                    shared[key] = (localizer.extractor.extract(image), K)
+                    shared[key] = (*localizer.extractor.extract_levels(image), K)
                     extractor_ms += 1e3 * (time.perf_counter() - t)
                 inputs.append(shared[key])
             t1 = time.perf_counter()
             scores = [
                 _ranking_score(f, book)
-                for (f, _), book in zip(inputs, self._codebooks, strict=True)
+                for (f, _, _), book in zip(inputs, self._codebooks, strict=True)
             ]
             order = np.argsort(-np.array(scores), kind="stable")[: self.max_tried]
             ranking_ms = 1e3 * (time.perf_counter() - t1)
             best = None
             for i in order:
-                feats, K = inputs[i]
-                loc = self._localizers[i].localize_features(feats, K, cfg, extractor_ms)
+                feats, fine, K = inputs[i]
+                loc = self._localizers[i].localize_features(feats, K, cfg, extractor_ms, fine)
                 if loc.found:
                     loc.scene = self.names[i]
                     best = loc

@@ -9,7 +9,7 @@
 //! # use query_core::{LocalizeOptions, NetworkOutputs, Scene, localize};
 //! # fn run(scene: &Scene, features: &[f32], leaf: &[i64], prob: &[f32]) -> Result<(), query_core::QueryError> {
 //! let k = Matrix3::new(585.0, 0.0, 320.0, 0.0, 585.0, 240.0, 0.0, 0.0, 1.0);
-//! let outputs = NetworkOutputs { features_chw: features, grid_chw: [128, 60, 80], leaf, prob };
+//! let outputs = NetworkOutputs { features_chw: features, grid_chw: [128, 60, 80], leaf, prob, fine: None };
 //! let found = localize(scene, &outputs, &k, &LocalizeOptions::default())?;
 //! if let Some(cam_to_world) = found.cam_to_world {
 //!     println!("{cam_to_world}");
@@ -20,12 +20,14 @@
 //! Modules: [`options`] (the defaults and bounds every binding reads), [`grid`] (the
 //! output grid's constants), [`scene`] (the
 //! arrays a query reads, checked once), [`pipeline`] (the stages), [`confidence`] (the
-//! evidence and its fitted calibrations), [`subcell`] (the sub-cell step). No Python, no
+//! evidence and its fitted calibrations), [`subcell`] (the sub-cell step), [`featuremetric`]
+//! (the last stage: the pose on the fine feature map). No Python, no
 //! ONNX Runtime: the bindings run the networks and hand their outputs over.
 #![warn(missing_docs)]
 
 pub mod confidence;
 mod error;
+pub mod featuremetric;
 pub mod grid;
 pub mod options;
 pub mod pipeline;
@@ -34,7 +36,8 @@ pub mod subcell;
 
 pub use confidence::{Calibration, Evidence, ProjectedCalibration};
 pub use error::QueryError;
+pub use featuremetric::FineMap;
 pub use grid::{GRID_STRIDE, MIN_QUERY_SIDE_PX};
 pub use options::{LocalizeOptions, OptionError, ProjectedMatch};
 pub use pipeline::{Localization, NetworkOutputs, Timings, check_request, localize};
-pub use scene::{Bank, Scene};
+pub use scene::{Bank, FineRows, Scene};

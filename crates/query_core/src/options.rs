@@ -61,6 +61,9 @@ pub struct LocalizeOptions {
     pub projected_radius_cells: usize,
     /// τ in pixels of the projected refinement.
     pub projected_threshold_px: f64,
+    /// Refine the final pose on the extractor's fine feature map (`featuremetric`): scenes
+    /// without fine descriptors, or queries without the map, skip it.
+    pub featuremetric: bool,
     /// A pose whose confidence is below this is rejected; chosen on the scenes the
     /// confidence was fitted on (`benches/fit_confidence.py`).
     pub min_confidence: f64,
@@ -85,6 +88,7 @@ impl Default for LocalizeOptions {
             match_projected: ProjectedMatch::Rescue,
             projected_radius_cells: 1,
             projected_threshold_px: 2.0,
+            featuremetric: true,
             min_confidence: 0.5,
             seed: ransac.seed,
             num_threads: None,
@@ -98,7 +102,7 @@ pub const MAX_PROJECTED_RADIUS_CELLS: usize = 4;
 pub const MIN_MAX_PIXELS: usize = 4;
 
 /// The option fields, as `LocalizeConfig` spells them.
-pub const FIELDS: [&str; 14] = [
+pub const FIELDS: [&str; 15] = [
     "hypotheses",
     "threshold_px",
     "refine_iters",
@@ -110,6 +114,7 @@ pub const FIELDS: [&str; 14] = [
     "match_projected",
     "projected_radius_cells",
     "projected_threshold_px",
+    "featuremetric",
     "min_confidence",
     "seed",
     "num_threads",
@@ -130,7 +135,7 @@ pub fn expected(field: &str) -> String {
         }
         "match_cauchy_px" => "a finite number >= 0".into(),
         "min_confidence" => "a number in [0, 1]".into(),
-        "match_refine" | "match_subcell" => "True or False".into(),
+        "match_refine" | "match_subcell" | "featuremetric" => "True or False".into(),
         "match_projected" => "True, False or None".into(),
         _ => "not an option".into(),
     }

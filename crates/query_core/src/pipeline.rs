@@ -3,7 +3,8 @@
 //! descriptor match of every pixel in its leaf with the sub-cell step and the refinement on
 //! those matches, its calibrated confidence, the projected match and its refinement (by
 //! default only to rescue a pose below `min_confidence`) with that stage's confidence, the
-//! larger of the two kept, and the `min_confidence` rejection.
+//! larger of the two kept, the feature-metric refinement of the final pose on the
+//! extractor's fine map, and the `min_confidence` rejection.
 
 use std::time::{Duration, Instant};
 
@@ -13,6 +14,7 @@ use ransac_core::{Correspondences, Estimate, Intrinsics};
 
 use crate::confidence::{self, Evidence};
 use crate::error::QueryError;
+use crate::featuremetric::{FineMap, Refinement, refine_featuremetric, visible_rows};
 use crate::grid::GRID_STRIDE;
 use crate::options::{LocalizeOptions, ProjectedMatch};
 use crate::scene::{Bank, Scene};
@@ -29,6 +31,9 @@ pub struct NetworkOutputs<'a> {
     pub leaf: &'a [i64],
     /// `(H/8 · W/8)` the classifier's probability of that leaf.
     pub prob: &'a [f32],
+    /// The extractor's fine map, `(H/s, W/s, c)` unit vectors, for the feature-metric
+    /// refinement (`None`: skipped).
+    pub fine: Option<FineMap<'a>>,
 }
 
 impl NetworkOutputs<'_> {
@@ -59,6 +64,10 @@ impl NetworkOutputs<'_> {
         if let Some(bank) = scene.bank.as_ref().filter(|b| b.channels != c) {
             let reason = format!("{c} channels, the bank's descriptors {}", bank.channels);
             return Err(QueryError::invalid("features", reason));
+        }
+        let fine_rows = scene.bank.as_ref().and_then(|b| b.fine.as_ref());
+        if let (Some(map), Some(rows)) = (self.fine.as_ref(), fine_rows) {
+            map.check(rows.channels, rows.stride_px, [gh, gw])?;
         }
         Ok(())
     }
@@ -138,6 +147,9 @@ pub fn localize(
     let mut state = State::after_ransac(&estimate, &keep, outputs.leaf.len());
     let (evidence, confidence, evidence_time) =
         query.match_stages(&estimate, &keep, &valid, &mut state)?;
+    if let Some(refined) = state.pose.and_then(|pose| query.featuremetric(&pose)) {
+        state.pose = Some(refined.pose);
+    }
     let matched = Instant::now();
     let estimated = state.pose.map(|pose| pose.inverse().to_homogeneous());
     let accepted = estimated.is_some() && confidence >= options.min_confidence;
@@ -281,6 +293,32 @@ impl Query<'_> {
             }
         }
         Ok((evidence, confidence, evidence_time))
+    }
+
+    /// The feature-metric refinement of `pose` (`featuremetric::refine_featuremetric`) on
+    /// the bank rows it sees, where the options, the scene and the query allow it.
+    fn featuremetric(&self, pose: &Isometry3<f64>) -> Option<Refinement> {
+        let bank = self.scene.bank.as_ref()?;
+        let (fine, map) = (bank.fine.as_ref()?, self.outputs.fine.as_ref()?);
+        if !self.options.featuremetric {
+            return None;
+        }
+        let outputs = self.outputs;
+        let rows = visible_rows(
+            &self.k,
+            pose,
+            &bank.points_m3,
+            &bank.rows_mc,
+            outputs.features_chw,
+            outputs.grid_chw,
+        );
+        let points: Vec<[f64; 3]> = rows.iter().map(|&row| bank.points_m3[row]).collect();
+        let descriptors: Vec<f32> = rows
+            .iter()
+            .flat_map(|&row| fine.row(row))
+            .copied()
+            .collect();
+        refine_featuremetric(&self.k, pose, &points, &descriptors, map)
     }
 
     /// The pixel centre of row-major grid cell `cell`.

@@ -98,6 +98,28 @@ pub struct Bank {
     pub leaf_starts: Vec<usize>,
     /// Descriptor channels C.
     pub channels: usize,
+    /// Each row's fine descriptor, for the feature-metric refinement; `None` (a model or
+    /// export written before it) skips that stage.
+    pub fine: Option<FineRows>,
+}
+
+/// Each bank row's unit descriptor on the extractor's fine map (`srcloc.matching.
+/// DescriptorBank.fine_codes`): the map at the row's own pixel in its mapping frame.
+#[derive(Debug, Clone)]
+pub struct FineRows {
+    /// `(M, C)` unit rows.
+    pub rows_mc: Vec<f32>,
+    /// Channels C of the fine map.
+    pub channels: usize,
+    /// Image pixels per fine-map pixel.
+    pub stride_px: usize,
+}
+
+impl FineRows {
+    /// The unit row of bank row `row`.
+    pub fn row(&self, row: usize) -> &[f32] {
+        &self.rows_mc[row * self.channels..(row + 1) * self.channels]
+    }
 }
 
 impl Bank {
@@ -133,7 +155,34 @@ impl Bank {
             points_m3,
             leaf_starts,
             channels,
+            fine: None,
         })
+    }
+
+    /// The bank with each row's fine descriptor: int8 `codes_mc` `(M, channels)`, each row
+    /// a direction (normalised here), of the fine map of `stride_px`.
+    pub fn with_fine(
+        mut self,
+        codes_mc: &[i8],
+        channels: usize,
+        stride_px: usize,
+    ) -> Result<Self, QueryError> {
+        let m = self.points_m3.len();
+        if channels == 0 || stride_px == 0 || codes_mc.len() != m * channels {
+            return Err(QueryError::invalid(
+                "bank",
+                format!(
+                    "{} fine codes are not {m} rows of {channels} channels (stride {stride_px} px)",
+                    codes_mc.len()
+                ),
+            ));
+        }
+        self.fine = Some(FineRows {
+            rows_mc: unit_rows(codes_mc, channels),
+            channels,
+            stride_px,
+        });
+        Ok(self)
     }
 
     /// The basis' width K.

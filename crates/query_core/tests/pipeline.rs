@@ -95,6 +95,7 @@ impl Room {
             grid_chw: [CHANNELS, GRID[0], GRID[1]],
             leaf: &self.leaf,
             prob: &self.prob,
+            fine: None,
         }
     }
 

@@ -8,7 +8,7 @@
 
 // Version of this C ABI (the header's macro; [`srcloc_capi_version`] returns the
 // library's).
-#define SRCLOC_CAPI_VERSION 5
+#define SRCLOC_CAPI_VERSION 6
 
 // Most levels a [`SrclocBuildOptions`] can describe.
 #define SRCLOC_MAX_LEVELS 8
@@ -79,6 +79,9 @@ typedef struct {
   size_t projected_radius_cells;
   // τ in pixels of the projected refinement.
   double projected_threshold_px;
+  // 1: refine the final pose on the extractor's fine feature map (an export without
+  // fine descriptors skips it); 0: do not.
+  int32_t featuremetric;
   // A pose whose confidence is below this is rejected.
   double min_confidence;
   // Seed of the RANSAC.

@@ -91,6 +91,9 @@ pub struct SrclocLocalizeOptions {
     pub projected_radius_cells: usize,
     /// τ in pixels of the projected refinement.
     pub projected_threshold_px: f64,
+    /// 1: refine the final pose on the extractor's fine feature map (an export without
+    /// fine descriptors skips it); 0: do not.
+    pub featuremetric: i32,
     /// A pose whose confidence is below this is rejected.
     pub min_confidence: f64,
     /// Seed of the RANSAC.
@@ -117,6 +120,7 @@ impl From<LocalizeOptions> for SrclocLocalizeOptions {
             },
             projected_radius_cells: o.projected_radius_cells,
             projected_threshold_px: o.projected_threshold_px,
+            featuremetric: i32::from(o.featuremetric),
             min_confidence: o.min_confidence,
             seed: o.seed,
             num_threads: o.num_threads.unwrap_or(0),
@@ -156,6 +160,7 @@ impl SrclocLocalizeOptions {
             },
             projected_radius_cells: self.projected_radius_cells,
             projected_threshold_px: self.projected_threshold_px,
+            featuremetric: flag(self.featuremetric, "featuremetric")?,
             min_confidence: self.min_confidence,
             seed: self.seed,
             num_threads: (self.num_threads != 0).then_some(self.num_threads),

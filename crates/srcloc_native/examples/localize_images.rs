@@ -4,13 +4,14 @@
 //! when absent; `inliers` 0/1 per grid cell).
 //!
 //! `localize_images EXPORT --intrinsics K.txt [--threads N] [--warmup N]
-//! [--projected never|rescue|always] [--min-confidence X] [--stdin] [--network-outputs]
-//! INPUT...` (each INPUT an image, or with `--network-outputs` the prefix of the networks'
+//! [--projected never|rescue|always] [--min-confidence X] [--no-featuremetric] [--stdin]
+//! [--network-outputs] INPUT...` (each INPUT an image, or with `--network-outputs` the prefix of the networks'
 //! raw outputs, see `localize_one`, so that a test can feed Python's and this path the
 //! same arrays; `K.txt`:
 //! the 9 values of K, row-major, whitespace-separated; `--warmup` localizes the first image
 //! N times first, unreported; `--projected` sets `LocalizeOptions::match_projected` and
-//! `--min-confidence` its `min_confidence`, both else their defaults; `--stdin`: then one
+//! `--min-confidence` its `min_confidence`, both else their defaults; `--no-featuremetric`
+//! turns its `featuremetric` off; `--stdin`: then one
 //! image path per line of stdin, each answered as it arrives, so that a bench can
 //! interleave queries). The evidence object has the keys of Python's
 //! `Localization.evidence`. `localize_images --defaults` prints `LocalizeOptions::default()`
@@ -74,8 +75,8 @@ fn print_defaults() {
 }
 
 const USAGE: &str = "usage: localize_images EXPORT --intrinsics K.txt [--threads N] [--warmup N] \
-                     [--projected never|rescue|always] [--min-confidence X] [--stdin] \
-                     [--network-outputs] INPUT...";
+                     [--projected never|rescue|always] [--min-confidence X] \
+                     [--no-featuremetric] [--stdin] [--network-outputs] INPUT...";
 
 /// The command line: the export, K, the options and the inputs.
 struct Args {
@@ -137,6 +138,7 @@ fn parse_args(args: &[String]) -> Result<Args, String> {
             "--network-outputs" => network_outputs = true,
             "--projected" => options.match_projected = parse_projected(value()?)?,
             "--min-confidence" => options.min_confidence = parse_number(arg, value()?)?,
+            "--no-featuremetric" => options.featuremetric = false,
             _ if export.is_none() => export = Some(PathBuf::from(arg)),
             _ => inputs.push(PathBuf::from(arg)),
         }
@@ -195,6 +197,7 @@ fn localize_one(
             grid_chw: [export.channels, h / GRID_STRIDE, w / GRID_STRIDE],
             leaf: &leaf,
             prob: &prob,
+            fine: None,
         };
         return localizer
             .localize_outputs(&outputs, &args.k, &args.options)

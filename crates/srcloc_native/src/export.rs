@@ -14,8 +14,9 @@ use crate::NativeError;
 
 /// The newest export format this crate reads (`srcloc.export.EXPORT_FORMAT_VERSION`); it
 /// reads every older one too. 2 added the projected match's calibration,
-/// `projected_confidence`.
-pub const EXPORT_FORMAT_VERSION: u32 = 2;
+/// `projected_confidence`; 3 the fine map of the feature-metric refinement (`fine_HWC`,
+/// `bank_fine`, `fine_stride_px`).
+pub const EXPORT_FORMAT_VERSION: u32 = 3;
 /// `manifest.json`'s `magic`.
 pub const EXPORT_MAGIC: &str = "srcloc-native-export";
 const MANIFEST: &str = "manifest.json";
@@ -44,6 +45,9 @@ struct Manifest {
     confidence: Calibration,
     // Absent before format 2.
     projected_confidence: Option<ProjectedCalibration>,
+    // Absent before format 3; 0: no fine map.
+    #[serde(default)]
+    fine_stride_px: usize,
     files: BTreeMap<String, FileEntry>,
 }
 
@@ -106,6 +110,9 @@ pub struct Export {
     pub image_size: [usize; 2],
     /// Descriptor channels C.
     pub channels: usize,
+    /// Image pixels per pixel of the extractor's fine map, `fine_HWC`; 0: the export has
+    /// none (written before format 3, or by an extractor without one).
+    pub fine_stride_px: usize,
     /// What a query is localized against: the leaves' candidates (`(n_leaves, q, 3)`,
     /// NaN-padded), the descriptor bank when the model has one, and the calibrations (no
     /// projected one in a format-1 export, whose projected match can then rescue no pose).
@@ -159,6 +166,7 @@ impl Export {
             srcloc_version: manifest.srcloc_version,
             image_size: manifest.image_size,
             channels: manifest.channels,
+            fine_stride_px: manifest.fine_stride_px,
             scene: Scene {
                 leaf_candidates: Vec::new(),
                 candidates_per_leaf: 1,
@@ -297,7 +305,19 @@ impl Export {
             .chunks_exact(3)
             .map(|p| [f64::from(p[0]), f64::from(p[1]), f64::from(p[2])])
             .collect();
-        Bank::decode(&codes.data, basis.data, c, points_m3, leaf_starts)
+        let bank = Bank::decode(&codes.data, basis.data, c, points_m3, leaf_starts)
+            .map_err(|e| self.bad_scene(e))?;
+        if !self.arrays.contains_key("bank_fine") {
+            return Ok(bank);
+        }
+        let fine = self.array::<i8>("bank_fine")?;
+        if fine.shape.len() != 2 || fine.shape[0] != m || self.fine_stride_px == 0 {
+            return Err(self.bad(format!(
+                "bank_fine {:?} at stride {} px is not a fine row for each of {m} cells",
+                fine.shape, self.fine_stride_px
+            )));
+        }
+        bank.with_fine(&fine.data, fine.shape[1], self.fine_stride_px)
             .map_err(|e| self.bad_scene(e))
     }
 }

@@ -41,8 +41,8 @@ use ort::session::Session;
 use ort::session::builder::GraphOptimizationLevel;
 use ort::value::Tensor;
 pub use query_core::{
-    Evidence, GRID_STRIDE, Localization, LocalizeOptions, MIN_QUERY_SIDE_PX, NetworkOutputs,
-    ProjectedMatch, Timings,
+    Evidence, FineMap, GRID_STRIDE, Localization, LocalizeOptions, MIN_QUERY_SIDE_PX,
+    NetworkOutputs, ProjectedMatch, Timings,
 };
 
 pub use error::NativeError;
@@ -226,7 +226,7 @@ impl Localizer {
             resize::to_working_size(image.data_hw3, [image.height, image.width], k_33, [h, w])
         };
         let grid_chw = [self.export.channels, h / GRID_STRIDE, w / GRID_STRIDE];
-        let features = self.run_extractor(pixels_hw3, [h, w], grid_chw)?;
+        let (features, fine) = self.run_extractor(pixels_hw3, [h, w], grid_chw)?;
         let t1 = Instant::now();
         let (leaf, prob) = self.run_classifier(&features, grid_chw)?;
         let t2 = Instant::now();
@@ -235,6 +235,11 @@ impl Localizer {
             grid_chw,
             leaf: &leaf,
             prob: &prob,
+            fine: fine.as_ref().map(|(data, hwc)| FineMap {
+                data_hwc: data,
+                hwc: *hwc,
+                stride_px: self.export.fine_stride_px,
+            }),
         };
         let mut found = self.localize_outputs(&outputs, &k, options)?;
         let ms = |a: Instant, b: Instant| 1e3 * (b - a).as_secs_f64();
@@ -261,18 +266,32 @@ impl Localizer {
         )?)
     }
 
+    /// The extractor's `features_CHW` and, in an export with a fine map, `fine_HWC` with its
+    /// shape.
+    #[allow(clippy::type_complexity)]
     fn run_extractor(
         &self,
         pixels_hw3: Vec<u8>,
         [h, w]: [usize; 2],
         chw: [usize; 3],
-    ) -> Result<Vec<f32>, NativeError> {
+    ) -> Result<(Vec<f32>, Option<(Vec<f32>, [usize; 3])>), NativeError> {
         let input = Tensor::from_array(([h, w, 3], pixels_hw3))?;
         let mut session = self.extractor.lock().unwrap_or_else(|e| e.into_inner());
         let outputs = session.run(ort::inputs!["image_HW3" => input])?;
         let (shape, data) = outputs["features_CHW"].try_extract_tensor::<f32>()?;
         check_shape("features_CHW", shape, &chw)?;
-        Ok(data.to_vec())
+        let stride = self.export.fine_stride_px;
+        let fine = match outputs.get("fine_HWC") {
+            Some(value) if stride > 0 => {
+                let (shape, fine) = value.try_extract_tensor::<f32>()?;
+                let c = usize::try_from(shape.last().copied().unwrap_or(0)).unwrap_or(0);
+                let fine_hwc = [h / stride, w / stride, c];
+                check_shape("fine_HWC", shape, &fine_hwc)?;
+                Some((fine.to_vec(), fine_hwc))
+            }
+            _ => None,
+        };
+        Ok((data.to_vec(), fine))
     }
 
     fn run_classifier(

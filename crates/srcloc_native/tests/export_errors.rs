@@ -126,6 +126,31 @@ fn a_format_1_export_opens_without_a_projected_calibration() {
     assert!(open_error(tmp.path()).contains("projected_confidence is missing (format version 2)"));
 }
 
+#[test]
+fn a_format_3_export_opens_with_its_fine_rows_and_refuses_ones_that_do_not_fit() {
+    // Fine codes for the three bank cells, two channels: decoded to their directions.
+    let tmp = tempfile::tempdir().unwrap();
+    let mut manifest = write_export(tmp.path());
+    let fine = vec![3u8, 4, 0, 127, 0x81, 0];
+    fs::write(tmp.path().join("bank_fine.bin"), &fine).unwrap();
+    manifest["format_version"] = json!(3);
+    manifest["fine_stride_px"] = json!(2);
+    manifest["arrays"]["bank_fine"] =
+        json!({"file": "bank_fine.bin", "dtype": "int8", "shape": [3, 2]});
+    manifest["files"]["bank_fine.bin"] = json!({"bytes": fine.len(), "sha256": sha256(&fine)});
+    fs::write(tmp.path().join("manifest.json"), manifest.to_string()).unwrap();
+    let export = Export::open(tmp.path()).unwrap();
+    assert_eq!(export.fine_stride_px, 2);
+    let rows = export.scene.bank.as_ref().unwrap().fine.as_ref().unwrap();
+    assert_eq!((rows.channels, rows.stride_px), (2, 2));
+    assert_eq!(rows.rows_mc, [0.6, 0.8, 0.0, 1.0, -1.0, 0.0]);
+    // Fine rows for two of the three cells: named.
+    let short = open_edited(tmp.path(), &manifest, |m| {
+        m["arrays"]["bank_fine"]["shape"] = json!([2, 3]);
+    });
+    assert!(short.contains("bank_fine [2, 3] at stride 2 px"), "{short}");
+}
+
 /// The open error of the export in `dir` once `edit` changes its `manifest`.
 fn open_edited(dir: &Path, manifest: &Value, edit: impl FnOnce(&mut Value)) -> String {
     let mut edited = manifest.clone();
@@ -184,11 +209,11 @@ fn a_missing_or_foreign_export_is_one_line() {
 fn a_newer_format_names_the_writer() {
     let tmp = tempfile::tempdir().unwrap();
     let mut manifest = write_export(tmp.path());
-    manifest["format_version"] = json!(3);
+    manifest["format_version"] = json!(4);
     manifest["srcloc_version"] = json!("9.9.9");
     fs::write(tmp.path().join("manifest.json"), manifest.to_string()).unwrap();
     let message = open_error(tmp.path());
-    assert!(message.contains("format version 3 is newer"), "{message}");
+    assert!(message.contains("format version 4 is newer"), "{message}");
     assert!(message.contains("written by srcloc 9.9.9"), "{message}");
 }
 

@@ -11,8 +11,8 @@ use pyo3::prelude::*;
 use pyo3::types::PyDict;
 use query_core::confidence::{self, FEATURES, PROJECTED_FEATURES};
 use query_core::{
-    Bank, Calibration, Evidence, Localization, NetworkOutputs, ProjectedCalibration, QueryError,
-    Scene,
+    Bank, Calibration, Evidence, FineMap, Localization, NetworkOutputs, ProjectedCalibration,
+    QueryError, Scene,
 };
 
 use crate::arrays::{matrix3, rows, typed};
@@ -32,9 +32,11 @@ pub fn from_query(e: QueryError) -> PyErr {
 }
 
 /// `_core.QueryScene(leaf_candidates_LQ3, bank_codes_MK=None, bank_basis_CK=None,
-/// bank_points_M3=None, bank_leaf_starts=None)`: what a model's queries are localized
-/// against — the leaves' candidates (NaN-padded), the descriptor bank (all four arrays, or
-/// none) and the fitted confidence calibrations.
+/// bank_points_M3=None, bank_leaf_starts=None, bank_fine_MC=None, fine_stride_px=0)`: what
+/// a model's queries are localized against — the leaves' candidates (NaN-padded), the
+/// descriptor bank (all four arrays, or none), its rows' int8 fine descriptors on the
+/// extractor's map of `fine_stride_px` (optional, for the feature-metric refinement) and
+/// the fitted confidence calibrations.
 #[pyclass(frozen, module = "srcloc._core")]
 pub struct QueryScene {
     scene: Scene,
@@ -44,7 +46,9 @@ pub struct QueryScene {
 impl QueryScene {
     #[new]
     #[pyo3(signature = (leaf_candidates_LQ3, bank_codes_MK=None, bank_basis_CK=None,
-                        bank_points_M3=None, bank_leaf_starts=None))]
+                        bank_points_M3=None, bank_leaf_starts=None, bank_fine_MC=None,
+                        fine_stride_px=0))]
+    #[allow(clippy::too_many_arguments)]
     fn new(
         py: Python<'_>,
         leaf_candidates_LQ3: &Bound<'_, PyAny>,
@@ -52,6 +56,8 @@ impl QueryScene {
         bank_basis_CK: Option<&Bound<'_, PyAny>>,
         bank_points_M3: Option<&Bound<'_, PyAny>>,
         bank_leaf_starts: Option<&Bound<'_, PyAny>>,
+        bank_fine_MC: Option<&Bound<'_, PyAny>>,
+        fine_stride_px: usize,
     ) -> PyResult<Self> {
         let candidates =
             typed::<PyReadonlyArray3<f64>>(py, leaf_candidates_LQ3, "float64", "leaf_candidates")?;
@@ -83,6 +89,18 @@ impl QueryScene {
             }
             (None, None, None, None) => None,
             _ => return Err(input_error("bank", "needs all four arrays or none")),
+        };
+        let bank = match (bank, bank_fine_MC) {
+            (Some(bank), Some(fine)) => {
+                let fine = typed::<PyReadonlyArray2<i8>>(py, fine, "int8", "bank_fine")?;
+                let channels = fine.shape()[1];
+                Some(
+                    bank.with_fine(fine.as_slice()?, channels, fine_stride_px)
+                        .map_err(from_query)?,
+                )
+            }
+            (None, Some(_)) => return Err(input_error("bank_fine", "needs a bank")),
+            (bank, None) => bank,
         };
         let projected = Some(ProjectedCalibration::default());
         let scene =
@@ -159,13 +177,43 @@ fn decode_bank_rows<'py>(
     Ok(out.into_pyarray(py).into_any())
 }
 
-/// `_core.localize_grid(scene, features_CHW, leaf_N, prob_N, K_33, config) -> dict`: the
-/// pose of one query from its network outputs at the working size (float32 features,
-/// int64 leaves, float32 probabilities, read in place when contiguous) and K scaled to it,
-/// with the options of `config` (a `LocalizeConfig`). The keys are those of
+/// `_core.sample_fine_map(fine_HWC, stride_px, pixels_N2) -> (N, C) float32`: a fine map's
+/// unit vectors bilinearly sampled at image pixels (u, v), as the feature-metric refinement
+/// samples the query's (`query_core::featuremetric::sample_map`).
+#[pyfunction]
+#[pyo3(signature = (fine_HWC, stride_px, pixels_N2))]
+fn sample_fine_map<'py>(
+    py: Python<'py>,
+    fine_HWC: &Bound<'py, PyAny>,
+    stride_px: usize,
+    pixels_N2: &Bound<'py, PyAny>,
+) -> PyResult<Bound<'py, PyAny>> {
+    let fine = typed::<PyReadonlyArray3<f32>>(py, fine_HWC, "float32", "fine_HWC")?;
+    let pixels = rows::<2>(py, pixels_N2, "pixels_N2")?;
+    let map = FineMap {
+        data_hwc: fine.as_slice()?,
+        hwc: [fine.shape()[0], fine.shape()[1], fine.shape()[2]],
+        stride_px,
+    };
+    if let Some(problem) = map.shape_problem() {
+        return Err(input_error("fine_HWC", problem));
+    }
+    let out = query_core::featuremetric::sample_map(&map, &pixels);
+    let out = Array2::from_shape_vec((pixels.len(), map.hwc[2]), out).expect("N rows of C");
+    Ok(out.into_pyarray(py).into_any())
+}
+
+/// `_core.localize_grid(scene, features_CHW, leaf_N, prob_N, K_33, config, fine_HWC=None,
+/// fine_stride_px=0) -> dict`: the pose of one query from its network outputs at the
+/// working size (float32 features, int64 leaves, float32 probabilities, and optionally the
+/// extractor's fine map of `fine_stride_px`, `(H/s, W/s, c)` float32 unit vectors; read in
+/// place when contiguous) and K
+/// scaled to it, with the options of `config` (a `LocalizeConfig`). The keys are those of
 /// `srcloc.localize.Localization`; `timings_ms` holds the stages after the networks.
 #[pyfunction]
-#[pyo3(signature = (scene, features_CHW, leaf_N, prob_N, K_33, config))]
+#[pyo3(signature = (scene, features_CHW, leaf_N, prob_N, K_33, config, fine_HWC=None,
+                    fine_stride_px=0))]
+#[allow(clippy::too_many_arguments)]
 fn localize_grid<'py>(
     py: Python<'py>,
     scene: &QueryScene,
@@ -174,18 +222,32 @@ fn localize_grid<'py>(
     prob_N: &Bound<'py, PyAny>,
     K_33: &Bound<'py, PyAny>,
     config: &Bound<'py, PyAny>,
+    fine_HWC: Option<&Bound<'py, PyAny>>,
+    fine_stride_px: usize,
 ) -> PyResult<Bound<'py, PyDict>> {
     let options = localize_options(config)?;
     let features = typed::<PyReadonlyArray3<f32>>(py, features_CHW, "float32", "features")?;
     let leaf = typed::<PyReadonlyArray1<i64>>(py, leaf_N, "int64", "leaf")?;
     let prob = typed::<PyReadonlyArray1<f32>>(py, prob_N, "float32", "prob")?;
+    let fine = fine_HWC
+        .map(|f| typed::<PyReadonlyArray3<f32>>(py, f, "float32", "fine"))
+        .transpose()?;
     let k = matrix3(py, K_33, "K")?;
     let shape = features.shape();
+    let fine_map = match &fine {
+        Some(f) => Some(FineMap {
+            data_hwc: f.as_slice()?,
+            hwc: [f.shape()[0], f.shape()[1], f.shape()[2]],
+            stride_px: fine_stride_px,
+        }),
+        None => None,
+    };
     let outputs = NetworkOutputs {
         features_chw: features.as_slice()?,
         grid_chw: [shape[0], shape[1], shape[2]],
         leaf: leaf.as_slice()?,
         prob: prob.as_slice()?,
+        fine: fine_map,
     };
     let found = py
         .detach(|| query_core::localize(&scene.scene, &outputs, &k, &options))
@@ -281,6 +343,7 @@ pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("MIN_QUERY_SIDE_PX", query_core::MIN_QUERY_SIDE_PX)?;
     m.add_function(wrap_pyfunction!(decode_bank_rows, m)?)?;
     m.add_function(wrap_pyfunction!(localize_grid, m)?)?;
+    m.add_function(wrap_pyfunction!(sample_fine_map, m)?)?;
     m.add_function(wrap_pyfunction!(confidence_calibration, m)?)?;
     m.add_function(wrap_pyfunction!(confidence_features, m)?)?;
     m.add_function(wrap_pyfunction!(confidence_of, m)?)

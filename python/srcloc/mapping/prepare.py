@@ -14,7 +14,7 @@ from srcloc.errors import InputError
 from srcloc.mapping.augment import augment_frame
 from srcloc.mapping.config import MapConfig
 from srcloc.mapping.novel_views import novel_views
-from srcloc.matching import DescriptorBank
+from srcloc.matching import DescriptorBank, fine_rows_at_grid
 from srcloc.models.extractors import GRID_STRIDE, Extractor, get_extractor
 
 
@@ -107,27 +107,37 @@ def prepare_scene(
     t0 = time.perf_counter()
     store_dtype = torch.bfloat16 if cfg.use_bf16 else torch.float32
 
-    def extract_all(views: list) -> tuple[torch.Tensor, torch.Tensor]:
+    def extract_all(views: list, bank_views: set[int]):
+        """The views' features and paths, and the fine descriptors at the grid pixels of
+        the views in ``bank_views`` (the frames themselves, whose cells the bank holds)."""
         if not views:
-            return torch.zeros(0), torch.zeros(0, dtype=torch.int64)
-        feats = []
-        for v in views:
-            feats.append(extractor.extract(v.image).to(store_dtype))
+            return torch.zeros(0), torch.zeros(0, dtype=torch.int64), {}
+        feats, fine = [], {}
+        for i, v in enumerate(views):
+            grid, fine_map = extractor.extract_levels(v.image)
+            feats.append(grid.to(store_dtype))
+            if i in bank_views and fine_map is not None:
+                fine[i] = fine_rows_at_grid(fine_map, extractor.fine_stride_px)
             if progress is not None:
                 progress.update(1)
         paths = torch.from_numpy(np.asarray(label_frames(views, tree), dtype=np.int64))
-        return torch.stack(feats), paths
+        return torch.stack(feats), paths, fine
 
-    feats, paths = extract_all(train_views)
-    hfeats, hpaths = extract_all(held_views)
+    feats, paths, fine = extract_all(train_views, set(originals))
+    hfeats, hpaths, hfine = extract_all(held_views, set(range(len(held_views))))
     timings["features_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
+    has_fine = extractor.fine_stride_px > 0
     bank = DescriptorBank.build(
         [feats[i] for i in originals] + list(hfeats),
         [grid_world_points(train_views[i]) for i in originals]
         + [grid_world_points(f) for f in held_views],
         tree,
         len(tree.leaf_candidates),
+        [fine[i] for i in originals] + [hfine[i] for i in range(len(held_views))]
+        if has_fine
+        else None,
+        extractor.fine_stride_px,
     )
     timings["bank_s"] = time.perf_counter() - t0
     return ScenePool(

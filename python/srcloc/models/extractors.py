@@ -47,10 +47,14 @@ def file_digest(path: str | Path) -> str:
 
 
 class Extractor(nn.Module, abc.ABC):
-    """Base class: a frozen network from images to 1/8-grid descriptor maps."""
+    """Base class: a frozen network from images to 1/8-grid descriptor maps, and optionally
+    a fine map (``fine_stride_px`` image pixels per map pixel, ``fine_channels`` wide) for
+    the feature-metric refinement; 0: none."""
 
     name: str = ""
     out_channels: int = 0
+    fine_stride_px: int = 0
+    fine_channels: int = 0
 
     def __init__(self, weights_path: Path) -> None:
         super().__init__()
@@ -61,12 +65,32 @@ class Extractor(nn.Module, abc.ABC):
     def forward_batch(self, images_B3HW: torch.Tensor) -> torch.Tensor:
         """``(B, 3, H, W)`` float RGB in [0, 1] → ``(B, C, H/8, W/8)`` float32, L2-normalised."""
 
+    def forward_levels(self, images_B3HW: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """:meth:`forward_batch` and the fine map ``(B, H/s, W/s, c)`` float32, each pixel a
+        unit vector (None for an extractor without one)."""
+        return self.forward_batch(images_B3HW), None
+
+    @torch.inference_mode()
+    def extract_levels(self, image: np.ndarray) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """One ``(H, W, 3) uint8`` image's ``(C, H/8, W/8)`` descriptor map and its
+        ``(H/s, W/s, c)`` fine map of unit vectors (None without one), float32."""
+        if not isinstance(image, np.ndarray) or image.ndim != 3:
+            raise InputError(f"image: expected one (H, W, 3) uint8 image, got {type(image)}")
+        grid, fine = self.forward_levels(self._as_batch(image))
+        return grid[0], None if fine is None else fine[0]
+
     @torch.inference_mode()
     def extract(self, images: np.ndarray | Sequence[np.ndarray]) -> torch.Tensor:
         """Descriptor maps of one ``(H, W, 3) uint8`` image or a batch/list of equal-size ones.
 
         Returns ``(C, H/8, W/8)`` for one image, ``(B, C, H/8, W/8)`` for several (float32).
         """
+        single = isinstance(images, np.ndarray) and images.ndim == 3
+        out = self.forward_batch(self._as_batch(images))
+        return out[0] if single else out
+
+    def _as_batch(self, images: np.ndarray | Sequence[np.ndarray]) -> torch.Tensor:
+        """Images as the ``(B, 3, H, W)`` float batch in [0, 1] the networks read."""
         single = isinstance(images, np.ndarray) and images.ndim == 3
         batch = images[None] if single else np.stack(list(images)) if len(images) else None
         if batch is None or batch.ndim != 4 or batch.shape[-1] != 3 or batch.dtype != np.uint8:
@@ -81,8 +105,7 @@ class Extractor(nn.Module, abc.ABC):
         x = torch.from_numpy(batch).permute(0, 3, 1, 2).float().div_(255.0)
         # Channels-last, as get_extractor's weights: oneDNN's fast float32 layout, without a
         # reorder of every activation (docs/measurements.md, "Localization").
-        out = self.forward_batch(x.contiguous(memory_format=torch.channels_last))
-        return out[0] if single else out
+        return x.contiguous(memory_format=torch.channels_last)
 
 
 def _pad_to_multiple(x: torch.Tensor, multiple: int) -> torch.Tensor:
@@ -96,10 +119,13 @@ def _pad_to_multiple(x: torch.Tensor, multiple: int) -> torch.Tensor:
 
 
 class AlikedExtractor(Extractor):
-    """ALIKED-n16 at half resolution, its pyramid resampled onto the 1/8 grid (128 channels)."""
+    """ALIKED-n16 at half resolution, its pyramid resampled onto the 1/8 grid (128 channels);
+    its first level, at half resolution (32 channels), is the fine map."""
 
     name = "aliked-n16"
     out_channels = 128
+    fine_stride_px = 2
+    fine_channels = 32
 
     def __init__(self, weights_path: Path) -> None:
         super().__init__(weights_path)
@@ -117,6 +143,9 @@ class AlikedExtractor(Extractor):
         self.eval()
 
     def forward_batch(self, images_B3HW: torch.Tensor) -> torch.Tensor:
+        return self.forward_levels(images_B3HW)[0]
+
+    def forward_levels(self, images_B3HW: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         net = self.net
         h, w = images_B3HW.shape[-2:]
         gh, gw = h // GRID_STRIDE, w // GRID_STRIDE
@@ -129,12 +158,16 @@ class AlikedExtractor(Extractor):
         # Half-resolution level 1 is 4x the grid, level 2 2x: average-pool them onto it (the
         # cell's footprint); levels 3 and 4 are coarser: bilinear, centre-aligned.
         ph, pw = half.shape[-2] // 4, half.shape[-1] // 4
-        f1 = F.avg_pool2d(net.gate(net.conv1(x1)), 4)
+        level1 = net.gate(net.conv1(x1))
+        f1 = F.avg_pool2d(level1, 4)
         f2 = F.avg_pool2d(net.gate(net.conv2(x2)), 2)
         f3 = F.interpolate(net.gate(net.conv3(x3)), size=(ph, pw), mode="bilinear")
         f4 = F.interpolate(net.gate(net.conv4(x4)), size=(ph, pw), mode="bilinear")
         fmap = torch.cat([f1, f2, f3, f4], dim=1)[..., :gh, :gw]
-        return F.normalize(fmap, p=2, dim=1).float().contiguous()
+        # Level 1 itself, at half resolution, is the fine map: each pixel's direction, as
+        # (B, H/2, W/2, 32) rows (level 1 is channels-last already, so this is no copy).
+        fine = F.normalize(level1[..., : h // 2, : w // 2], p=2, dim=1).permute(0, 2, 3, 1)
+        return F.normalize(fmap, p=2, dim=1).float().contiguous(), fine.float().contiguous()
 
 
 class SuperPointExtractor(Extractor):
