@@ -34,9 +34,13 @@ def test_localizes_the_other_forty_frames(mapped):
     assert_localizes(report, 40, median_t_cm=2.0, median_r_deg=0.75, recall_5cm_5deg=0.95)
     # The descriptor matches are what brings the median under the leaf-limited RANSAC's.
     # Every RANSAC pose is kept (its confidence, without match evidence, would reject it)
-    # and no projected match refines it.
+    # and no projected match or feature-metric refinement refines it.
     ransac_only = LocalizeConfig(
-        num_threads=2, match_refine=False, match_projected=False, min_confidence=0.0
+        num_threads=2,
+        match_refine=False,
+        match_projected=False,
+        featuremetric=False,
+        min_confidence=0.0,
     )
     leaf_only = evaluate(model, frames, ransac_only, progress=False)
     assert leaf_only.failures == 0

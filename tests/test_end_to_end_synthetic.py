@@ -25,11 +25,18 @@ def test_synthetic_room_meets_the_demo_targets(synthetic_mapped):
         errors = pose_errors_cm_deg(row.estimated_cam_to_world, truth[row.name])
         assert errors == (row.estimated_t_err_cm, row.estimated_r_err_deg), row.name
     # The sub-cell step halved the median on the demo's 60 queries (0.58 -> 0.28 cm) and cut
-    # it by 30 % on these 20 (0.43 -> 0.30 cm, 1200-step model); ask for a fifth less.
-    whole_cells = evaluate(
-        model, queries, LocalizeConfig(num_threads=2, match_subcell=False), progress=False
-    )
-    assert report.median_t_cm < 0.8 * whole_cells.median_t_cm
+    # it by 30 % on these 20 (0.43 -> 0.30 cm, 1200-step model); ask for a fifth less. Both
+    # without the feature-metric refinement after it, which ends both at its own precision.
+    medians = {
+        subcell: evaluate(
+            model,
+            queries,
+            LocalizeConfig(num_threads=2, match_subcell=subcell, featuremetric=False),
+            progress=False,
+        ).median_t_cm
+        for subcell in (True, False)
+    }
+    assert medians[True] < 0.8 * medians[False], medians
 
     # Images too small to hold the scene are refused by name and size, not up-sampled.
     K = queries[0].K
