@@ -1,0 +1,54 @@
+"""The feature-metric refinement against none, on one model of synthetic room ``--seed``:
+median error, recall at 5 cm / 5° and the match stage's median time (the refinement is
+counted there) with ``LocalizeConfig.featuremetric`` False and True, in one process.
+
+    python benches/studies/featuremetric_ab_study.py MODEL [--seed 0] [--queries 20]
+        [--threads 2]
+
+MODEL: the room mapped from its demo's 20 views (e.g. ``srcloc demo -o DIR``'s
+``scene.srcloc``). Query sets: 0.5 m / 30° off the walk (``synthetic.off_path_frames``) and
+the demo's views between the mapping views.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import study_tools  # noqa: F401  (first: it sets OMP_WAIT_POLICY)
+
+
+def main() -> None:
+    from srcloc import SceneModel
+    from srcloc.data import synthetic
+    from srcloc.demo import demo_frames
+    from srcloc.evaluation import evaluate
+    from srcloc.localize import LocalizeConfig
+
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("model")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--queries", type=int, default=20)
+    parser.add_argument("--threads", type=int, default=2)
+    args = parser.parse_args()
+    model = SceneModel.load(args.model)
+    _, between = demo_frames(None, args.seed)
+    query_sets = {
+        "0.5 m / 30 deg off the walk": synthetic.off_path_frames(
+            args.queries, args.seed, shift_m=0.5, yaw_deg=30.0
+        ),
+        "between mapping views": between[: args.queries],
+    }
+    for name, frames in query_sets.items():
+        for refine in (False, True):
+            cfg = LocalizeConfig(num_threads=args.threads, featuremetric=refine)
+            report = evaluate(model, frames, cfg, progress=False)
+            ms = report.median_timings_ms()
+            print(
+                f"{name}, featuremetric={refine}: median {report.median_t_cm:.3f} cm / "
+                f"{report.median_r_deg:.3f} deg, recall 5 cm/5 deg {report.recall(5, 5):.2f}, "
+                f"match {ms['match']:.1f} ms, total {ms['total']:.1f} ms"
+            )
+
+
+if __name__ == "__main__":
+    main()
