@@ -10,10 +10,11 @@
 
 use nalgebra::{Isometry3, Matrix2, Matrix2x6, Matrix6, Vector2, Vector6};
 use ransac_core::Intrinsics;
-use ransac_core::lm::{perturb, residual_jacobian};
+use ransac_core::lm::{perturb, residual_jacobian_rt};
+use ransac_core::score::Projector;
 
 use crate::error::QueryError;
-use crate::grid::GRID_STRIDE;
+use crate::grid::{GRID_STRIDE, unit_cells};
 
 /// A bank point is used where the query's grid descriptor at its projection agrees with the
 /// point's own this well (cosine): the projected match's visibility test, without depth.
@@ -225,8 +226,13 @@ impl Problem<'_> {
         let (mut h, mut g) = (Matrix6::zeros(), Vector6::zeros());
         let (mut cost, mut used) = (0.0, 0usize);
         let c2 = CAUCHY_SCALE * CAUCHY_SCALE;
+        // The quaternion as a matrix once, not once per point.
+        let rotation = *pose.rotation.to_rotation_matrix().matrix();
+        let translation = pose.translation.vector;
         for (x, desc) in self.points.iter().zip(self.descriptors.chunks_exact(c)) {
-            let Some((uv, j_uv)) = residual_jacobian(self.k, pose, x, &[0.0, 0.0]) else {
+            let Some((uv, j_uv)) =
+                residual_jacobian_rt(self.k, &rotation, &translation, x, &[0.0, 0.0])
+            else {
                 continue;
             };
             let (u, v) = (uv[0], uv[1]);
@@ -316,40 +322,6 @@ pub fn visible_rows(
         .collect();
     let every = rows.len().div_ceil(MAX_POINTS).max(1);
     rows.into_iter().step_by(every).collect()
-}
-
-/// `(n, C)` unit rows of a `(C, n)` map.
-fn unit_cells(features_chw: &[f32], c: usize, n: usize) -> Vec<f32> {
-    let mut out = vec![0f32; n * c];
-    for (cell, row) in out.chunks_exact_mut(c).enumerate() {
-        for (ch, v) in row.iter_mut().enumerate() {
-            *v = features_chw[ch * n + cell];
-        }
-        let norm = row.iter().map(|v| v * v).sum::<f32>().sqrt().max(1e-12);
-        row.iter_mut().for_each(|v| *v /= norm);
-    }
-    out
-}
-
-/// `cam_from_world` and K as one 3 × 4 projection, for the points' pixels.
-struct Projector {
-    p: [[f64; 4]; 3],
-}
-
-impl Projector {
-    fn new(k: &Intrinsics, pose: &Isometry3<f64>) -> Self {
-        let m = k.k * pose.to_homogeneous().fixed_view::<3, 4>(0, 0);
-        Self {
-            p: std::array::from_fn(|r| std::array::from_fn(|c| m[(r, c)])),
-        }
-    }
-
-    /// The pixel of world point `x`; `None` behind or too near the camera.
-    fn pixel(&self, x: &[f64; 3]) -> Option<[f64; 2]> {
-        let row = |r: &[f64; 4]| r[0] * x[0] + r[1] * x[1] + r[2] * x[2] + r[3];
-        let w = row(&self.p[2]);
-        (w > 1e-3).then(|| [row(&self.p[0]) / w, row(&self.p[1]) / w])
-    }
 }
 
 #[cfg(test)]

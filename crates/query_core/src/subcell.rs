@@ -1,6 +1,8 @@
 //! The sub-cell step of the match refinements: where in its cell a matched pixel sees the
 //! bank cell's surface point.
 
+use crate::grid::unit_cells;
+
 /// `(N, 2)` shift (x, y), in cells, from each query cell to the sub-cell peak of its cosine
 /// similarity with the bank descriptor it was matched to: a parabola through the similarity
 /// at the cell and its two neighbours per axis (the border cell repeated), no shift for a
@@ -14,16 +16,7 @@ pub fn subcell_shift_cells(
     cells: &[usize],
     descriptors_nc: &[f32],
 ) -> Vec<[f64; 2]> {
-    let hw = height * width;
-    // Unit cells as contiguous rows.
-    let mut table = vec![0f32; hw * channels];
-    for (cell, row) in table.chunks_exact_mut(channels).enumerate() {
-        for (ch, value) in row.iter_mut().enumerate() {
-            *value = features_chw[ch * hw + cell];
-        }
-        let norm = row.iter().map(|v| v * v).sum::<f32>().sqrt().max(1e-12);
-        row.iter_mut().for_each(|v| *v /= norm);
-    }
+    let table = unit_cells(features_chw, channels, height * width);
     let similarity = |cell: usize, desc: &[f32], dr: isize, dc: isize| {
         let r = (cell / width) as isize + dr;
         let c = (cell % width) as isize + dc;

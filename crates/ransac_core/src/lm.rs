@@ -25,8 +25,10 @@ pub fn residual_jacobian(
     )
 }
 
+/// [`residual_jacobian`] with `cam_from_world`'s rotation as a matrix, for a caller that
+/// evaluates many points at one pose and converts the quaternion once.
 #[inline]
-fn residual_jacobian_rt(
+pub fn residual_jacobian_rt(
     k: &Intrinsics,
     rotation: &Matrix3<f64>,
     translation: &Vector3<f64>,

@@ -356,14 +356,22 @@ impl Projector {
     /// Squared pixel distance of `x_world`'s projection to `pixel`; infinite behind the camera.
     #[inline]
     pub fn error2(&self, x: &[f64; 3], pixel: &[f64; 2]) -> f64 {
+        self.pixel(x).map_or(f64::INFINITY, |[u, v]| {
+            (u - pixel[0]) * (u - pixel[0]) + (v - pixel[1]) * (v - pixel[1])
+        })
+    }
+
+    /// The pixel `(u, v)` of `x_world`; `None` behind the camera.
+    #[inline]
+    pub fn pixel(&self, x: &[f64; 3]) -> Option<[f64; 2]> {
         let p = &self.p;
         let w = p[8] * x[0] + p[9] * x[1] + p[10] * x[2] + p[11];
         if w <= 0.0 {
-            return f64::INFINITY;
+            return None;
         }
         let u = (p[0] * x[0] + p[1] * x[1] + p[2] * x[2] + p[3]) / w;
         let v = (p[4] * x[0] + p[5] * x[1] + p[6] * x[2] + p[7]) / w;
-        (u - pixel[0]) * (u - pixel[0]) + (v - pixel[1]) * (v - pixel[1])
+        Some([u, v])
     }
 }
 
