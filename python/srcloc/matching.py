@@ -21,8 +21,9 @@ import torch
 import torch.nn.functional as F
 
 from srcloc import _core
+from srcloc.data.labels import grid_pixels
 from srcloc.errors import InputError, ModelFileError
-from srcloc.geometry import GRID_OFFSET, GRID_STRIDE
+from srcloc.geometry import GRID_STRIDE
 
 # The bank stores each descriptor as int8 codes of its coordinates in a basis of
 # BANK_DIMENSIONS directions, the scene's principal ones: ALIKED's 128 channels are nearly
@@ -60,13 +61,10 @@ def fine_rows_at_grid(fine_HWC: torch.Tensor, stride_px: int) -> np.ndarray:
     the pixel whose depth gives the cell's world point), by the Rust query core's sampler of
     the query's map."""
     fh, fw, c = fine_HWC.shape
-    h, w = fh * stride_px // GRID_STRIDE, fw * stride_px // GRID_STRIDE
-    u, v = np.meshgrid(
-        GRID_OFFSET + GRID_STRIDE * np.arange(w), GRID_OFFSET + GRID_STRIDE * np.arange(h)
-    )
-    pixels = np.stack([u.ravel(), v.ravel()], axis=1).astype(np.float64)
+    uv_HW2 = grid_pixels((fh * stride_px, fw * stride_px))
+    pixels = uv_HW2.reshape(-1, 2).astype(np.float64)
     fine = np.ascontiguousarray(fine_HWC.float().numpy())
-    return _core.sample_fine_map(fine, stride_px, pixels).reshape(h, w, c)
+    return _core.sample_fine_map(fine, stride_px, pixels).reshape(*uv_HW2.shape[:2], c)
 
 
 @dataclass
