@@ -105,6 +105,49 @@ def test_a_rejected_pose_is_kept_for_debugging(scenes):
         room.localize(black, queries[0].K, LocalizeConfig(min_confidence=1.5))
 
 
+def _wrong_camera(image, K, kind):
+    """The query as a user with the wrong camera model passes it: both focal lengths
+    scaled, or the image resized to half its size with the full-size K kept."""
+    K = np.asarray(K, float).copy()
+    if kind == "half-size image":
+        h, w = image.shape[:2]
+        return cv2.resize(image, (w // 2, h // 2), interpolation=cv2.INTER_AREA), K
+    K[:2, :2] *= kind
+    return image, K
+
+
+def test_a_wrong_camera_model_is_caught_and_the_right_one_is_not(scenes):
+    # The issue's rates: a focal length 0.8x or 1.3x the true one, or an image resized
+    # without its K, flagged or rejected on >= 95 % of queries; the true K flagged on
+    # <= 1 %. A flagged pose gets confidence 0, so it is rejected too.
+    cases = [(model, q) for model, queries in scenes.values() for q in queries[::2]]
+    assert len(cases) == 30
+    right_flagged = sum(
+        model.localize(q.image, q.K, LocalizeConfig(num_threads=2)).intrinsics_suspect
+        for model, q in cases
+    )
+    assert right_flagged == 0
+    for kind in (0.8, 1.3, "half-size image"):
+        caught, ratios = 0, []
+        for model, q in cases:
+            loc = model.localize(*_wrong_camera(q.image, q.K, kind), LocalizeConfig(num_threads=2))
+            caught += loc.intrinsics_suspect or not loc.found
+            if loc.intrinsics_suspect:
+                assert loc.confidence == 0.0 and loc.rejected
+                ratios.append(loc.evidence["focal_ratio"])
+        assert caught >= 0.95 * len(cases), f"{kind}: {caught} of {len(cases)} caught"
+        # What the fit says is the truth: the focal length it finds over the given one.
+        want = 0.5 if kind == "half-size image" else 1.0 / kind
+        assert abs(np.median(ratios) / want - 1.0) < 0.03, f"{kind}: {np.median(ratios)}"
+    # The check off: the same wrong model gives a confident, wrong pose.
+    model, q = cases[0]
+    loc = model.localize(
+        *_wrong_camera(q.image, q.K, 1.3), LocalizeConfig(num_threads=2, check_intrinsics=False)
+    )
+    assert loc.found and not loc.intrinsics_suspect and loc.evidence["focal_ratio"] == 0.0
+    assert not _correct(loc, q.cam_to_world)
+
+
 def test_scene_set_routes_each_query_to_its_scene(scenes):
     names = list(scenes)
     scene_set = srcloc.SceneSet([scenes[n][0] for n in names], names)
@@ -169,3 +212,34 @@ def test_coverage_curve_against_brute_force():
         np.mean([r.t_err_cm <= 5.0 for r in accepted])
     )
     assert report.to_dict()["coverage_curve_5cm_5deg"] == curve
+
+
+def test_reliability_and_calibration_error_against_scikit_learn():
+    from sklearn.calibration import calibration_curve
+
+    rng = np.random.default_rng(1)
+    rows = []
+    for i in range(200):
+        conf = float(rng.uniform())
+        right = rng.uniform() < conf**2  # over-confident where conf < 1
+        err = 1.0 if right else 30.0
+        rows.append(
+            FrameResult(f"q{i}", math.inf, math.inf, 0, confidence=conf,
+                        estimated_t_err_cm=err if i % 9 else math.inf, estimated_r_err_deg=1.0)
+        )  # fmt: skip
+    report = Report(rows)
+    scored = [r for r in rows if r.estimated_t_err_cm < math.inf]
+    y_true = np.array([r.estimated_t_err_cm <= 5.0 for r in scored])
+    y_prob = np.array([r.confidence for r in scored])
+    share_right, mean_conf = calibration_curve(y_true, y_prob, n_bins=10, strategy="uniform")
+    bins = report.reliability()
+    assert [b["share_right"] for b in bins] == pytest.approx(share_right)
+    assert [b["mean_confidence"] for b in bins] == pytest.approx(mean_conf)
+    assert sum(b["poses"] for b in bins) == len(scored)
+    counts = np.histogram(y_prob, bins=10, range=(0, 1))[0]
+    want = np.sum(counts[counts > 0] * np.abs(mean_conf - share_right)) / len(scored)
+    assert report.calibration_error() == pytest.approx(want)
+    # Confidence conf**2 would be calibrated here: the error is the gap to it, about
+    # E|c - c**2| = 1/6 for c uniform.
+    assert 0.1 < report.calibration_error() < 0.25
+    assert report.to_dict()["reliability_5cm_5deg"] == bins

@@ -82,11 +82,15 @@ def test_cli_eval_matches_the_library(mapped, tmp_path):
     assert summary["failures"] == library.failures
     assert summary["median_t_cm"] == pytest.approx(library.median_t_cm, abs=0.01)
     assert summary["median_r_deg"] == pytest.approx(library.median_r_deg, abs=0.01)
+    assert summary["calibration_error_5cm_5deg"] == pytest.approx(
+        library.calibration_error(), abs=0.01
+    )
     assert {p.name for p in (tmp_path / "out").iterdir()} == {
         "report.json",
         "report.csv",
         "cameras.png",
         "coverage.png",
+        "reliability.png",
     }
 
 

@@ -145,12 +145,15 @@ def test_native_poses_equal_the_python_float32_path(native, projected):
         assert apart_cm < PARITY_CM and apart_deg < PARITY_DEG, (frame.name, apart_cm, apart_deg)
         assert abs(rust["confidence"] - python.confidence) < 1e-3, frame.name
         assert rust["found"] == python.found, frame.name
+        assert rust["intrinsics_suspect"] == python.intrinsics_suspect, frame.name
         # The evidence itself, so that parity holds whatever the calibrations weigh.
         for key, value in python.evidence.items():
             if key.endswith("_similarity"):
                 tolerance = 1e-3
             elif key.endswith("_spread"):
                 tolerance = 1.001 / np.prod(SPREAD_BLOCKS)  # one block, where a near tie flips
+            elif key == "principal_offset":
+                tolerance = 0.005  # of the image diagonal: 4 px at 640 x 480
             else:
                 tolerance = 0.01 * value  # counts: as many, to a near tie's rounding
             assert abs(rust["evidence"][key] - value) <= tolerance, (frame.name, key)

@@ -65,6 +65,14 @@ class LocalizeConfig:
     "Feature-metric refinement"); models mapped before it have no fine descriptors and
     skip it.
 
+    ``check_intrinsics``: fit the focal length and principal point to the descriptor matches
+    together with the pose (``query_core::intrinsics``); where the fit disagrees with K (focal
+    length > 10 % off, or principal point > 5 % of the image diagonal) and explains at least
+    5 % more matches, the pose is taken as wrong: its confidence is 0 and
+    :attr:`Localization.intrinsics_suspect` is True, with the fitted values in the evidence
+    (``focal_ratio``, ``principal_offset``). It catches an image resized without its K, which
+    otherwise gives a confident pose tens of centimetres off.
+
     ``seed`` makes the RANSAC deterministic; ``num_threads`` (None: torch's and rayon's
     defaults) applies to this query only. The measurements behind ``max_pixels`` and
     ``match_threshold_px`` are in ``docs/measurements.md`` ("Localization").
@@ -93,6 +101,7 @@ class LocalizeConfig:
     projected_radius_cells: int = _D["projected_radius_cells"]
     projected_threshold_px: float = _D["projected_threshold_px"]
     featuremetric: bool = _D["featuremetric"]
+    check_intrinsics: bool = _D["check_intrinsics"]
     bf16: bool | None = None
     min_confidence: float = _D["min_confidence"]
     seed: int = _D["seed"]
@@ -115,7 +124,11 @@ class Localization:
     `confidence`: probability in [0, 1] that the estimated pose is within 5 cm / 5° (0 when
     no pose was found); `estimated_cam_to_world`: the pose found, whether accepted or not
     (for debugging a rejection); `evidence`: what the confidence was computed from;
-    `scene`: the name of the scene it was localized in, set by :class:`srcloc.SceneSet`.
+    `scene`: the name of the scene it was localized in, set by :class:`srcloc.SceneSet`;
+    `intrinsics_suspect`: the matches fit another focal length or principal point than the
+    K given (``LocalizeConfig.check_intrinsics``), so the confidence is 0 and the evidence's
+    ``focal_ratio`` (fitted over given) and ``principal_offset`` (over the image diagonal)
+    say by how much.
     """
 
     cam_to_world: np.ndarray | None
@@ -127,6 +140,7 @@ class Localization:
     estimated_cam_to_world: np.ndarray | None = None
     evidence: dict[str, float] = field(default_factory=dict)
     scene: str | None = None
+    intrinsics_suspect: bool = False
 
     @property
     def found(self) -> bool:
@@ -254,4 +268,5 @@ class Localizer:
             confidence=found["confidence"],
             estimated_cam_to_world=found["estimated_cam_to_world"],
             evidence=found["evidence"],
+            intrinsics_suspect=found["intrinsics_suspect"],
         )

@@ -163,6 +163,15 @@ pub struct Evidence {
     pub projected_similarity: f64,
     /// Fraction of the calibration's image blocks that hold a projected inlier.
     pub projected_spread: f64,
+    /// The focal length the final matches fit over K's (`intrinsics::fit_intrinsics`); 0
+    /// where the check did not run.
+    pub focal_ratio: f64,
+    /// The fitted principal point's distance from K's, as a fraction of the image
+    /// diagonal; 0 where the check did not run.
+    pub principal_offset: f64,
+    /// How many standard errors more matches the fitted camera model explains than K
+    /// (`intrinsics::IntrinsicsFit::gain_z`); 0 where the check did not run.
+    pub intrinsics_gain_z: f64,
 }
 
 /// Fraction of `blocks` (rows, columns) image blocks holding at least one of the

@@ -20,8 +20,9 @@
 //! Modules: [`options`] (the defaults and bounds every binding reads), [`grid`] (the
 //! output grid's constants), [`scene`] (the
 //! arrays a query reads, checked once), [`pipeline`] (the stages), [`confidence`] (the
-//! evidence and its fitted calibrations), [`subcell`] (the sub-cell step), [`featuremetric`]
-//! (the last stage: the pose on the fine feature map). No Python, no
+//! evidence and its fitted calibrations), [`subcell`] (the sub-cell step), [`intrinsics`]
+//! (the camera-model check), [`featuremetric`] (the last stage: the pose on the fine feature
+//! map). No Python, no
 //! ONNX Runtime: the bindings run the networks and hand their outputs over.
 #![warn(missing_docs)]
 
@@ -29,6 +30,7 @@ pub mod confidence;
 mod error;
 pub mod featuremetric;
 pub mod grid;
+pub mod intrinsics;
 pub mod options;
 pub mod pipeline;
 pub mod scene;

@@ -64,6 +64,9 @@ pub struct LocalizeOptions {
     /// Refine the final pose on the extractor's fine feature map (`featuremetric`): scenes
     /// without fine descriptors, or queries without the map, skip it.
     pub featuremetric: bool,
+    /// Fit the focal length and principal point to the final matches and lower the
+    /// confidence of a pose whose fit disagrees with K (`query_core::intrinsics`).
+    pub check_intrinsics: bool,
     /// A pose whose confidence is below this is rejected; chosen on the scenes the
     /// confidence was fitted on (`benches/fit_confidence.py`).
     pub min_confidence: f64,
@@ -89,6 +92,7 @@ impl Default for LocalizeOptions {
             projected_radius_cells: 1,
             projected_threshold_px: 2.0,
             featuremetric: true,
+            check_intrinsics: true,
             min_confidence: 0.5,
             seed: ransac.seed,
             num_threads: None,
@@ -102,7 +106,7 @@ pub const MAX_PROJECTED_RADIUS_CELLS: usize = 4;
 pub const MIN_MAX_PIXELS: usize = 4;
 
 /// The option fields, as `LocalizeConfig` spells them.
-pub const FIELDS: [&str; 15] = [
+pub const FIELDS: [&str; 16] = [
     "hypotheses",
     "threshold_px",
     "refine_iters",
@@ -115,6 +119,7 @@ pub const FIELDS: [&str; 15] = [
     "projected_radius_cells",
     "projected_threshold_px",
     "featuremetric",
+    "check_intrinsics",
     "min_confidence",
     "seed",
     "num_threads",
@@ -135,7 +140,9 @@ pub fn expected(field: &str) -> String {
         }
         "match_cauchy_px" => "a finite number >= 0".into(),
         "min_confidence" => "a number in [0, 1]".into(),
-        "match_refine" | "match_subcell" | "featuremetric" => "True or False".into(),
+        "match_refine" | "match_subcell" | "featuremetric" | "check_intrinsics" => {
+            "True or False".into()
+        }
         "match_projected" => "True, False or None".into(),
         _ => "not an option".into(),
     }

@@ -3,8 +3,9 @@
 //! descriptor match of every pixel in its leaf with the sub-cell step and the refinement on
 //! those matches, its calibrated confidence, the projected match and its refinement (by
 //! default only to rescue a pose below `min_confidence`) with that stage's confidence, the
-//! larger of the two kept, the feature-metric refinement of the final pose on the
-//! extractor's fine map, and the `min_confidence` rejection.
+//! larger of the two kept, the camera-model check on the final matches, the feature-metric
+//! refinement of the final pose on the extractor's fine map, and the `min_confidence`
+//! rejection.
 
 use std::time::{Duration, Instant};
 
@@ -16,6 +17,7 @@ use crate::confidence::{self, Evidence};
 use crate::error::QueryError;
 use crate::featuremetric::{FineMap, Refinement, refine_featuremetric, visible_rows};
 use crate::grid::GRID_STRIDE;
+use crate::intrinsics::fit_intrinsics;
 use crate::options::{LocalizeOptions, ProjectedMatch};
 use crate::scene::{Bank, Scene};
 use crate::subcell::subcell_shift_cells;
@@ -108,6 +110,9 @@ pub struct Localization {
     pub confidence: f64,
     /// What the confidence was computed from.
     pub evidence: Evidence,
+    /// The final matches fit a focal length or principal point that disagrees with K
+    /// (`intrinsics::IntrinsicsFit::suspect`); the confidence is then 0.
+    pub intrinsics_suspect: bool,
     /// Time per stage.
     pub timings: Timings,
 }
@@ -145,8 +150,14 @@ pub fn localize(
     let estimate = query.ransac(&keep)?;
     let ransac_done = Instant::now();
     let mut state = State::after_ransac(&estimate, &keep, outputs.leaf.len());
-    let (evidence, confidence, evidence_time) =
+    let (mut evidence, mut confidence, mut evidence_time) =
         query.match_stages(&estimate, &keep, &valid, &mut state)?;
+    let t = Instant::now();
+    let intrinsics_suspect = query.check_intrinsics(&state, &mut evidence);
+    if intrinsics_suspect {
+        confidence = 0.0;
+    }
+    evidence_time += t.elapsed();
     if let Some(refined) = state.pose.and_then(|pose| query.featuremetric(&pose)) {
         state.pose = Some(refined.pose);
     }
@@ -164,6 +175,7 @@ pub fn localize(
         score: estimate.score,
         confidence,
         evidence,
+        intrinsics_suspect,
         timings: Timings {
             ransac_ms: ms(started, ransac_done),
             match_ms: ms(ransac_done, matched) - evidence_ms,
@@ -193,11 +205,12 @@ struct Query<'a> {
     options: &'a LocalizeOptions,
 }
 
-/// A refinement on matches of grid `cells` to bank `rows`: its pose and which matches are
-/// its inliers.
+/// A refinement on matches of grid `cells` at `pixels` (after the sub-cell step) to bank
+/// `rows`: its pose and which matches are its inliers.
 struct Stage {
     pose: Isometry3<f64>,
     cells: Vec<usize>,
+    pixels: Vec<[f64; 2]>,
     rows: Vec<usize>,
     inliers: Vec<bool>,
 }
@@ -216,10 +229,12 @@ impl Stage {
     }
 }
 
-/// The pose so far and its inliers over the grid.
+/// The pose so far, its inliers over the grid, and the descriptor matches in the leaves
+/// (pixels, bank rows) where the match refinement ran.
 struct State {
     pose: Option<Isometry3<f64>>,
     inliers: Vec<bool>,
+    leaf_matches: Option<(Vec<[f64; 2]>, Vec<usize>)>,
 }
 
 impl State {
@@ -231,6 +246,7 @@ impl State {
         Self {
             pose: estimate.cam_from_world,
             inliers,
+            leaf_matches: None,
         }
     }
 
@@ -264,6 +280,7 @@ impl Query<'_> {
         if let (true, Some(bank), Some(pose)) = (self.options.match_refine, bank, state.pose) {
             if let Some(stage) = self.match_in_leaves(bank, &pose, valid)? {
                 state.adopt(&stage);
+                state.leaf_matches = Some((stage.pixels.clone(), stage.rows.clone()));
                 let t = Instant::now();
                 evidence.match_pixels = stage.cells.len();
                 evidence.match_inliers = stage.n_inliers();
@@ -293,6 +310,40 @@ impl Query<'_> {
             }
         }
         Ok((evidence, confidence, evidence_time))
+    }
+
+    /// The camera-model check of the final pose on all the descriptor matches in the
+    /// leaves (where the options allow it and the match refinement ran), which, unlike the
+    /// projected match's, were found without a pose and so without K: its fit into
+    /// `evidence`, and whether K is suspect.
+    fn check_intrinsics(&self, state: &State, evidence: &mut Evidence) -> bool {
+        let (Some(pose), Some((pixels, rows)), Some(bank)) = (
+            state.pose,
+            state.leaf_matches.as_ref(),
+            self.scene.bank.as_ref(),
+        ) else {
+            return false;
+        };
+        if !self.options.check_intrinsics {
+            return false;
+        }
+        let points: Vec<[f64; 3]> = rows.iter().map(|&row| bank.points_m3[row]).collect();
+        let Some(fit) = fit_intrinsics(
+            &self.k,
+            &pose,
+            &points,
+            pixels,
+            self.options.match_threshold_px,
+        ) else {
+            return false;
+        };
+        let [_, gh, gw] = self.outputs.grid_chw;
+        let diagonal_px = (GRID_STRIDE as f64) * (gh as f64).hypot(gw as f64);
+        let [dx, dy] = fit.principal_offset_px;
+        evidence.focal_ratio = fit.focal_ratio;
+        evidence.principal_offset = dx.hypot(dy) / diagonal_px;
+        evidence.intrinsics_gain_z = fit.gain_z;
+        fit.suspect(diagonal_px)
     }
 
     /// The feature-metric refinement of `pose` (`featuremetric::refine_featuremetric`) on
@@ -489,6 +540,7 @@ impl Query<'_> {
         Ok(refined.cam_from_world.map(|pose| Stage {
             pose,
             cells,
+            pixels,
             rows,
             inliers: refined.inliers,
         }))

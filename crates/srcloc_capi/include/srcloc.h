@@ -8,7 +8,7 @@
 
 // Version of this C ABI (the header's macro; [`srcloc_capi_version`] returns the
 // library's).
-#define SRCLOC_CAPI_VERSION 6
+#define SRCLOC_CAPI_VERSION 7
 
 // Most levels a [`SrclocBuildOptions`] can describe.
 #define SRCLOC_MAX_LEVELS 8
@@ -82,6 +82,9 @@ typedef struct {
   // 1: refine the final pose on the extractor's fine feature map (an export without
   // fine descriptors skips it); 0: do not.
   int32_t featuremetric;
+  // 1: fit the focal length and principal point to the final matches and lower the
+  // confidence of a pose whose fit disagrees with K; 0: do not.
+  int32_t check_intrinsics;
   // A pose whose confidence is below this is rejected.
   double min_confidence;
   // Seed of the RANSAC.
@@ -127,6 +130,17 @@ typedef struct {
   double projected_similarity;
   // See `ransac_inliers`.
   double projected_spread;
+  // See `ransac_inliers`: the focal length the final matches fit over K's (0: not
+  // checked).
+  double focal_ratio;
+  // See `ransac_inliers`: the fitted principal point's distance from K's over the
+  // image diagonal (0: not checked).
+  double principal_offset;
+  // See `ransac_inliers`: how many standard errors more matches the fitted model
+  // explains than K (0: not checked).
+  double intrinsics_gain_z;
+  // 1 when that fit disagrees with K (the confidence is then 0), else 0.
+  int32_t intrinsics_suspect;
   // Milliseconds per stage (`srcloc_native::Timings`): resize and extractor.
   double extractor_ms;
   // Classifier decoding.

@@ -94,6 +94,9 @@ pub struct SrclocLocalizeOptions {
     /// 1: refine the final pose on the extractor's fine feature map (an export without
     /// fine descriptors skips it); 0: do not.
     pub featuremetric: i32,
+    /// 1: fit the focal length and principal point to the final matches and lower the
+    /// confidence of a pose whose fit disagrees with K; 0: do not.
+    pub check_intrinsics: i32,
     /// A pose whose confidence is below this is rejected.
     pub min_confidence: f64,
     /// Seed of the RANSAC.
@@ -121,6 +124,7 @@ impl From<LocalizeOptions> for SrclocLocalizeOptions {
             projected_radius_cells: o.projected_radius_cells,
             projected_threshold_px: o.projected_threshold_px,
             featuremetric: i32::from(o.featuremetric),
+            check_intrinsics: i32::from(o.check_intrinsics),
             min_confidence: o.min_confidence,
             seed: o.seed,
             num_threads: o.num_threads.unwrap_or(0),
@@ -161,6 +165,7 @@ impl SrclocLocalizeOptions {
             projected_radius_cells: self.projected_radius_cells,
             projected_threshold_px: self.projected_threshold_px,
             featuremetric: flag(self.featuremetric, "featuremetric")?,
+            check_intrinsics: flag(self.check_intrinsics, "check_intrinsics")?,
             min_confidence: self.min_confidence,
             seed: self.seed,
             num_threads: (self.num_threads != 0).then_some(self.num_threads),
@@ -207,6 +212,17 @@ pub struct SrclocLocalization {
     pub projected_similarity: f64,
     /// See `ransac_inliers`.
     pub projected_spread: f64,
+    /// See `ransac_inliers`: the focal length the final matches fit over K's (0: not
+    /// checked).
+    pub focal_ratio: f64,
+    /// See `ransac_inliers`: the fitted principal point's distance from K's over the
+    /// image diagonal (0: not checked).
+    pub principal_offset: f64,
+    /// See `ransac_inliers`: how many standard errors more matches the fitted model
+    /// explains than K (0: not checked).
+    pub intrinsics_gain_z: f64,
+    /// 1 when that fit disagrees with K (the confidence is then 0), else 0.
+    pub intrinsics_suspect: i32,
     /// Milliseconds per stage (`srcloc_native::Timings`): resize and extractor.
     pub extractor_ms: f64,
     /// Classifier decoding.
@@ -356,6 +372,10 @@ pub unsafe extern "C" fn srcloc_localizer_localize(
             projected_pixels: e.projected_pixels,
             projected_similarity: e.projected_similarity,
             projected_spread: e.projected_spread,
+            focal_ratio: e.focal_ratio,
+            principal_offset: e.principal_offset,
+            intrinsics_gain_z: e.intrinsics_gain_z,
+            intrinsics_suspect: i32::from(found.intrinsics_suspect),
             extractor_ms: t.extractor_ms,
             classifier_ms: t.classifier_ms,
             ransac_ms: t.ransac_ms,

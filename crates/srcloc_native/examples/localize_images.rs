@@ -1,7 +1,7 @@
 //! Localizes binary PPM (P6) images with an export, one JSON line per image on stdout:
 //! `{"image", "found", "rejected", "cam_to_world", "estimated_cam_to_world", "confidence",
-//! "n_inliers", "inliers", "score", "evidence", "timings_ms"}` (poses 4 × 4 row-major, null
-//! when absent; `inliers` 0/1 per grid cell).
+//! "n_inliers", "inliers", "score", "evidence", "intrinsics_suspect", "timings_ms"}` (poses
+//! 4 × 4 row-major, null when absent; `inliers` 0/1 per grid cell).
 //!
 //! `localize_images EXPORT --intrinsics K.txt [--threads N] [--warmup N]
 //! [--projected never|rescue|always] [--min-confidence X] [--no-featuremetric] [--stdin]
@@ -228,6 +228,7 @@ fn json_line(path: &Path, found: &Localization) -> Value {
         "inliers": found.inliers.iter().map(|&v| u8::from(v)).collect::<Vec<_>>(),
         "score": found.score,
         "evidence": serde_json::to_value(found.evidence).expect("plain fields"),
+        "intrinsics_suspect": found.intrinsics_suspect,
         "timings_ms": {
             "extractor": t.extractor_ms, "classifier": t.classifier_ms,
             "ransac": t.ransac_ms, "match": t.match_ms,

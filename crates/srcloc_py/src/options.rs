@@ -123,6 +123,7 @@ pub fn localize_options(config: &Bound<'_, PyAny>) -> PyResult<LocalizeOptions> 
         projected_radius_cells: f.count("projected_radius_cells")?,
         projected_threshold_px: f.number("projected_threshold_px")?,
         featuremetric: f.flag("featuremetric")?,
+        check_intrinsics: f.flag("check_intrinsics")?,
         min_confidence: f.number("min_confidence")?,
         seed: f.uint("seed")?,
         num_threads: f.optional_count("num_threads")?,

@@ -279,6 +279,7 @@ fn localization_dict(py: Python<'_>, found: Localization) -> PyResult<Bound<'_, 
     out.set_item("score", found.score)?;
     out.set_item("confidence", found.confidence)?;
     out.set_item("evidence", pythonize::pythonize(py, &found.evidence)?)?;
+    out.set_item("intrinsics_suspect", found.intrinsics_suspect)?;
     let t = found.timings;
     let timings = PyDict::new(py);
     timings.set_item("ransac", t.ransac_ms)?;

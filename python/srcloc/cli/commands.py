@@ -98,6 +98,9 @@ def _cmd_localize(args: argparse.Namespace) -> int:
                 "cam_to_world": None if loc.cam_to_world is None else loc.cam_to_world.tolist(),
                 "confidence": loc.confidence,
                 "rejected": loc.rejected,
+                "intrinsics_suspect": loc.intrinsics_suspect,
+                "focal_ratio": loc.evidence.get("focal_ratio", 0.0),
+                "principal_offset": loc.evidence.get("principal_offset", 0.0),
                 "n_inliers": loc.n_inliers,
                 "timings_ms": loc.timings_ms,
             }
@@ -118,6 +121,12 @@ def _single_scene(model, name: str):
 
 
 def _localized_line(r: dict) -> str:
+    if r["cam_to_world"] is None and r["intrinsics_suspect"]:
+        return (
+            f"{r['image']}: no pose (rejected: its matches fit a focal length "
+            f"{r['focal_ratio']:.2f}x K's and a principal point {r['principal_offset']:.2f} of "
+            "the image diagonal from K's; is --intrinsics the K of this image at this size?)"
+        )
     if r["cam_to_world"] is None:
         why = "rejected" if r["rejected"] else "no pose found"
         return f"{r['image']}: no pose ({why}, confidence {r['confidence']:.2f})"
@@ -150,6 +159,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         report.to_csv(out / "report.csv")
         report.plot_cameras(out / "cameras.png", dataset.test, title=args.dataset)
         report.plot_coverage(out / "coverage.png", title=args.dataset)
+        report.plot_reliability(out / "reliability.png", title=args.dataset)
     emit(args, report.summary(), report.table())
     return 0
 

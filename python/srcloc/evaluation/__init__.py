@@ -7,6 +7,7 @@ from srcloc.evaluation.files import camera_centres_plot
 from srcloc.evaluation.loop import evaluate, query_leaf_accuracy, rows_from_estimates
 from srcloc.evaluation.metrics import (
     RECALL_THRESHOLDS,
+    RELIABILITY_BINS,
     RESIDUAL_RANGE_M,
     FrameResult,
     MapCloud,
@@ -16,6 +17,7 @@ from srcloc.geometry import pose_errors_cm_deg
 
 __all__ = [
     "RECALL_THRESHOLDS",
+    "RELIABILITY_BINS",
     "RESIDUAL_RANGE_M",
     "FrameResult",
     "MapCloud",

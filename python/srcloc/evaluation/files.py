@@ -68,6 +68,34 @@ def coverage_plot(path: str | os.PathLike, curve: Sequence[dict], title: str = "
     _save_png(fig, path)
 
 
+def reliability_plot(
+    path: str | os.PathLike, bins: Sequence[dict], calibration_error: float, title: str = ""
+) -> None:
+    """The reliability diagram of `bins` (:meth:`~srcloc.evaluation.metrics.Report.
+    reliability`): share right against mean confidence per bin, the diagonal a perfect
+    calibration, each bin's pose count beside it; PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5, 4))
+    ax.plot([0, 1], [0, 1], "--", color="grey", lw=1)
+    x = [b["mean_confidence"] for b in bins]
+    y = [b["share_right"] for b in bins]
+    ax.plot(x, y, "-o", ms=4)
+    for b in bins:
+        ax.annotate(str(b["poses"]), (b["mean_confidence"], b["share_right"]), fontsize=7,
+                    xytext=(3, -9), textcoords="offset points")  # fmt: skip
+    ax.set_xlabel("confidence (mean in each bin)")
+    ax.set_ylabel("share within 5 cm / 5 deg")
+    ax.set_xlim(0, 1.02)
+    ax.set_ylim(0, 1.02)
+    ax.grid(True, alpha=0.3)
+    ax.set_title(f"{title} calibration error {calibration_error:.3f}".strip())
+    _save_png(fig, path)
+
+
 def camera_centres_plot(
     path: str | os.PathLike,
     gt_cam_to_world: Sequence[np.ndarray],

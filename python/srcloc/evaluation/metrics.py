@@ -13,10 +13,18 @@ import numpy as np
 
 from srcloc.data.frame import camera_points
 from srcloc.errors import InputError
-from srcloc.evaluation.files import camera_centres_plot, coverage_plot, write_csv, write_json
+from srcloc.evaluation.files import (
+    camera_centres_plot,
+    coverage_plot,
+    reliability_plot,
+    write_csv,
+    write_json,
+)
 
 # (translation cm, rotation degrees) thresholds of the recalls the field reports.
 RECALL_THRESHOLDS = ((2.0, 2.0), (5.0, 5.0), (10.0, 10.0))
+# Equal-width confidence bins of the reliability diagram and the calibration error.
+RELIABILITY_BINS = 10
 
 
 @dataclass
@@ -105,6 +113,45 @@ class Report:
             )
         return points
 
+    def reliability(self, t_cm: float = 5.0, r_deg: float = 5.0) -> list[dict]:
+        """The reliability diagram's bins: the estimated poses (accepted or not) with a
+        confidence, in `RELIABILITY_BINS` equal-width confidence bins, each non-empty one
+        with its range, count, mean confidence and share within both thresholds."""
+        scored = [
+            r for r in self.rows if math.isfinite(r.confidence) and r.estimated_t_err_cm < math.inf
+        ]
+        conf = np.array([r.confidence for r in scored])
+        good = np.array(
+            [r.estimated_t_err_cm <= t_cm and r.estimated_r_err_deg <= r_deg for r in scored]
+        )
+        which = np.minimum((conf * RELIABILITY_BINS).astype(int), RELIABILITY_BINS - 1)
+        bins = []
+        for b in range(RELIABILITY_BINS):
+            inside = which == b
+            if inside.any():
+                bins.append(
+                    {
+                        "confidence_from": b / RELIABILITY_BINS,
+                        "confidence_to": (b + 1) / RELIABILITY_BINS,
+                        "poses": int(inside.sum()),
+                        "mean_confidence": float(conf[inside].mean()),
+                        "share_right": float(good[inside].mean()),
+                    }
+                )
+        return bins
+
+    def calibration_error(self, t_cm: float = 5.0, r_deg: float = 5.0) -> float:
+        """Expected calibration error of the confidence: over the :meth:`reliability`
+        bins, the pose-weighted mean of |mean confidence − share right| (NaN without an
+        estimated pose)."""
+        bins = self.reliability(t_cm, r_deg)
+        total = sum(b["poses"] for b in bins)
+        if not total:
+            return math.nan
+        return float(
+            sum(b["poses"] * abs(b["mean_confidence"] - b["share_right"]) for b in bins) / total
+        )
+
     def median_timings_ms(self) -> dict[str, float]:
         stages = sorted({s for r in self.rows for s in r.timings_ms})
         return {
@@ -121,6 +168,7 @@ class Report:
             "failures": self.failures,
             "accepted_fraction": self.accepted_fraction,
             "accepted_accuracy_5cm_5deg": self.accepted_accuracy(5.0, 5.0),
+            "calibration_error_5cm_5deg": self.calibration_error(5.0, 5.0),
             "median_timings_ms": self.median_timings_ms(),
         }
 
@@ -130,6 +178,7 @@ class Report:
             {
                 "summary": self.summary(),
                 "coverage_curve_5cm_5deg": self.coverage_curve(5.0, 5.0),
+                "reliability_5cm_5deg": self.reliability(5.0, 5.0),
                 "frames": [asdict(r) for r in self.rows],
             }
         )
@@ -161,6 +210,11 @@ class Report:
         """Accuracy (within 5 cm / 5°) against coverage as min_confidence rises, PNG."""
         coverage_plot(path, self.coverage_curve(5.0, 5.0), title)
 
+    def plot_reliability(self, path: str | os.PathLike, title: str = "") -> None:
+        """The reliability diagram (share within 5 cm / 5° against mean confidence per
+        bin) with the calibration error, PNG."""
+        reliability_plot(path, self.reliability(5.0, 5.0), self.calibration_error(5.0, 5.0), title)
+
     def table(self) -> str:
         """The summary as a fixed-width text table for terminals."""
         s = self.summary()
@@ -174,6 +228,7 @@ class Report:
         ]
         lines.append(f"no pose             {s['failures']}")
         lines.append(f"accepted            {100 * s['accepted_fraction']:.1f} %")
+        lines.append(f"calibration error   {s['calibration_error_5cm_5deg']:.3f}")
         lines += [
             f"{stage} ms".ljust(20) + f"{ms:.1f} (median)"
             for stage, ms in s["median_timings_ms"].items()
