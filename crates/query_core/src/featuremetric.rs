@@ -8,13 +8,14 @@
 //! the frozen extractor's own fine level: Levenberg–Marquardt over the pose on a Cauchy loss
 //! of the descriptor residuals, from the match stages' pose (within a pixel or two).
 
-use nalgebra::{Isometry3, Matrix2, Matrix2x6, Matrix6, Vector2, Vector6};
+use nalgebra::{Isometry3, Matrix2, Matrix2x6, Matrix3, Matrix6, Vector2, Vector3, Vector6};
 use ransac_core::Intrinsics;
 use ransac_core::lm::{perturb, residual_jacobian_rt};
 use ransac_core::score::Projector;
+use rayon::prelude::*;
 
 use crate::error::QueryError;
-use crate::grid::{GRID_STRIDE, unit_cells};
+use crate::grid::GRID_STRIDE;
 
 /// A bank point is used where the query's grid descriptor at its projection agrees with the
 /// point's own this well (cosine): the projected match's visibility test, without depth.
@@ -24,6 +25,8 @@ pub const MIN_GRID_COSINE: f32 = 0.8;
 pub const CAUCHY_SCALE: f64 = 0.5;
 /// Most Levenberg–Marquardt iterations.
 pub const MAX_ITERATIONS: usize = 10;
+/// Points per task of a cost evaluation: a few per thread at `MAX_POINTS`.
+const EVALUATE_CHUNK: usize = 512;
 /// A step that lowers the mean cost by less than this fraction ends the iterations.
 pub const CONVERGED_GAIN: f64 = 1e-4;
 /// At most this many points (every k-th of the visible ones): the pose has 6 degrees of
@@ -221,17 +224,49 @@ impl Problem<'_> {
     /// Jacobian is `G · J_uv` (G: the map's `C × 2` derivatives, J_uv: the pixel's
     /// `2 × 6`), so `JᵀJ = J_uvᵀ (GᵀG) J_uv` costs a 2 × 2 per point.
     fn evaluate(&self, pose: &Isometry3<f64>) -> (f64, (Matrix6<f64>, Vector6<f64>), usize) {
+        // The quaternion as a matrix once, not once per point.
+        let rotation = *pose.rotation.to_rotation_matrix().matrix();
+        let translation = pose.translation.vector;
+        // Fixed chunks summed in their order: the same sums at any thread count.
+        let parts: Vec<Part> = (0..self.points.len().div_ceil(EVALUATE_CHUNK))
+            .into_par_iter()
+            .map(|i| {
+                let end = (i * EVALUATE_CHUNK + EVALUATE_CHUNK).min(self.points.len());
+                self.evaluate_range(&rotation, &translation, i * EVALUATE_CHUNK..end)
+            })
+            .collect();
+        let (mut h, mut g) = (Matrix6::zeros(), Vector6::zeros());
+        let (mut cost, mut used) = (0.0, 0usize);
+        for part in &parts {
+            h += part.h;
+            g += part.g;
+            cost += part.cost;
+            used += part.used;
+        }
+        let mean = if used > 0 {
+            cost / used as f64
+        } else {
+            f64::INFINITY
+        };
+        (mean, (h, g), used)
+    }
+
+    /// [`Problem::evaluate`]'s sums over the points of `range`.
+    fn evaluate_range(
+        &self,
+        rotation: &Matrix3<f64>,
+        translation: &Vector3<f64>,
+        range: std::ops::Range<usize>,
+    ) -> Part {
         let c = self.map.hwc[2];
         let (mut value, mut du, mut dv) = (vec![0f32; c], vec![0f32; c], vec![0f32; c]);
         let (mut h, mut g) = (Matrix6::zeros(), Vector6::zeros());
         let (mut cost, mut used) = (0.0, 0usize);
         let c2 = CAUCHY_SCALE * CAUCHY_SCALE;
-        // The quaternion as a matrix once, not once per point.
-        let rotation = *pose.rotation.to_rotation_matrix().matrix();
-        let translation = pose.translation.vector;
-        for (x, desc) in self.points.iter().zip(self.descriptors.chunks_exact(c)) {
+        let descriptors = &self.descriptors[range.start * c..range.end * c];
+        for (x, desc) in self.points[range].iter().zip(descriptors.chunks_exact(c)) {
             let Some((uv, j_uv)) =
-                residual_jacobian_rt(self.k, &rotation, &translation, x, &[0.0, 0.0])
+                residual_jacobian_rt(self.k, rotation, translation, x, &[0.0, 0.0])
             else {
                 continue;
             };
@@ -268,27 +303,30 @@ impl Problem<'_> {
             h += (j.transpose() * a * j) * weight;
             g += (j.transpose() * b) * weight;
         }
-        let mean = if used > 0 {
-            cost / used as f64
-        } else {
-            f64::INFINITY
-        };
-        (mean, (h, g), used)
+        Part { h, g, cost, used }
     }
+}
+
+/// The sums of [`Problem::evaluate`] over some points.
+struct Part {
+    h: Matrix6<f64>,
+    g: Vector6<f64>,
+    cost: f64,
+    used: usize,
 }
 
 /// The bank rows worth refining on: those whose point `pose` projects inside the image
 /// where the query's grid descriptor of the nearest cell agrees with the row's (cosine ≥
 /// [`MIN_GRID_COSINE`]), at most [`MAX_POINTS`]: of the rows inside the image every k-th is
 /// tested, for about twice that many, and every k-th of those that pass kept.
-/// `features_chw`: the query's `(C, gh, gw)` grid descriptors (any scale); `rows_mc`: the
-/// bank's `(M, C)` unit rows.
+/// `unit_hwc`: the query's `(gh · gw, C)` unit grid descriptors (`grid::unit_cells`);
+/// `rows_mc`: the bank's `(M, C)` unit rows.
 pub fn visible_rows(
     k: &Intrinsics,
     pose: &Isometry3<f64>,
     points_m3: &[[f64; 3]],
     rows_mc: &[f32],
-    features_chw: &[f32],
+    unit_hwc: &[f32],
     [c, gh, gw]: [usize; 3],
 ) -> Vec<usize> {
     let (width, height) = ((gw * GRID_STRIDE) as f64, (gh * GRID_STRIDE) as f64);
@@ -309,7 +347,7 @@ pub fn visible_rows(
     if inside.is_empty() {
         return Vec::new();
     }
-    let cells = unit_cells(features_chw, c, gh * gw);
+    let cells = unit_hwc;
     let tested = inside.len().div_ceil(2 * MAX_POINTS).max(1);
     let rows: Vec<usize> = inside
         .into_iter()

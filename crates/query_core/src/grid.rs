@@ -7,8 +7,9 @@ pub const GRID_STRIDE: usize = 8;
 /// to the working size invents the detail the networks read.
 pub const MIN_QUERY_SIDE_PX: usize = 32;
 
-/// `(n, C)` the cells of a `(C, n)` descriptor map as contiguous unit rows: what the sub-cell
-/// step and the feature-metric refinement's visibility test compare bank rows with.
+/// `(n, C)` the cells of a `(C, n)` descriptor map as contiguous unit rows: what the match
+/// stages, the sub-cell step and the feature-metric refinement's visibility test compare
+/// bank rows with.
 pub(crate) fn unit_cells(features_chw: &[f32], channels: usize, n: usize) -> Vec<f32> {
     let mut out = vec![0f32; n * channels];
     for (cell, row) in out.chunks_exact_mut(channels).enumerate() {

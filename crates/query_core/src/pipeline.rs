@@ -16,7 +16,7 @@ use ransac_core::{Correspondences, Estimate, Intrinsics};
 use crate::confidence::{self, Evidence};
 use crate::error::QueryError;
 use crate::featuremetric::{FineMap, Refinement, refine_featuremetric, visible_rows};
-use crate::grid::GRID_STRIDE;
+use crate::grid::{GRID_STRIDE, unit_cells};
 use crate::intrinsics::fit_intrinsics;
 use crate::options::{LocalizeOptions, ProjectedMatch};
 use crate::scene::{Bank, Scene};
@@ -136,9 +136,11 @@ pub fn localize(
     check_request(k_33, options)?;
     outputs.check(scene)?;
     let started = Instant::now();
+    let [c, gh, gw] = outputs.grid_chw;
     let query = Query {
         scene,
         outputs,
+        unit_hwc: unit_cells(outputs.features_chw, c, gh * gw),
         k: Intrinsics::new(*k_33)?,
         k_33: *k_33,
         options,
@@ -200,6 +202,10 @@ pub fn check_request(k_33: &Matrix3<f64>, options: &LocalizeOptions) -> Result<(
 struct Query<'a> {
     scene: &'a Scene,
     outputs: &'a NetworkOutputs<'a>,
+    /// `(H/8 · W/8, C)` the outputs' descriptors as contiguous unit rows, made once: every
+    /// match stage reads thousands of them (and a fresh 2.4 MB table per stage cost ~2 ms
+    /// of page faults and strided reads each).
+    unit_hwc: Vec<f32>,
     k: Intrinsics,
     k_33: Matrix3<f64>,
     options: &'a LocalizeOptions,
@@ -360,7 +366,7 @@ impl Query<'_> {
             pose,
             &bank.points_m3,
             &bank.rows_mc,
-            outputs.features_chw,
+            &self.unit_hwc,
             outputs.grid_chw,
         );
         let points: Vec<[f64; 3]> = rows.iter().map(|&row| bank.points_m3[row]).collect();
@@ -369,7 +375,12 @@ impl Query<'_> {
             .flat_map(|&row| fine.row(row))
             .copied()
             .collect();
-        refine_featuremetric(&self.k, pose, &points, &descriptors, map)
+        // The pool is the one the RANSAC already started for this thread count.
+        ransac_core::in_pool(self.options.num_threads, || {
+            refine_featuremetric(&self.k, pose, &points, &descriptors, map)
+        })
+        .ok()
+        .flatten()
     }
 
     /// The pixel centre of row-major grid cell `cell`.
@@ -421,14 +432,12 @@ impl Query<'_> {
         pose: &Isometry3<f64>,
         valid: &[usize],
     ) -> Result<Option<Stage>, QueryError> {
-        let query = self.cell_descriptors(valid);
-        let leaves: Vec<i64> = valid.iter().map(|&i| self.outputs.leaf[i]).collect();
+        // Every cell at once (a cell without a leaf has none): the cells of `valid`, in order.
         let best = LeafBank::new(&bank.rows_mc, &bank.leaf_starts, bank.channels)?
-            .best_cells(&query, &leaves)?;
-        let (cells, rows): (Vec<usize>, Vec<usize>) = best
+            .best_cells(&self.unit_hwc, self.outputs.leaf)?;
+        let (cells, rows): (Vec<usize>, Vec<usize>) = valid
             .iter()
-            .zip(valid)
-            .filter_map(|(b, &cell)| b.map(|row| (cell, row)))
+            .filter_map(|&cell| best[cell].map(|row| (cell, row)))
             .unzip();
         self.refine_on_matches(bank, pose, cells, rows, self.options.match_threshold_px)
     }
@@ -526,8 +535,7 @@ impl Query<'_> {
                 .copied()
                 .collect();
             let outputs = self.outputs;
-            let shift =
-                subcell_shift_cells(outputs.features_chw, outputs.grid_chw, &cells, &bank_nc);
+            let shift = subcell_shift_cells(&self.unit_hwc, outputs.grid_chw, &cells, &bank_nc);
             for (p, s) in pixels.iter_mut().zip(&shift) {
                 p[0] += GRID_STRIDE as f64 * s[0];
                 p[1] += GRID_STRIDE as f64 * s[1];
@@ -575,29 +583,14 @@ impl Query<'_> {
     /// Mean cosine similarity of the stage's inlier cells to their bank rows; 0 without any.
     fn inlier_similarity(&self, bank: &Bank, stage: &Stage) -> f64 {
         let (cells, rows) = stage.inlier_pairs();
-        let query = self.cell_descriptors(&cells);
         let c = bank.channels;
         let (mut sum, mut n) = (0f64, 0usize);
-        for (q, &row) in query.chunks_exact(c).zip(&rows) {
-            let norm = q.iter().map(|v| v * v).sum::<f32>().sqrt().max(1e-12);
+        for (&cell, &row) in cells.iter().zip(&rows) {
+            let q = &self.unit_hwc[cell * c..(cell + 1) * c];
             let dot = q.iter().zip(bank.row(row)).map(|(x, y)| x * y).sum::<f32>();
-            sum += f64::from(dot / norm);
+            sum += f64::from(dot);
             n += 1;
         }
         if n == 0 { 0.0 } else { sum / n as f64 }
-    }
-
-    /// The `(cells.len(), C)` descriptors of grid `cells`, row-major.
-    fn cell_descriptors(&self, cells: &[usize]) -> Vec<f32> {
-        let features = self.outputs.features_chw;
-        let c = self.outputs.grid_chw[0];
-        let hw = features.len() / c;
-        let mut out = vec![0f32; cells.len() * c];
-        for (row, &cell) in out.chunks_exact_mut(c).zip(cells) {
-            for (ch, v) in row.iter_mut().enumerate() {
-                *v = features[ch * hw + cell];
-            }
-        }
-        out
     }
 }

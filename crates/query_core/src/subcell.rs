@@ -1,22 +1,21 @@
 //! The sub-cell step of the match refinements: where in its cell a matched pixel sees the
 //! bank cell's surface point.
 
-use crate::grid::unit_cells;
-
 /// `(N, 2)` shift (x, y), in cells, from each query cell to the sub-cell peak of its cosine
 /// similarity with the bank descriptor it was matched to: a parabola through the similarity
 /// at the cell and its two neighbours per axis (the border cell repeated), no shift for a
 /// flat or convex triple, clamped to half a cell.
 ///
-/// `features_chw`: the query's `(C, H, W)` descriptor map, row-major; `cells`: row-major
-/// indices into its `(H, W)` grid; `descriptors_nc`: the `(N, C)` unit bank rows matched.
+/// `unit_hwc`: the query's `(H · W, C)` unit cell descriptors (`grid::unit_cells` of its
+/// `(C, H, W)` map); `cells`: row-major indices into its `(H, W)` grid; `descriptors_nc`:
+/// the `(N, C)` unit bank rows matched.
 pub fn subcell_shift_cells(
-    features_chw: &[f32],
+    unit_hwc: &[f32],
     [channels, height, width]: [usize; 3],
     cells: &[usize],
     descriptors_nc: &[f32],
 ) -> Vec<[f64; 2]> {
-    let table = unit_cells(features_chw, channels, height * width);
+    let table = unit_hwc;
     let similarity = |cell: usize, desc: &[f32], dr: isize, dc: isize| {
         let r = (cell / width) as isize + dr;
         let c = (cell % width) as isize + dc;
@@ -49,6 +48,18 @@ pub fn subcell_shift_cells(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::grid::unit_cells;
+
+    /// [`subcell_shift_cells`] of a `(C, H, W)` map.
+    fn shift_of(
+        features_chw: &[f32],
+        grid: [usize; 3],
+        cells: &[usize],
+        descriptors_nc: &[f32],
+    ) -> Vec<[f64; 2]> {
+        let unit = unit_cells(features_chw, grid[0], grid[1] * grid[2]);
+        subcell_shift_cells(&unit, grid, cells, descriptors_nc)
+    }
 
     #[test]
     fn a_parabola_peak_between_cells_is_found() {
@@ -62,7 +73,7 @@ mod tests {
                 features[h * w + r * w + c] = (1.0 - s * s).max(0.0).sqrt();
             }
         }
-        let shift = subcell_shift_cells(&features, [2, h, w], &[w + 2], &[1.0, 0.0]);
+        let shift = shift_of(&features, [2, h, w], &[w + 2], &[1.0, 0.0]);
         assert!((shift[0][0] - 0.25).abs() < 0.05, "{shift:?}");
         assert_eq!(shift[0][1], 0.0); // flat along y
     }
@@ -71,7 +82,7 @@ mod tests {
     fn a_flat_map_gives_no_shift_and_a_far_peak_is_clamped_to_half_a_cell() {
         let (h, w) = (3, 5);
         let flat = vec![1f32; h * w];
-        let shift = subcell_shift_cells(&flat, [1, h, w], &[0, 7, 14], &[1.0; 3]);
+        let shift = shift_of(&flat, [1, h, w], &[0, 7, 14], &[1.0; 3]);
         assert!(shift.iter().all(|s| *s == [0.0, 0.0]), "{shift:?}");
         // Similarities 0.0, 0.5, 0.9 across cells (1, 0), (1, 1), (1, 2) to the descriptor
         // (1, 0): the parabola's vertex is 4.5 cells right of (1, 1), clamped to 0.5.
@@ -82,7 +93,7 @@ mod tests {
                 features[h * w + r * w + c] = (1.0 - s * s).sqrt();
             }
         }
-        let shift = subcell_shift_cells(&features, [2, h, w], &[w + 1], &[1.0, 0.0]);
+        let shift = shift_of(&features, [2, h, w], &[w + 1], &[1.0, 0.0]);
         assert_eq!(shift[0], [0.5, 0.0]);
     }
 
@@ -114,7 +125,7 @@ mod tests {
         let features = circle_features(h, w, a, b);
         for (r0, c0, dy, dx) in [(2, 3, 0.25, -0.4), (3, 5, -0.3, 0.0), (1, 1, 0.0, 0.45)] {
             let desc = descriptor_at(c0 as f64 + dx, r0 as f64 + dy, a, b);
-            let shift = subcell_shift_cells(&features, [4, h, w], &[r0 * w + c0], &desc)[0];
+            let shift = shift_of(&features, [4, h, w], &[r0 * w + c0], &desc)[0];
             let want = [
                 (a * dx).tan() / (2.0 * (a / 2.0).tan()),
                 (b * dy).tan() / (2.0 * (b / 2.0).tan()),
@@ -131,7 +142,7 @@ mod tests {
         let (a, h, w) = (0.3, 5, 5);
         let features = circle_features(h, w, a, a);
         let desc = descriptor_at(-3.0, 2.0, a, a);
-        let shift = subcell_shift_cells(&features, [4, h, w], &[2 * w], &desc)[0];
+        let shift = shift_of(&features, [4, h, w], &[2 * w], &desc)[0];
         assert!(
             (shift[0] + 0.5).abs() < 1e-6 && shift[1].abs() < 1e-6,
             "{shift:?}"

@@ -125,7 +125,7 @@ impl Estimate {
 /// Runs `f` on the pool of `num_threads` threads, or on the global pool. A pool is built
 /// on the first call for its thread count and kept: building one per call (thread start
 /// and join) cost about as much as a query's refinement step.
-pub(crate) fn in_pool<T: Send>(
+pub fn in_pool<T: Send>(
     num_threads: Option<usize>,
     f: impl FnOnce() -> T + Send,
 ) -> Result<T, RansacError> {

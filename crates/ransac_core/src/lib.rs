@@ -73,7 +73,7 @@ mod test_support;
 pub use camera::{Intrinsics, project_points};
 pub use correspondences::{Correspondences, MAX_CANDIDATES};
 pub use error::RansacError;
-pub use estimate::{Estimate, Stats};
+pub use estimate::{Estimate, Stats, in_pool};
 pub use options::{RansacOptions, RefineOptions};
 pub use p3p::P3pPose;
 pub use ransac::ransac;
