@@ -23,6 +23,17 @@ turned as in ``srcloc bench viewpoints``) are kept out of the first fit: fitted 
 raised the acceptance of the held-out SUN3D fragment's mirrored views (docs/measurements.md,
 "New viewpoints"). The second fit, whose evidence separates them, includes them: rescuing
 such views is its job.
+
+Last it fits a **temperature** ``a`` (issue #34): the confidence a default query reports (the
+match refinement's, or the larger of both stages' where it is below
+``DEFAULT_MIN_CONFIDENCE``) is taken as σ(z), and ``a`` minimises the log loss of σ(a z) on
+the fit scenes' rows, their own right and wrong poses off the walk included. Both fits are
+strongly regularised and see many foreign images, which leaves their probabilities too soft
+for the mapped scene's own views; σ(a z) is the same fit sharpened or softened, and since z = 0
+stays 0.5 it accepts and rejects exactly the same poses at the default ``min_confidence``.
+The printed constants are the fitted ones times ``a``; ``--rows OUT/evidence.json`` refits
+from rows collected before. It prints the calibration error (``srcloc.evaluation.Report``'s
+bins) of the own rows of both sets before and after.
 """
 
 from __future__ import annotations
@@ -42,10 +53,19 @@ SUN3D = REPO / "tests" / "data" / "sun3d-office"
 FIT_SCENES = {"synthetic-1": ("synthetic", 1), "sun3d-2": ("real", "fragment-2-rgbd-frames")}
 TEST_SCENES = {"synthetic-0": ("synthetic", 0), "sun3d-1": ("real", "fragment-1-rgbd-frames")}
 THRESHOLDS = (0.1, 0.2, 0.3, 0.5, 0.7, 0.9)
-# (shift m, yaw deg, queries) of the off-path own queries of a synthetic room.
-OFF_PATH = ((0.25, 15.0, 12), (0.5, 0.0, 12), (0.5, 30.0, 12))
+# (shift m, yaw deg, queries) of the off-path own queries of a synthetic room; each is also
+# queried degraded as a Kinect-class camera would (`srcloc.data.degrade`). The 1 m / 45°
+# views and the degraded ones give the wrong own poses that the temperature needs.
+OFF_PATH = ((0.25, 15.0, 12), (0.5, 0.0, 12), (0.5, 30.0, 12), (1.0, 45.0, 12))
 # Row kinds of the model's own scene; only "own" rows are fitted on.
 OWN_KINDS = ("own", "off-path")
+# The keys of a row that are not its evidence.
+ROW_KEYS = ("model", "kind", "correct", "t_err_cm", "confidence")
+
+
+def evidence(row: dict) -> dict:
+    """A row's evidence alone (``srcloc.confidence`` takes the evidence's keys, no other)."""
+    return {k: v for k, v in row.items() if k not in ROW_KEYS}
 
 
 def scene_frames(kind: str, what) -> tuple[list, list]:
@@ -57,16 +77,19 @@ def scene_frames(kind: str, what) -> tuple[list, list]:
 
 
 def off_path_queries(kind: str, what) -> list:
-    """The synthetic room's views off its mapping walk (none for a real sequence)."""
+    """The synthetic room's views off its mapping walk, clean and degraded (none for a
+    real sequence)."""
     from srcloc.data import synthetic
+    from srcloc.data.degrade import degrade_frames
 
     if kind != "synthetic":
         return []
-    return [
+    clean = [
         f
         for shift_m, yaw_deg, n in OFF_PATH
         for f in synthetic.off_path_frames(n, what, shift_m=shift_m, yaw_deg=yaw_deg)
     ]
+    return clean + degrade_frames(clean, seed=1000 + what)
 
 
 def model_of(name: str, kind: str, what, out: Path, threads: int):
@@ -179,6 +202,76 @@ def rates(rows: list[dict], probability: np.ndarray) -> str:
     return "\n".join(lines)
 
 
+def default_confidence(leaf: np.ndarray, projected: np.ndarray) -> np.ndarray:
+    """What a default query reports: the match refinement's confidence, or the larger of
+    both stages' where it is below ``DEFAULT_MIN_CONFIDENCE`` (the projected match rescues)."""
+    from srcloc.confidence import DEFAULT_MIN_CONFIDENCE
+
+    return np.where(leaf >= DEFAULT_MIN_CONFIDENCE, leaf, np.maximum(leaf, projected))
+
+
+def shipped_default(rows: list[dict]) -> np.ndarray:
+    """:func:`default_confidence` of ``srcloc.confidence`` as shipped."""
+    from srcloc.confidence import confidence_of, projected_confidence_of
+
+    leaf = np.array([confidence_of(evidence(r)) for r in rows])
+    return default_confidence(leaf, np.array([projected_confidence_of(evidence(r)) for r in rows]))
+
+
+def fitted_default(rows: list[dict], leaf_fit, projected_fit) -> np.ndarray:
+    """:func:`default_confidence` of the two fits."""
+    from srcloc.confidence import feature_vector, projected_feature_vector
+
+    def p(x: np.ndarray, fit) -> np.ndarray:
+        return 1.0 / (1.0 + np.exp(-(x @ fit[0] + fit[1])))
+
+    leaf = p(np.array([feature_vector(evidence(r)) for r in rows]), leaf_fit)
+    projected = p(np.array([projected_feature_vector(evidence(r)) for r in rows]), projected_fit)
+    return default_confidence(leaf, projected)
+
+
+def sharpened(p: np.ndarray, a: float) -> np.ndarray:
+    """σ(a · logit p), 0 and 1 kept."""
+    z = np.log(np.clip(p, 1e-300, None)) - np.log(np.clip(1.0 - p, 1e-300, None))
+    return np.where((p > 0) & (p < 1), 1.0 / (1.0 + np.exp(-a * z)), p)
+
+
+def temperature(rows: list[dict], p: np.ndarray) -> float:
+    """The ``a`` of σ(a · logit p) of least log loss on ``rows`` (correct: own and right)
+    against Platt's targets, (N₊ + 1) / (N₊ + 2) for a right pose and 1 / (N₋ + 2) for the
+    others: the fit scenes' rows are separable at p = 0.5, where 0/1 targets drive ``a`` to
+    infinity and claim a certainty no finite sample shows (Platt 1999). Rows at exactly 0 or
+    1 (no pose, or a suspect camera model) say nothing of ``a`` and are left out."""
+    from scipy.optimize import minimize_scalar
+
+    labels = np.array([r["kind"] in OWN_KINDS and r["correct"] for r in rows])
+    keep = (p > 0) & (p < 1)
+    z, labels = np.log(p[keep]) - np.log(1.0 - p[keep]), labels[keep]
+    n_right, n_other = labels.sum(), (~labels).sum()
+    target = np.where(labels, (n_right + 1) / (n_right + 2), 1 / (n_other + 2))
+
+    def loss(a: float) -> float:
+        q = np.clip(1.0 / (1.0 + np.exp(-a * z)), 1e-15, 1 - 1e-15)
+        return -float(np.sum(target * np.log(q) + (1 - target) * np.log(1 - q)))
+
+    return float(minimize_scalar(loss, bounds=(0.01, 100.0), method="bounded").x)
+
+
+def calibration_error(rows: list[dict], p: np.ndarray) -> float:
+    """``srcloc.evaluation.Report.calibration_error`` of ``rows`` with confidences ``p``."""
+    from srcloc.evaluation import FrameResult, Report
+
+    return Report(
+        [
+            # A right pose as 0 cm off, a wrong one as 100, no pose as none (not binned).
+            FrameResult(str(i), 0.0, 0.0, 0, confidence=float(c), estimated_t_err_cm=(
+                0.0 if r["correct"] else 100.0 if np.isfinite(r["t_err_cm"]) else np.inf),
+                estimated_r_err_deg=0.0)
+            for i, (r, c) in enumerate(zip(rows, p, strict=True))
+        ]
+    ).calibration_error()  # fmt: skip
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", default="out/confidence", help="model cache and evidence")
@@ -187,6 +280,7 @@ def main() -> None:
     parser.add_argument(
         "--no-held-out", action="store_true", help="fit only (skip mapping the held-out scenes)"
     )
+    parser.add_argument("--rows", help="an evidence.json of an earlier run: fit on its rows")
     args = parser.parse_args()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -199,31 +293,59 @@ def main() -> None:
         projected_feature_vector,
     )
 
-    fit_rows = collect(FIT_SCENES, 2, out, args.threads)
-    test_rows = [] if args.no_held_out else collect(TEST_SCENES, 3, out, args.threads)
-    (out / "evidence.json").write_text(
-        json.dumps({"fit": fit_rows, "test": test_rows}, indent=1, default=float)
-    )
+    if args.rows:
+        saved = json.loads(Path(args.rows).read_text())
+        fit_rows, test_rows = saved["fit"], saved["test"]
+    else:
+        fit_rows = collect(FIT_SCENES, 2, out, args.threads)
+        test_rows = [] if args.no_held_out else collect(TEST_SCENES, 3, out, args.threads)
+        (out / "evidence.json").write_text(
+            json.dumps({"fit": fit_rows, "test": test_rows}, indent=1, default=float)
+        )
     correct = [r["kind"] in OWN_KINDS and r["correct"] for r in fit_rows]
     leaf_rows = [i for i, r in enumerate(fit_rows) if r["kind"] != "off-path"]
-    leaf_x = np.array([feature_vector(fit_rows[i]) for i in leaf_rows])
+    leaf_x = np.array([feature_vector(evidence(fit_rows[i])) for i in leaf_rows])
     leaf_fit = logistic_fit(leaf_x, np.array([correct[i] for i in leaf_rows]), args.c)
-    projected_x = np.array([projected_feature_vector(r) for r in fit_rows])
+    projected_x = np.array([projected_feature_vector(evidence(r)) for r in fit_rows])
     projected_fit = logistic_fit(projected_x, np.array(correct), args.c)
-    print_coefficients("FITTED", FEATURES, *leaf_fit)
-    print_coefficients("PROJECTED_FITTED", PROJECTED_FEATURES, *projected_fit)
+    a = temperature(fit_rows, fitted_default(fit_rows, leaf_fit, projected_fit))
+    print(f"temperature a = {a:.4f} (the printed constants are the fits times a)")
+    print_coefficients("FITTED", FEATURES, *(a * v for v in leaf_fit))
+    print_coefficients("PROJECTED_FITTED", PROJECTED_FEATURES, *(a * v for v in projected_fit))
+    a_shipped = temperature(fit_rows, shipped_default(fit_rows))
+    print(f"temperature of srcloc.confidence as shipped: {a_shipped:.4f}; its constants times it:")
+    from srcloc.confidence import COEFFICIENTS, PROJECTED_COEFFICIENTS
+
+    for title, names, table in (
+        ("FITTED", FEATURES, COEFFICIENTS),
+        ("PROJECTED_FITTED", PROJECTED_FEATURES, PROJECTED_COEFFICIENTS),
+    ):
+        weights = [a_shipped * table[n] for n in names]
+        print_coefficients(title, names, weights, a_shipped * table["intercept"])
+    for title, rows in (("fit scenes", fit_rows), ("held-out scenes", test_rows)):
+        for kind in OWN_KINDS:
+            own = [r for r in rows if r["kind"] == kind]
+            if own:
+                p = shipped_default(own)
+                print(
+                    f"{title}, {kind}: calibration error as shipped "
+                    f"{calibration_error(own, p):.3f}, times the shipped temperature "
+                    f"{calibration_error(own, sharpened(p, a_shipped)):.3f} ({len(own)} rows)"
+                )
 
     def fitted(rows: list[dict]) -> np.ndarray:
         def p(x: np.ndarray, fit: tuple[np.ndarray, float]) -> np.ndarray:
             return 1.0 / (1.0 + np.exp(-(x @ fit[0] + fit[1])))
 
-        leaf = p(np.array([feature_vector(r) for r in rows]), leaf_fit)
+        leaf = p(np.array([feature_vector(evidence(r)) for r in rows]), leaf_fit)
         return np.maximum(
-            leaf, p(np.array([projected_feature_vector(r) for r in rows]), projected_fit)
+            leaf, p(np.array([projected_feature_vector(evidence(r)) for r in rows]), projected_fit)
         )
 
     def shipped(rows: list[dict]) -> np.ndarray:
-        return np.array([max(confidence_of(r), projected_confidence_of(r)) for r in rows])
+        return np.array(
+            [max(confidence_of(evidence(r)), projected_confidence_of(evidence(r))) for r in rows]
+        )
 
     for title, rows in (("fit scenes", fit_rows), ("held-out scenes", test_rows)):
         if not rows:

@@ -108,13 +108,14 @@ PROJECTED_MODES = {"never": False, "always": True, "rescue": None}
 
 @pytest.mark.parametrize("projected", list(PROJECTED_MODES))
 def test_native_poses_equal_the_python_float32_path(native, projected):
-    # The rescue runs with min_confidence 0.99 on both sides, so that the match refinement's
-    # confidence falls short of it and the projected match runs, as it would on a hard view.
+    # The rescue runs with min_confidence 1 on both sides, so that the match refinement's
+    # confidence (a logistic's, below 1) falls short of it and the projected match runs, as
+    # it would on a hard view.
     frames, model, _, _, _, _ = native
     queries = [f for i, f in enumerate(frames) if i % 5][::10]
     if projected != "never":
         queries = queries[:2]  # the projected match makes each query slower
-    min_confidence = 0.99 if projected == "rescue" else LocalizeConfig().min_confidence
+    min_confidence = 1.0 if projected == "rescue" else LocalizeConfig().min_confidence
     found = _localize_native(
         native,
         [f.name for f in queries],

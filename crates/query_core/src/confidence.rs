@@ -29,24 +29,28 @@ pub const PROJECTED_FEATURES: [&str; 4] = [
 pub const SPREAD_BLOCKS: [usize; 2] = [6, 8];
 
 /// The weights of [`FEATURES`] and the intercept, fitted by `benches/fit_confidence.py` (a
-/// logistic regression on scenes that `tests/test_confidence.py` never sees).
+/// logistic regression on scenes that `tests/test_confidence.py` never sees), times the
+/// temperature 2.105 the same bench fitted on those scenes' own right and wrong poses (its
+/// "as shipped ... times it" block; issue #34): the same decisions at 0.5, calibrated
+/// probabilities elsewhere.
 pub const FITTED: [(&str, f64); 7] = [
-    ("log_match_inliers", 0.2091),
-    ("match_inlier_fraction", 2.0332),
-    ("match_similarity", 1.0102),
-    ("inlier_spread", 1.5996),
-    ("log_ransac_inliers", 0.3720),
-    ("ransac_inlier_fraction", 1.4486),
-    ("intercept", -6.6409),
+    ("log_match_inliers", 0.4401),
+    ("match_inlier_fraction", 4.2798),
+    ("match_similarity", 2.1264),
+    ("inlier_spread", 3.3671),
+    ("log_ransac_inliers", 0.7830),
+    ("ransac_inlier_fraction", 3.0492),
+    ("intercept", -13.9788),
 ];
 
-/// The weights of [`PROJECTED_FEATURES`] and the intercept, fitted as [`FITTED`].
+/// The weights of [`PROJECTED_FEATURES`] and the intercept, fitted as [`FITTED`] and times
+/// the same temperature.
 pub const PROJECTED_FITTED: [(&str, f64); 5] = [
-    ("log_projected_inliers", 0.5683),
-    ("projected_inlier_fraction", 3.3718),
-    ("projected_similarity", 9.3249),
-    ("projected_spread", 3.1621),
-    ("intercept", -15.3075),
+    ("log_projected_inliers", 1.1962),
+    ("projected_inlier_fraction", 7.0975),
+    ("projected_similarity", 19.6285),
+    ("projected_spread", 6.6561),
+    ("intercept", -32.2217),
 ];
 
 /// The match refinement's calibration: a logistic model over named features (an export's
