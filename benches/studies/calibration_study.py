@@ -11,32 +11,17 @@ MODEL: the room mapped from its demo's 20 views (``srcloc demo -o DIR --seed S``
 
 from __future__ import annotations
 
-import argparse
-
-import study_tools  # noqa: F401  (first: it sets OMP_WAIT_POLICY)
+import study_tools  # first: it sets OMP_WAIT_POLICY
 
 
 def main() -> None:
     from srcloc import SceneModel
-    from srcloc.data import synthetic
-    from srcloc.demo import demo_frames
     from srcloc.evaluation import Report, evaluate
     from srcloc.localize import LocalizeConfig
 
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("model")
-    parser.add_argument("--seed", type=int, default=3)
-    parser.add_argument("--queries", type=int, default=40)
-    parser.add_argument("--threads", type=int, default=2)
-    args = parser.parse_args()
+    args = study_tools.room_study_args(__doc__.splitlines()[0], seed=3, queries=40)
     model = SceneModel.load(args.model)
-    _, between = demo_frames(None, args.seed)
-    n, seed = args.queries, args.seed
-    query_sets = {
-        "between mapping views": between[:n],
-        "0.5 m / 30 deg": synthetic.off_path_frames(n, seed, shift_m=0.5, yaw_deg=30.0),
-        "1 m / 45 deg": synthetic.off_path_frames(n, seed, shift_m=1.0, yaw_deg=45.0),
-    }
+    query_sets = study_tools.room_query_sets(args.seed, args.queries)
     rows = []
     for name, frames in query_sets.items():
         report = evaluate(model, frames, LocalizeConfig(num_threads=args.threads), progress=False)

@@ -12,32 +12,17 @@ the demo's views between the mapping views.
 
 from __future__ import annotations
 
-import argparse
-
-import study_tools  # noqa: F401  (first: it sets OMP_WAIT_POLICY)
+import study_tools  # first: it sets OMP_WAIT_POLICY
 
 
 def main() -> None:
     from srcloc import SceneModel
-    from srcloc.data import synthetic
-    from srcloc.demo import demo_frames
     from srcloc.evaluation import evaluate
     from srcloc.localize import LocalizeConfig
 
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("model")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--queries", type=int, default=20)
-    parser.add_argument("--threads", type=int, default=2)
-    args = parser.parse_args()
+    args = study_tools.room_study_args(__doc__.splitlines()[0])
     model = SceneModel.load(args.model)
-    _, between = demo_frames(None, args.seed)
-    query_sets = {
-        "0.5 m / 30 deg off the walk": synthetic.off_path_frames(
-            args.queries, args.seed, shift_m=0.5, yaw_deg=30.0
-        ),
-        "between mapping views": between[: args.queries],
-    }
+    query_sets = study_tools.room_query_sets(args.seed, args.queries, far=False)
     for name, frames in query_sets.items():
         for refine in (False, True):
             cfg = LocalizeConfig(num_threads=args.threads, featuremetric=refine)

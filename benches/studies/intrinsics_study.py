@@ -13,10 +13,9 @@ half its size with the full-size K kept (what a user gets who resizes images and
 
 from __future__ import annotations
 
-import argparse
 import time
 
-import study_tools  # noqa: F401  (first: it sets OMP_WAIT_POLICY)
+import study_tools  # first: it sets OMP_WAIT_POLICY
 
 
 def main() -> None:
@@ -24,28 +23,12 @@ def main() -> None:
     import numpy as np
 
     from srcloc import SceneModel
-    from srcloc.data import synthetic
-    from srcloc.demo import demo_frames
     from srcloc.geometry import pose_errors_cm_deg
     from srcloc.localize import LocalizeConfig
 
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("model")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--queries", type=int, default=20)
-    parser.add_argument("--threads", type=int, default=2)
-    args = parser.parse_args()
+    args = study_tools.room_study_args(__doc__.splitlines()[0])
     model = SceneModel.load(args.model)
-    _, between = demo_frames(None, args.seed)
-    query_sets = {
-        "between mapping views": between[: args.queries],
-        "0.5 m / 30 deg off the walk": synthetic.off_path_frames(
-            args.queries, args.seed, shift_m=0.5, yaw_deg=30.0
-        ),
-        "1 m / 45 deg off the walk": synthetic.off_path_frames(
-            args.queries, args.seed, shift_m=1.0, yaw_deg=45.0
-        ),
-    }
+    query_sets = study_tools.room_query_sets(args.seed, args.queries)
 
     def focal(scale):
         def change(image, K):

@@ -32,3 +32,36 @@ def error_summary(errs):
         "median_deg": round(float(np.median(deg)), 3),
         "within_5cm_5deg": round(float(np.mean((cm < 5) & (deg < 5))), 2),
     }
+
+
+def room_study_args(description: str, seed: int = 0, queries: int = 20):
+    """The arguments of a study on one synthetic room's model: MODEL (``srcloc demo -o DIR
+    --seed S``'s ``scene.srcloc``), ``--seed``, ``--queries`` per set, ``--threads``."""
+    import argparse
+
+    parser = argparse.ArgumentParser(description=description)
+    parser.add_argument("model")
+    parser.add_argument("--seed", type=int, default=seed)
+    parser.add_argument("--queries", type=int, default=queries)
+    parser.add_argument("--threads", type=int, default=2)
+    return parser.parse_args()
+
+
+def room_query_sets(seed: int, n: int, *, far: bool = True) -> dict:
+    """{name: frames} of ``n`` queries each of the room of ``seed``: the demo's views between
+    the mapping views, views 0.5 m / 30° off the walk and, with ``far``, 1 m / 45°."""
+    from srcloc.data import synthetic
+    from srcloc.demo import demo_frames
+
+    _, between = demo_frames(None, seed)
+    sets = {
+        "between mapping views": between[:n],
+        "0.5 m / 30 deg off the walk": synthetic.off_path_frames(
+            n, seed, shift_m=0.5, yaw_deg=30.0
+        ),
+    }
+    if far:
+        sets["1 m / 45 deg off the walk"] = synthetic.off_path_frames(
+            n, seed, shift_m=1.0, yaw_deg=45.0
+        )
+    return sets
