@@ -10,7 +10,7 @@
 
 use nalgebra::{Isometry3, Matrix2, Matrix2x6, Matrix3, Matrix6, Vector2, Vector3, Vector6};
 use ransac_core::Intrinsics;
-use ransac_core::lm::{perturb, residual_jacobian_rt};
+use ransac_core::lm::{loss, loss_weight, perturb, residual_jacobian_rt};
 use ransac_core::score::Projector;
 use rayon::prelude::*;
 
@@ -262,7 +262,6 @@ impl Problem<'_> {
         let (mut value, mut du, mut dv) = (vec![0f32; c], vec![0f32; c], vec![0f32; c]);
         let (mut h, mut g) = (Matrix6::zeros(), Vector6::zeros());
         let (mut cost, mut used) = (0.0, 0usize);
-        let c2 = CAUCHY_SCALE * CAUCHY_SCALE;
         let descriptors = &self.descriptors[range.start * c..range.end * c];
         for (x, desc) in self.points[range].iter().zip(descriptors.chunks_exact(c)) {
             let Some((uv, j_uv)) =
@@ -289,9 +288,9 @@ impl Problem<'_> {
                 bv += dv[ch] * r;
             }
             let e2 = f64::from(e2);
-            cost += c2 * (e2 / c2).ln_1p();
+            cost += loss(e2, CAUCHY_SCALE);
             used += 1;
-            let weight = 1.0 / (1.0 + e2 / c2);
+            let weight = loss_weight(e2, CAUCHY_SCALE);
             let a = Matrix2::new(
                 f64::from(guu),
                 f64::from(guv),

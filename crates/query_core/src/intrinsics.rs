@@ -7,7 +7,8 @@
 
 use nalgebra::{Isometry3, Matrix3, Point3, SMatrix, SVector, Translation3, Vector6};
 use ransac_core::Intrinsics;
-use ransac_core::lm::{levenberg_marquardt, perturb, residual_jacobian_rt};
+use ransac_core::lm::{self, levenberg_marquardt, perturb, residual_jacobian_rt};
+use ransac_core::score::Projector;
 
 /// Fewest matches the fit needs; with fewer the check is skipped.
 pub const MIN_MATCHES: usize = 50;
@@ -93,8 +94,8 @@ pub fn fit_intrinsics(
         log_scale: 0.0,
         shift: [0.0, 0.0],
     };
-    let inliers_given = given.inliers(k, points, pixels, gate_px);
-    let mut best = (inliers_given, given);
+    let before = given.inlier_mask(k, points, pixels, gate_px);
+    let mut best = (count(&before), given);
     // Two sweeps away from K's focal length, each scale's fit starting from its neighbour's
     // (a wrong focal length can put the pose tens of centimetres off, too far for one fit
     // from the given pose to reach).
@@ -111,7 +112,7 @@ pub fn fit_intrinsics(
             let cauchy_px = SCAN_CAUCHY_GATES * gate_px;
             model.pose =
                 levenberg_marquardt(&kk, &model.pose, points, pixels, SCAN_ITERATIONS, cauchy_px);
-            let inliers = model.inliers(k, points, pixels, gate_px);
+            let inliers = count(&model.inlier_mask(k, points, pixels, gate_px));
             if inliers > best.0 {
                 best = (inliers, model);
             }
@@ -123,13 +124,11 @@ pub fn fit_intrinsics(
     }
     // The refinement fits the loss, not the count: keep the search's model where it
     // explains more matches.
-    if model.inliers(k, points, pixels, gate_px) < best.0 {
+    let mut after = model.inlier_mask(k, points, pixels, gate_px);
+    if count(&after) < best.0 {
         model = best.1;
+        after = model.inlier_mask(k, points, pixels, gate_px);
     }
-    let (before, after) = (
-        given.inlier_mask(k, points, pixels, gate_px),
-        model.inlier_mask(k, points, pixels, gate_px),
-    );
     let changed = |a: &[bool], b: &[bool]| a.iter().zip(b).filter(|(x, y)| **x && !**y).count();
     let (gained, lost) = (changed(&after, &before), changed(&before, &after));
     model.log_scale.is_finite().then(|| IntrinsicsFit {
@@ -141,6 +140,11 @@ pub fn fit_intrinsics(
             (gained as f64 - lost as f64) / ((gained + lost) as f64).sqrt()
         },
     })
+}
+
+/// How many of `mask` are set.
+fn count(mask: &[bool]) -> usize {
+    mask.iter().filter(|v| **v).count()
 }
 
 /// The median depth (m) of `points` in front of `cam_from_world`; `None` without any.
@@ -235,24 +239,12 @@ impl Model {
         let Some(kk) = self.intrinsics(k) else {
             return vec![false; points.len()];
         };
-        let projector = ransac_core::score::Projector::new(&kk, &self.pose);
+        let projector = Projector::new(&kk, &self.pose);
         points
             .iter()
             .zip(pixels)
             .map(|(x, px)| projector.error2(x, px) <= gate_px * gate_px)
             .collect()
-    }
-
-    /// How many matches are within `gate_px`.
-    fn inliers(
-        &self,
-        k: &Intrinsics,
-        points: &[[f64; 3]],
-        pixels: &[[f64; 2]],
-        gate_px: f64,
-    ) -> usize {
-        let mask = self.inlier_mask(k, points, pixels, gate_px);
-        mask.iter().filter(|v| **v).count()
     }
 
     fn step(&self, delta: &Params) -> Self {
@@ -264,19 +256,11 @@ impl Model {
         }
     }
 
-    /// Σ ρ(e²), ρ the Cauchy loss of scale `cauchy_px`; a point behind the camera costs
-    /// as much as a far miss.
+    /// [`lm::cost`] (the Cauchy loss of scale `c`) under this model's intrinsics and pose.
     fn cost(&self, k: &Intrinsics, points: &[[f64; 3]], pixels: &[[f64; 2]], c: f64) -> f64 {
-        let Some(kk) = self.intrinsics(k) else {
-            return f64::INFINITY;
-        };
-        let projector = ransac_core::score::Projector::new(&kk, &self.pose);
-        let c2 = c * c;
-        points
-            .iter()
-            .zip(pixels)
-            .map(|(x, px)| c2 * (projector.error2(x, px).min(1e12) / c2).ln_1p())
-            .sum()
+        self.intrinsics(k).map_or(f64::INFINITY, |kk| {
+            lm::cost(&kk, &self.pose, points, pixels, c)
+        })
     }
 
     /// `(JᵀWJ, JᵀWr)` over the 9 parameters, W the Cauchy weights at this model.
@@ -308,7 +292,7 @@ impl Model {
             j[(1, 6)] = v;
             j[(0, 7)] = 1.0;
             j[(1, 8)] = 1.0;
-            let w = 1.0 / (1.0 + r.norm_squared() / (c * c));
+            let w = lm::loss_weight(r.norm_squared(), c);
             let jt = j.transpose() * w;
             jtj += jt * j;
             jtr += jt * r;

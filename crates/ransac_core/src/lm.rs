@@ -78,9 +78,10 @@ pub fn perturb(pose: &Isometry3<f64>, delta: &Vector6<f64>) -> Isometry3<f64> {
     Isometry3::new(v, omega) * pose
 }
 
-/// ρ(e²) of a squared reprojection error e² (px²): e² itself for `cauchy_px` = 0, else the
-/// Cauchy loss c² ln(1 + e²/c²) with c = `cauchy_px`.
-fn loss(e2: f64, cauchy_px: f64) -> f64 {
+/// ρ(e²) of a squared residual e² (px² for a reprojection error; `cauchy_px` in the
+/// residual's unit): e² itself for `cauchy_px` = 0, else the Cauchy loss c² ln(1 + e²/c²)
+/// with c = `cauchy_px`.
+pub fn loss(e2: f64, cauchy_px: f64) -> f64 {
     if cauchy_px > 0.0 {
         let c2 = cauchy_px * cauchy_px;
         c2 * (e2 / c2).ln_1p()
@@ -90,7 +91,7 @@ fn loss(e2: f64, cauchy_px: f64) -> f64 {
 }
 
 /// dρ/d(e²) of [`loss`]: each residual's weight in the reweighted normal equations.
-fn loss_weight(e2: f64, cauchy_px: f64) -> f64 {
+pub fn loss_weight(e2: f64, cauchy_px: f64) -> f64 {
     if cauchy_px > 0.0 {
         1.0 / (1.0 + e2 / (cauchy_px * cauchy_px))
     } else {
@@ -98,7 +99,9 @@ fn loss_weight(e2: f64, cauchy_px: f64) -> f64 {
     }
 }
 
-fn cost(
+/// Σ [`loss`] of the reprojection errors of `points` (world) against `pixels` under `k` and
+/// `pose` (`cam_from_world`).
+pub fn cost(
     k: &Intrinsics,
     pose: &Isometry3<f64>,
     points: &[[f64; 3]],
