@@ -210,16 +210,17 @@ def default_confidence(leaf: np.ndarray, projected: np.ndarray) -> np.ndarray:
     return np.where(leaf >= DEFAULT_MIN_CONFIDENCE, leaf, np.maximum(leaf, projected))
 
 
-def shipped_default(rows: list[dict]) -> np.ndarray:
-    """:func:`default_confidence` of ``srcloc.confidence`` as shipped."""
+def shipped_stages(rows: list[dict]) -> tuple[np.ndarray, np.ndarray]:
+    """The match refinement's and the projected match's confidence of each row, by
+    ``srcloc.confidence`` as shipped."""
     from srcloc.confidence import confidence_of, projected_confidence_of
 
     leaf = np.array([confidence_of(evidence(r)) for r in rows])
-    return default_confidence(leaf, np.array([projected_confidence_of(evidence(r)) for r in rows]))
+    return leaf, np.array([projected_confidence_of(evidence(r)) for r in rows])
 
 
-def fitted_default(rows: list[dict], leaf_fit, projected_fit) -> np.ndarray:
-    """:func:`default_confidence` of the two fits."""
+def fitted_stages(rows: list[dict], leaf_fit, projected_fit) -> tuple[np.ndarray, np.ndarray]:
+    """The same two confidences by the two fits."""
     from srcloc.confidence import feature_vector, projected_feature_vector
 
     def p(x: np.ndarray, fit) -> np.ndarray:
@@ -227,7 +228,7 @@ def fitted_default(rows: list[dict], leaf_fit, projected_fit) -> np.ndarray:
 
     leaf = p(np.array([feature_vector(evidence(r)) for r in rows]), leaf_fit)
     projected = p(np.array([projected_feature_vector(evidence(r)) for r in rows]), projected_fit)
-    return default_confidence(leaf, projected)
+    return leaf, projected
 
 
 def sharpened(p: np.ndarray, a: float) -> np.ndarray:
@@ -285,11 +286,11 @@ def main() -> None:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     from srcloc.confidence import (
+        COEFFICIENTS,
         FEATURES,
+        PROJECTED_COEFFICIENTS,
         PROJECTED_FEATURES,
-        confidence_of,
         feature_vector,
-        projected_confidence_of,
         projected_feature_vector,
     )
 
@@ -308,14 +309,12 @@ def main() -> None:
     leaf_fit = logistic_fit(leaf_x, np.array([correct[i] for i in leaf_rows]), args.c)
     projected_x = np.array([projected_feature_vector(evidence(r)) for r in fit_rows])
     projected_fit = logistic_fit(projected_x, np.array(correct), args.c)
-    a = temperature(fit_rows, fitted_default(fit_rows, leaf_fit, projected_fit))
+    a = temperature(fit_rows, default_confidence(*fitted_stages(fit_rows, leaf_fit, projected_fit)))
     print(f"temperature a = {a:.4f} (the printed constants are the fits times a)")
     print_coefficients("FITTED", FEATURES, *(a * v for v in leaf_fit))
     print_coefficients("PROJECTED_FITTED", PROJECTED_FEATURES, *(a * v for v in projected_fit))
-    a_shipped = temperature(fit_rows, shipped_default(fit_rows))
+    a_shipped = temperature(fit_rows, default_confidence(*shipped_stages(fit_rows)))
     print(f"temperature of srcloc.confidence as shipped: {a_shipped:.4f}; its constants times it:")
-    from srcloc.confidence import COEFFICIENTS, PROJECTED_COEFFICIENTS
-
     for title, names, table in (
         ("FITTED", FEATURES, COEFFICIENTS),
         ("PROJECTED_FITTED", PROJECTED_FEATURES, PROJECTED_COEFFICIENTS),
@@ -326,34 +325,22 @@ def main() -> None:
         for kind in OWN_KINDS:
             own = [r for r in rows if r["kind"] == kind]
             if own:
-                p = shipped_default(own)
+                p = default_confidence(*shipped_stages(own))
                 print(
                     f"{title}, {kind}: calibration error as shipped "
                     f"{calibration_error(own, p):.3f}, times the shipped temperature "
                     f"{calibration_error(own, sharpened(p, a_shipped)):.3f} ({len(own)} rows)"
                 )
 
-    def fitted(rows: list[dict]) -> np.ndarray:
-        def p(x: np.ndarray, fit: tuple[np.ndarray, float]) -> np.ndarray:
-            return 1.0 / (1.0 + np.exp(-(x @ fit[0] + fit[1])))
-
-        leaf = p(np.array([feature_vector(evidence(r)) for r in rows]), leaf_fit)
-        return np.maximum(
-            leaf, p(np.array([projected_feature_vector(evidence(r)) for r in rows]), projected_fit)
-        )
-
-    def shipped(rows: list[dict]) -> np.ndarray:
-        return np.array(
-            [max(confidence_of(evidence(r)), projected_confidence_of(evidence(r))) for r in rows]
-        )
-
+    # A row ran both stages (``match_projected=True``), judged as such a query is: by the
+    # larger of the two confidences.
     for title, rows in (("fit scenes", fit_rows), ("held-out scenes", test_rows)):
         if not rows:
             continue
         print(f"{title}, fitted models:")
-        print(rates(rows, fitted(rows)))
+        print(rates(rows, np.maximum(*fitted_stages(rows, leaf_fit, projected_fit))))
         print(f"{title}, srcloc.confidence as shipped:")
-        print(rates(rows, shipped(rows)))
+        print(rates(rows, np.maximum(*shipped_stages(rows))))
 
 
 if __name__ == "__main__":
