@@ -49,22 +49,32 @@ def write_csv(path: str | os.PathLike, rows: Sequence) -> None:
             )
 
 
-def coverage_plot(path: str | os.PathLike, curve: Sequence[dict], title: str = "") -> None:
-    """Accuracy (within 5 cm / 5°) against coverage, one point per entry of `curve`
-    (:meth:`~srcloc.evaluation.metrics.Report.coverage_curve`), PNG."""
+def _unit_square_axes(xlabel: str, ylabel: str, title: str):
+    """(figure, axes) of a 5 × 4 in plot of two fractions, both axes [0, 1.02], gridded."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(5, 4))
-    ax.plot([p["coverage"] for p in curve], [p["accuracy"] for p in curve], "-o", ms=2)
-    ax.set_xlabel("coverage (fraction of queries given a pose)")
-    ax.set_ylabel("accuracy (fraction within 5 cm / 5 deg)")
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
     ax.set_xlim(0, 1.02)
     ax.set_ylim(0, 1.02)
     ax.grid(True, alpha=0.3)
     ax.set_title(title)
+    return fig, ax
+
+
+def coverage_plot(path: str | os.PathLike, curve: Sequence[dict], title: str = "") -> None:
+    """Accuracy (within 5 cm / 5°) against coverage, one point per entry of `curve`
+    (:meth:`~srcloc.evaluation.metrics.Report.coverage_curve`), PNG."""
+    fig, ax = _unit_square_axes(
+        "coverage (fraction of queries given a pose)",
+        "accuracy (fraction within 5 cm / 5 deg)",
+        title,
+    )
+    ax.plot([p["coverage"] for p in curve], [p["accuracy"] for p in curve], "-o", ms=2)
     _save_png(fig, path)
 
 
@@ -74,25 +84,19 @@ def reliability_plot(
     """The reliability diagram of `bins` (:meth:`~srcloc.evaluation.metrics.Report.
     reliability`): share right against mean confidence per bin, the diagonal a perfect
     calibration, each bin's pose count beside it; PNG."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(5, 4))
+    fig, ax = _unit_square_axes(
+        "confidence (mean in each bin)",
+        "share within 5 cm / 5 deg",
+        f"{title} calibration error {calibration_error:.3f}".strip(),
+    )
     ax.plot([0, 1], [0, 1], "--", color="grey", lw=1)
     x = [b["mean_confidence"] for b in bins]
     y = [b["share_right"] for b in bins]
     ax.plot(x, y, "-o", ms=4)
-    for b in bins:
-        ax.annotate(str(b["poses"]), (b["mean_confidence"], b["share_right"]), fontsize=7,
-                    xytext=(3, -9), textcoords="offset points")  # fmt: skip
-    ax.set_xlabel("confidence (mean in each bin)")
-    ax.set_ylabel("share within 5 cm / 5 deg")
-    ax.set_xlim(0, 1.02)
-    ax.set_ylim(0, 1.02)
-    ax.grid(True, alpha=0.3)
-    ax.set_title(f"{title} calibration error {calibration_error:.3f}".strip())
+    for b, xi, yi in zip(bins, x, y, strict=True):
+        ax.annotate(
+            str(b["poses"]), (xi, yi), fontsize=7, xytext=(3, -9), textcoords="offset points"
+        )
     _save_png(fig, path)
 
 
