@@ -97,10 +97,7 @@ class Report:
         scored = [r for r in self.rows if math.isfinite(r.confidence)]
         if not scored:
             return []
-        conf = np.array([r.confidence for r in scored])
-        good = np.array(
-            [r.estimated_t_err_cm <= t_cm and r.estimated_r_err_deg <= r_deg for r in scored]
-        )
+        conf, good = _confidence_and_right(scored, t_cm, r_deg)
         points = []
         for threshold in np.unique(conf):
             kept = conf >= threshold
@@ -120,10 +117,7 @@ class Report:
         scored = [
             r for r in self.rows if math.isfinite(r.confidence) and r.estimated_t_err_cm < math.inf
         ]
-        conf = np.array([r.confidence for r in scored])
-        good = np.array(
-            [r.estimated_t_err_cm <= t_cm and r.estimated_r_err_deg <= r_deg for r in scored]
-        )
+        conf, good = _confidence_and_right(scored, t_cm, r_deg)
         which = np.minimum((conf * RELIABILITY_BINS).astype(int), RELIABILITY_BINS - 1)
         bins = []
         for b in range(RELIABILITY_BINS):
@@ -234,6 +228,18 @@ class Report:
             for stage, ms in s["median_timings_ms"].items()
         ]
         return "\n".join(lines)
+
+
+def _confidence_and_right(
+    rows: Sequence[FrameResult], t_cm: float, r_deg: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Each row's confidence, and whether its estimated pose (accepted or not) is within
+    both thresholds."""
+    conf = np.array([r.confidence for r in rows], dtype=float)
+    good = np.array(
+        [r.estimated_t_err_cm <= t_cm and r.estimated_r_err_deg <= r_deg for r in rows], dtype=bool
+    )
+    return conf, good
 
 
 def _finite_or_none(value):
