@@ -124,14 +124,16 @@ class QueryScene:
 def localize_grid(
     scene: QueryScene,
     features_CHW: npt.ArrayLike,
-    leaf_N: npt.ArrayLike,
-    prob_N: npt.ArrayLike,
+    leaf_N: npt.ArrayLike | None,
+    prob_N: npt.ArrayLike | None,
     K_33: npt.ArrayLike,
     config: object,
     fine_HWC: npt.ArrayLike | None = None,
     fine_stride_px: int = 0,
+    prior_cam_to_world: npt.ArrayLike | None = None,
 ) -> dict[str, object]:
-    """The pose of one query from its network outputs; keys as srcloc.localize.Localization."""
+    """The pose of one query from its network outputs (from a prior pose, without leaf_N and
+    prob_N: query_core::track); keys as srcloc.localize.Localization."""
 
 def sample_fine_map(
     fine_HWC: npt.ArrayLike, stride_px: int, pixels_N2: npt.ArrayLike

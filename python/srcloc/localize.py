@@ -9,6 +9,7 @@ through ``srcloc._core.localize_grid``: the same code the native and C paths run
 from __future__ import annotations
 
 import time
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -128,7 +129,8 @@ class Localization:
     `intrinsics_suspect`: the matches fit another focal length or principal point than the
     K given (``LocalizeConfig.check_intrinsics``), so the confidence is 0 and the evidence's
     ``focal_ratio`` (fitted over given) and ``principal_offset`` (over the image diagonal)
-    say by how much.
+    say by how much. `tracked`: the pose was found from the previous frames' by
+    :meth:`Localizer.track`, not by a relocalization of this frame alone.
     """
 
     cam_to_world: np.ndarray | None
@@ -141,6 +143,7 @@ class Localization:
     evidence: dict[str, float] = field(default_factory=dict)
     scene: str | None = None
     intrinsics_suspect: bool = False
+    tracked: bool = False
 
     @property
     def found(self) -> bool:
@@ -191,6 +194,7 @@ class Localizer:
         self.leaf_id_table = model.leaf_id_table
         self.image_size = tuple(int(v) for v in model.info["image_size"])
         bank = model.bank
+        self.has_bank = bank is not None
         arrays = {}
         if bank is not None:
             arrays = dict(
@@ -219,6 +223,60 @@ class Localizer:
             extractor_ms = 1e3 * (time.perf_counter() - t0)
             return self.localize_features(features, K, cfg, extractor_ms, fine)
 
+    def track(
+        self, frames: Iterable, config: LocalizeConfig | None = None
+    ) -> Iterator[Localization]:
+        """Poses of the frames of a video, in order, each from the previous ones' where it can
+        be: one :class:`Localization` per frame, as it is found (a generator, so a stream
+        works). ``frames`` yields ``(image_HW3, K_33)`` pairs or objects with ``.image`` and
+        ``.K`` (:class:`srcloc.data.Frame`).
+
+        A frame is first *tracked*: the pose the accepted poses of the last two frames
+        predict (constant velocity; the last one's alone after a frame without a pose) is the
+        prior of
+        ``query_core::track``, the projected match and its refinement in place of the
+        classifier, the RANSAC and the match in the leaves, judged by that stage's calibrated
+        confidence. Where there is no prior or the tracked pose's confidence is below
+        ``min_confidence``, the frame is *relocalized* (:meth:`localize`, on the features
+        already extracted). A cut to another part of the scene costs two: the frame after
+        the cut is predicted from the motion across it, and only the next from two poses
+        on its side.
+        :attr:`Localization.tracked` says which; ``timings_ms["tracking"]`` holds the time of a
+        tracking attempt that fell back (it is in ``total``).
+        """
+        from srcloc.threads import torch_threads
+
+        cfg = (config or LocalizeConfig()).validate()
+        if not self.has_bank:
+            raise InputError("model: has no descriptor bank to track with; localize each frame")
+        accepted: list[np.ndarray] = []  # the accepted poses of the last consecutive frames
+        for i, frame in enumerate(frames):
+            image_HW3, K_33 = _image_and_K(frame, i)
+            t0 = time.perf_counter()
+            image, K = to_working_size(image_HW3, K_33, self.image_size)
+            with torch_threads(cfg.num_threads):
+                features, fine = self.extractor.extract_levels(image)
+                extractor_ms = 1e3 * (time.perf_counter() - t0)
+                loc, tracking_ms = None, 0.0
+                if accepted:
+                    loc = self.localize_features(
+                        features,
+                        K,
+                        cfg,
+                        extractor_ms,
+                        fine,
+                        prior_cam_to_world=_predicted(accepted),
+                    )
+                    loc.tracked = loc.found
+                    tracking_ms = loc.timings_ms["total"] - extractor_ms
+                if loc is None or not loc.found:
+                    loc = self.localize_features(features, K, cfg, extractor_ms, fine)
+                    if tracking_ms:
+                        loc.timings_ms["tracking"] = tracking_ms
+                        loc.timings_ms["total"] += tracking_ms
+            accepted = [*accepted, loc.cam_to_world][-2:] if loc.found else []
+            yield loc
+
     def leaves(self, features, cfg: LocalizeConfig) -> tuple[np.ndarray, np.ndarray]:
         """The classifier's leaf (int64, -1: none) and its probability (float32) for each
         cell of the query's (C, H/8, W/8) features, both (H/8 · W/8,) row-major."""
@@ -233,14 +291,24 @@ class Localizer:
         return leaf_BHW[0].numpy().ravel(), prob_BHW[0].numpy().ravel()
 
     def localize_features(
-        self, features, K: np.ndarray, cfg: LocalizeConfig, extractor_ms: float, fine=None
+        self,
+        features,
+        K: np.ndarray,
+        cfg: LocalizeConfig,
+        extractor_ms: float,
+        fine=None,
+        prior_cam_to_world: np.ndarray | None = None,
     ) -> Localization:
         """:meth:`localize` from the query's (C, H/8, W/8) float32 features at the working
         size and the extractor's ``(H/s, W/s, c)`` fine map (None: no feature-metric
-        refinement), K scaled to it; torch runs on the threads the caller set."""
+        refinement), K scaled to it; torch runs on the threads the caller set. With
+        ``prior_cam_to_world`` (4, 4) it is :meth:`track`'s step from that pose: the
+        classifier does not run."""
         t1 = time.perf_counter()
-        leaf, prob = self.leaves(features, cfg)
-        t2 = time.perf_counter()
+        leaf, prob, classifier_ms = None, None, 0.0
+        if prior_cam_to_world is None:
+            leaf, prob = self.leaves(features, cfg)
+            classifier_ms = 1e3 * (time.perf_counter() - t1)
         # float() is free for the float32 the extractors return, and reads any other dtype.
         fine_map = None if fine is None else fine.float().numpy()
         found = _core.localize_grid(
@@ -252,10 +320,11 @@ class Localizer:
             cfg,
             fine_map,
             self.extractor.fine_stride_px,
+            prior_cam_to_world,
         )
         timings = {
             "extractor": extractor_ms,
-            "classifier": 1e3 * (t2 - t1),
+            "classifier": classifier_ms,
             **found["timings_ms"],
         }
         timings["total"] = extractor_ms + 1e3 * (time.perf_counter() - t1)
@@ -270,3 +339,25 @@ class Localizer:
             evidence=found["evidence"],
             intrinsics_suspect=found["intrinsics_suspect"],
         )
+
+
+def _predicted(accepted: list[np.ndarray]) -> np.ndarray:
+    """The next frame's cam_to_world (4, 4) from the last (at most two) accepted ones: at
+    constant velocity, the last motion (in the camera's frame) once more."""
+    if len(accepted) == 1:
+        return accepted[0]
+    before, last = accepted
+    return last @ np.linalg.inv(before) @ last
+
+
+def _image_and_K(frame, i: int) -> tuple[np.ndarray, np.ndarray]:
+    """Frame `i` of :meth:`Localizer.track`'s ``frames``: a Frame's or a pair's image and K."""
+    if hasattr(frame, "image") and hasattr(frame, "K"):
+        return frame.image, frame.K
+    try:
+        image_HW3, K_33 = frame
+    except (TypeError, ValueError):
+        raise InputError(
+            f"frames[{i}]: expected an (image, K) pair or a Frame, got {type(frame).__name__}"
+        ) from None
+    return image_HW3, K_33

@@ -260,6 +260,11 @@ class SceneModel:
         """Pose of one query image: a :class:`srcloc.localize.Localization`."""
         return self.localizer().localize(image_HW3, K_33, config)
 
+    def track(self, frames, config=None):
+        """Poses of a video's frames, each from the previous ones' where it can be: a
+        generator of :class:`srcloc.localize.Localization` (:meth:`Localizer.track`)."""
+        return self.localizer().track(frames, config)
+
     def localize_many(self, images, K_33: np.ndarray, config=None) -> list:
         """:meth:`localize` for each image of a sequence (one K for all)."""
         return [self.localize(image, K_33, config) for image in images]

@@ -41,5 +41,5 @@ pub use error::QueryError;
 pub use featuremetric::FineMap;
 pub use grid::{GRID_STRIDE, MIN_QUERY_SIDE_PX};
 pub use options::{LocalizeOptions, OptionError, ProjectedMatch};
-pub use pipeline::{Localization, NetworkOutputs, Timings, check_request, localize};
+pub use pipeline::{Localization, NetworkOutputs, Timings, check_request, localize, track};
 pub use scene::{Bank, FineRows, Scene};

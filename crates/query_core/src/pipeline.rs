@@ -5,7 +5,9 @@
 //! default only to rescue a pose below `min_confidence`) with that stage's confidence, the
 //! larger of the two kept, the camera-model check on the final matches, the feature-metric
 //! refinement of the final pose on the extractor's fine map, and the `min_confidence`
-//! rejection.
+//! rejection. [`track`] is the same query from a prior pose (a video's previous frame):
+//! the projected match from that pose in place of the classifier, the RANSAC and the match
+//! in the leaves.
 
 use std::time::{Duration, Instant};
 
@@ -39,7 +41,27 @@ pub struct NetworkOutputs<'a> {
 }
 
 impl NetworkOutputs<'_> {
+    /// The checks of [`localize`]: the features' and the classifier's outputs.
     fn check(&self, scene: &Scene) -> Result<(), QueryError> {
+        self.check_features(scene)?;
+        let [_, gh, gw] = self.grid_chw;
+        let cells = gh * gw;
+        for (arg, len) in [("leaf", self.leaf.len()), ("prob", self.prob.len())] {
+            if len != cells {
+                let reason = format!("has {len} values, the {gh}x{gw} grid {cells}");
+                return Err(QueryError::invalid(arg, reason));
+            }
+        }
+        let n_leaves = scene.n_leaves() as i64;
+        if let Some(bad) = self.leaf.iter().find(|&&l| l >= n_leaves) {
+            let reason = format!("leaf {bad} is not below the scene's {n_leaves} leaves");
+            return Err(QueryError::invalid("leaf", reason));
+        }
+        Ok(())
+    }
+
+    /// The checks of [`track`], which reads the extractor's outputs only.
+    fn check_features(&self, scene: &Scene) -> Result<(), QueryError> {
         let [c, gh, gw] = self.grid_chw;
         let cells = gh * gw;
         if c == 0 || cells == 0 || self.features_chw.len() != c * cells {
@@ -51,17 +73,6 @@ impl NetworkOutputs<'_> {
                     self.grid_chw
                 ),
             ));
-        }
-        for (arg, len) in [("leaf", self.leaf.len()), ("prob", self.prob.len())] {
-            if len != cells {
-                let reason = format!("has {len} values, the {gh}x{gw} grid {cells}");
-                return Err(QueryError::invalid(arg, reason));
-            }
-        }
-        let n_leaves = scene.n_leaves() as i64;
-        if let Some(bad) = self.leaf.iter().find(|&&l| l >= n_leaves) {
-            let reason = format!("leaf {bad} is not below the scene's {n_leaves} leaves");
-            return Err(QueryError::invalid("leaf", reason));
         }
         if let Some(bank) = scene.bank.as_ref().filter(|b| b.channels != c) {
             let reason = format!("{c} channels, the bank's descriptors {}", bank.channels);
@@ -160,32 +171,96 @@ pub fn localize(
         confidence = 0.0;
     }
     evidence_time += t.elapsed();
-    if let Some(refined) = state.pose.and_then(|pose| query.featuremetric(&pose)) {
-        state.pose = Some(refined.pose);
-    }
-    let matched = Instant::now();
-    let estimated = state.pose.map(|pose| pose.inverse().to_homogeneous());
-    let accepted = estimated.is_some() && confidence >= options.min_confidence;
-    let done = Instant::now();
-    let ms = |a: Instant, b: Instant| 1e3 * (b - a).as_secs_f64();
-    let evidence_ms = 1e3 * evidence_time.as_secs_f64();
-    Ok(Localization {
-        cam_to_world: if accepted { estimated } else { None },
-        estimated_cam_to_world: estimated,
-        n_inliers: state.inliers.iter().filter(|v| **v).count(),
-        inliers: state.inliers,
-        score: estimate.score,
-        confidence,
+    let clock = Clock {
+        started,
+        matching: ransac_done,
+        evidence_time,
+    };
+    let found = Found {
         evidence,
+        confidence,
         intrinsics_suspect,
-        timings: Timings {
-            ransac_ms: ms(started, ransac_done),
-            match_ms: ms(ransac_done, matched) - evidence_ms,
-            confidence_ms: ms(matched, done) + evidence_ms,
-            total_ms: ms(started, done),
-            ..Timings::default()
-        },
-    })
+        score: estimate.score,
+    };
+    Ok(query.finish(state, found, clock))
+}
+
+/// The pose of one frame of a sequence from `prior_cam_to_world` (camera → world: the
+/// previous frame's pose, or a motion model's prediction of this one) in place of the
+/// classifier and the RANSAC: the projected match from the prior and its refinement
+/// (`projected_radius_cells`, `projected_threshold_px`), that stage's calibrated confidence,
+/// the feature-metric refinement and the `min_confidence` rejection, as [`localize`] runs
+/// them. `outputs.leaf` and `outputs.prob` are not read (they may be empty). The
+/// camera-model check does not run (it reads the match in the leaves): K is the one the
+/// sequence was localized with. The scene needs a descriptor bank and a projected
+/// calibration.
+pub fn track(
+    scene: &Scene,
+    outputs: &NetworkOutputs<'_>,
+    k_33: &Matrix3<f64>,
+    prior_cam_to_world: &Isometry3<f64>,
+    options: &LocalizeOptions,
+) -> Result<Localization, QueryError> {
+    check_request(k_33, options)?;
+    outputs.check_features(scene)?;
+    let prior = prior_cam_to_world.inverse();
+    let (Some(bank), Some(_)) = (scene.bank.as_ref(), scene.projected_calibration.as_ref()) else {
+        return Err(QueryError::invalid(
+            "scene",
+            "has no descriptor bank or projected calibration to track with: localize each frame",
+        ));
+    };
+    let started = Instant::now();
+    let [c, gh, gw] = outputs.grid_chw;
+    let query = Query {
+        scene,
+        outputs,
+        unit_hwc: unit_cells(outputs.features_chw, c, gh * gw),
+        k: Intrinsics::new(*k_33)?,
+        k_33: *k_33,
+        options,
+    };
+    let mut state = State {
+        pose: None,
+        inliers: vec![false; gh * gw],
+        leaf_matches: None,
+    };
+    let mut found = Found {
+        evidence: Evidence::default(),
+        confidence: 0.0,
+        intrinsics_suspect: false,
+        score: f64::NAN,
+    };
+    let mut evidence_time = Duration::ZERO;
+    if let Some(stage) = query.match_projected(bank, &prior)? {
+        state.adopt(&stage);
+        let t = Instant::now();
+        found.confidence = query.projected_evidence(bank, &stage, &state, &mut found.evidence);
+        evidence_time += t.elapsed();
+    }
+    let clock = Clock {
+        started,
+        matching: started,
+        evidence_time,
+    };
+    Ok(query.finish(state, found, clock))
+}
+
+/// What a query found before the feature-metric refinement: the evidence and confidence of
+/// its last stage, the camera-model check's verdict, the RANSAC's score (NaN without one).
+struct Found {
+    evidence: Evidence,
+    confidence: f64,
+    intrinsics_suspect: bool,
+    score: f64,
+}
+
+/// When a query started and its matching began (after the RANSAC, if one ran), and the
+/// time its evidence took (reported as `confidence_ms`, not `match_ms`).
+struct Clock {
+    started: Instant,
+    matching: Instant,
+    evidence_time: Duration,
 }
 
 /// The checks of [`localize`] that need no network outputs, so that a caller can make them
@@ -267,6 +342,37 @@ impl State {
 }
 
 impl Query<'_> {
+    /// The feature-metric refinement of the `state`'s pose, the `min_confidence` rejection
+    /// and the result, its stage times from the `clock`.
+    fn finish(&self, mut state: State, found: Found, clock: Clock) -> Localization {
+        if let Some(refined) = state.pose.and_then(|pose| self.featuremetric(&pose)) {
+            state.pose = Some(refined.pose);
+        }
+        let matched = Instant::now();
+        let estimated = state.pose.map(|pose| pose.inverse().to_homogeneous());
+        let accepted = estimated.is_some() && found.confidence >= self.options.min_confidence;
+        let done = Instant::now();
+        let ms = |a: Instant, b: Instant| 1e3 * (b - a).as_secs_f64();
+        let evidence_ms = 1e3 * clock.evidence_time.as_secs_f64();
+        Localization {
+            cam_to_world: if accepted { estimated } else { None },
+            estimated_cam_to_world: estimated,
+            n_inliers: state.inliers.iter().filter(|v| **v).count(),
+            inliers: state.inliers,
+            score: found.score,
+            confidence: found.confidence,
+            evidence: found.evidence,
+            intrinsics_suspect: found.intrinsics_suspect,
+            timings: Timings {
+                ransac_ms: ms(clock.started, clock.matching),
+                match_ms: ms(clock.matching, matched) - evidence_ms,
+                confidence_ms: ms(matched, done) + evidence_ms,
+                total_ms: ms(clock.started, done),
+                ..Timings::default()
+            },
+        }
+    }
+
     /// The match refinement and, where it runs, the projected match after the RANSAC's
     /// `estimate` over the `keep` pixels, moving `state` to each stage's pose: the evidence,
     /// the confidence, and the time spent on the evidence (reported as `confidence_ms`).

@@ -15,7 +15,7 @@ use query_core::{
     QueryError, Scene,
 };
 
-use crate::arrays::{matrix3, rows, typed};
+use crate::arrays::{isometry, matrix3, rows, typed};
 use crate::errors::{from_bank, from_ransac, input_error};
 use crate::options::localize_options;
 
@@ -204,31 +204,46 @@ fn sample_fine_map<'py>(
 }
 
 /// `_core.localize_grid(scene, features_CHW, leaf_N, prob_N, K_33, config, fine_HWC=None,
-/// fine_stride_px=0) -> dict`: the pose of one query from its network outputs at the
-/// working size (float32 features, int64 leaves, float32 probabilities, and optionally the
-/// extractor's fine map of `fine_stride_px`, `(H/s, W/s, c)` float32 unit vectors; read in
-/// place when contiguous) and K
-/// scaled to it, with the options of `config` (a `LocalizeConfig`). The keys are those of
-/// `srcloc.localize.Localization`; `timings_ms` holds the stages after the networks.
+/// fine_stride_px=0, prior_cam_to_world=None) -> dict`: the pose of one query from its
+/// network outputs at the working size (float32 features, int64 leaves, float32
+/// probabilities, and optionally the extractor's fine map of `fine_stride_px`, `(H/s, W/s,
+/// c)` float32 unit vectors; read in place when contiguous) and K scaled to it, with the
+/// options of `config` (a `LocalizeConfig`). With `prior_cam_to_world` (4 × 4, rigid) it is
+/// `query_core::track` from that pose, and `leaf_N` and `prob_N` are None (the classifier
+/// does not run). The keys are those of `srcloc.localize.Localization`; `timings_ms` holds
+/// the stages after the networks.
 #[pyfunction]
 #[pyo3(signature = (scene, features_CHW, leaf_N, prob_N, K_33, config, fine_HWC=None,
-                    fine_stride_px=0))]
+                    fine_stride_px=0, prior_cam_to_world=None))]
 #[allow(clippy::too_many_arguments)]
 fn localize_grid<'py>(
     py: Python<'py>,
     scene: &QueryScene,
     features_CHW: &Bound<'py, PyAny>,
-    leaf_N: &Bound<'py, PyAny>,
-    prob_N: &Bound<'py, PyAny>,
+    leaf_N: Option<&Bound<'py, PyAny>>,
+    prob_N: Option<&Bound<'py, PyAny>>,
     K_33: &Bound<'py, PyAny>,
     config: &Bound<'py, PyAny>,
     fine_HWC: Option<&Bound<'py, PyAny>>,
     fine_stride_px: usize,
+    prior_cam_to_world: Option<&Bound<'py, PyAny>>,
 ) -> PyResult<Bound<'py, PyDict>> {
     let options = localize_options(config)?;
     let features = typed::<PyReadonlyArray3<f32>>(py, features_CHW, "float32", "features")?;
-    let leaf = typed::<PyReadonlyArray1<i64>>(py, leaf_N, "int64", "leaf")?;
-    let prob = typed::<PyReadonlyArray1<f32>>(py, prob_N, "float32", "prob")?;
+    let prior = prior_cam_to_world
+        .map(|p| isometry(py, p, "prior_cam_to_world"))
+        .transpose()?;
+    let (leaf, prob) = match (leaf_N, prob_N, &prior) {
+        (None, None, Some(_)) => (None, None),
+        (Some(leaf), Some(prob), None) => (
+            Some(typed::<PyReadonlyArray1<i64>>(py, leaf, "int64", "leaf")?),
+            Some(typed::<PyReadonlyArray1<f32>>(py, prob, "float32", "prob")?),
+        ),
+        _ => {
+            let reason = "give both leaf_N and prob_N, or neither with prior_cam_to_world";
+            return Err(input_error("leaf_N", reason));
+        }
+    };
     let fine = fine_HWC
         .map(|f| typed::<PyReadonlyArray3<f32>>(py, f, "float32", "fine"))
         .transpose()?;
@@ -245,12 +260,15 @@ fn localize_grid<'py>(
     let outputs = NetworkOutputs {
         features_chw: features.as_slice()?,
         grid_chw: [shape[0], shape[1], shape[2]],
-        leaf: leaf.as_slice()?,
-        prob: prob.as_slice()?,
+        leaf: leaf.as_ref().map_or(Ok(&[][..]), |l| l.as_slice())?,
+        prob: prob.as_ref().map_or(Ok(&[][..]), |p| p.as_slice())?,
         fine: fine_map,
     };
     let found = py
-        .detach(|| query_core::localize(&scene.scene, &outputs, &k, &options))
+        .detach(|| match &prior {
+            Some(prior) => query_core::track(&scene.scene, &outputs, &k, prior, &options),
+            None => query_core::localize(&scene.scene, &outputs, &k, &options),
+        })
         .map_err(from_query)?;
     localization_dict(py, found)
 }

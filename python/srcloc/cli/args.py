@@ -49,6 +49,12 @@ def _localize_args(p: argparse.ArgumentParser) -> None:
         "--images", nargs="+", help="query images, localized in whichever model accepts them"
     )
     p.add_argument(
+        "--sequence",
+        action="store_true",
+        help="the images are a video's frames, in order: each is tracked from the previous "
+        "ones' poses and relocalized only where tracking fails (one model)",
+    )
+    p.add_argument(
         "--min-confidence",
         type=float,
         help="reject poses below this confidence (default: LocalizeConfig's)",

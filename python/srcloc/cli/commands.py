@@ -80,17 +80,25 @@ def _cmd_localize(args: argparse.Namespace) -> int:
     images = [_read_image(p) for p in image_paths]  # all checked before any work
     overrides = {} if args.min_confidence is None else {"min_confidence": args.min_confidence}
     config = LocalizeConfig(seed=args.seed, num_threads=args.threads, **overrides).validate()
+    if args.sequence and len(model_paths) > 1:
+        raise InputError(
+            "--sequence: a video is tracked in one scene model; give one, not --images"
+        )
+    Ks = [load_intrinsics_file(args.intrinsics, size=image.shape[:2]) for image in images]
     if len(model_paths) == 1:
-        scene = Path(model_paths[0]).stem
-        localize = _single_scene(SceneModel.load(model_paths[0]), scene)
+        model, scene = SceneModel.load(model_paths[0]), Path(model_paths[0]).stem
+        if args.sequence:
+            locs = model.track(zip(images, Ks, strict=True), config)
+        else:
+            locs = (model.localize(image, K, config) for image, K in zip(images, Ks, strict=True))
+        locs = (_named(loc, scene) for loc in locs)
     else:
         from srcloc.scene_set import SceneSet
 
-        localize = SceneSet.load(model_paths).localize
+        scenes = SceneSet.load(model_paths)
+        locs = (scenes.localize(image, K, config) for image, K in zip(images, Ks, strict=True))
     results = []
-    for path, image in zip(image_paths, images, strict=True):
-        K = load_intrinsics_file(args.intrinsics, size=image.shape[:2])
-        loc = localize(image, K, config)
+    for path, loc in zip(image_paths, locs, strict=True):
         results.append(
             {
                 "image": path,
@@ -98,6 +106,7 @@ def _cmd_localize(args: argparse.Namespace) -> int:
                 "cam_to_world": None if loc.cam_to_world is None else loc.cam_to_world.tolist(),
                 "confidence": loc.confidence,
                 "rejected": loc.rejected,
+                "tracked": loc.tracked,
                 "intrinsics_suspect": loc.intrinsics_suspect,
                 "focal_ratio": loc.evidence.get("focal_ratio", 0.0),
                 "principal_offset": loc.evidence.get("principal_offset", 0.0),
@@ -109,15 +118,10 @@ def _cmd_localize(args: argparse.Namespace) -> int:
     return 0
 
 
-def _single_scene(model, name: str):
-    """`model.localize` that names the scene of an accepted pose, as SceneSet does."""
-
-    def localize(image, K, config):
-        loc = model.localize(image, K, config)
-        loc.scene = name if loc.found else None
-        return loc
-
-    return localize
+def _named(loc, scene: str):
+    """`loc` naming the scene of an accepted pose, as SceneSet does."""
+    loc.scene = scene if loc.found else None
+    return loc
 
 
 def _localized_line(r: dict) -> str:
@@ -134,6 +138,7 @@ def _localized_line(r: dict) -> str:
     return (
         f"{r['image']}: scene {r['scene']}, camera at {centre} m, "
         f"confidence {r['confidence']:.2f}, {r['n_inliers']} inliers"
+        + (", tracked" if r["tracked"] else "")
     )
 
 

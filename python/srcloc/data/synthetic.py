@@ -295,6 +295,21 @@ def make_frames(
     ]
 
 
+# Frames of one loop of the walk at a video's rate: the loops are 7-8 m long, so this is a
+# camera carried at ~0.75 m/s, turning ~1.4 deg a frame, filmed at 30 frames a second.
+WALK_LOOP_FRAMES = 300
+
+
+def walk_frames(n: int, seed: int = 0, *, start: float = 0.0) -> list[Frame]:
+    """`n` consecutive frames of a video along the loop of scene `seed` from phase `start`:
+    phases start + i / WALK_LOOP_FRAMES (`srcloc bench sequence`, tracking tests)."""
+    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
+        raise InputError(f"walk_frames: n must be a positive integer, got {n!r}")
+    sc = scene(int(seed))
+    phases = [float(start) + i / WALK_LOOP_FRAMES for i in range(int(n))]
+    return [sc.render(sc.pose_at(s, seed), name=f"walk-{seed}-{s:.6f}") for s in phases]
+
+
 # Direction of query i's displacement in `off_path_frames`: right, left, up, down (x, z).
 _OFF_PATH_DIRECTIONS = ((1.0, 0.0), (-1.0, 0.0), (0.0, 1.0), (0.0, -1.0))
 
