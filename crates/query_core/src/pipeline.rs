@@ -11,6 +11,8 @@
 
 use std::time::{Duration, Instant};
 
+use rayon::prelude::*;
+
 use descriptor_bank::{LeafBank, PosedCamera, ProjectedOptions, QueryGrid, best_projected_cells};
 use nalgebra::{Isometry3, Matrix3, Matrix4};
 use ransac_core::{Correspondences, Estimate, Intrinsics};
@@ -569,7 +571,7 @@ impl Query<'_> {
         pose: &Isometry3<f64>,
     ) -> Result<Option<Stage>, QueryError> {
         let [_, gh, gw] = self.outputs.grid_chw;
-        let query_hwk = self.in_bank_basis(bank);
+        let query_hwk = self.in_bank_basis(bank)?;
         let pose_44 = pose.to_homogeneous();
         let camera = PosedCamera {
             k_33: std::array::from_fn(|i| self.k_33[(i / 3, i % 3)]),
@@ -601,22 +603,30 @@ impl Query<'_> {
         self.refine_on_matches(bank, pose, cells, rows, self.options.projected_threshold_px)
     }
 
-    /// `(H/8 · W/8, K)` each cell's descriptor in the bank's basis, `basisᵀ q`.
-    fn in_bank_basis(&self, bank: &Bank) -> Vec<f32> {
-        let features = self.outputs.features_chw;
+    /// `(H/8 · W/8, K)` each cell's unit descriptor in the bank's basis, `basisᵀ q`, in
+    /// fixed chunks of cells on the query's pool. Cell-major with the basis row innermost,
+    /// it reads both tables in order, where a loop over the `(C, H, W)` features' channels
+    /// strode through the output once per channel.
+    fn in_bank_basis(&self, bank: &Bank) -> Result<Vec<f32>, QueryError> {
+        const CHUNK_CELLS: usize = 256;
         let (c, k) = (bank.channels, bank.basis_width());
-        let hw = features.len() / c;
-        let mut query_hwk = vec![0f32; hw * k];
-        for ch in 0..c {
-            let basis_row = &bank.basis_ck[ch * k..(ch + 1) * k];
-            for (cell, out) in query_hwk.chunks_exact_mut(k).enumerate() {
-                let v = features[ch * hw + cell];
-                for (o, &b) in out.iter_mut().zip(basis_row) {
-                    *o += v * b;
+        let mut query_hwk = vec![0f32; self.unit_hwc.len() / c * k];
+        let project = |(out, unit): (&mut [f32], &[f32])| {
+            for (o, q) in out.chunks_exact_mut(k).zip(unit.chunks_exact(c)) {
+                for (&v, basis_row) in q.iter().zip(bank.basis_ck.chunks_exact(k)) {
+                    for (o, &b) in o.iter_mut().zip(basis_row) {
+                        *o += v * b;
+                    }
                 }
             }
-        }
-        query_hwk
+        };
+        ransac_core::in_pool(self.options.num_threads, || {
+            query_hwk
+                .par_chunks_mut(k * CHUNK_CELLS)
+                .zip(self.unit_hwc.par_chunks(c * CHUNK_CELLS))
+                .for_each(project)
+        })?;
+        Ok(query_hwk)
     }
 
     /// `pose` refined on one-to-one matches of grid `cells` to bank `rows` (each pixel moved
