@@ -41,22 +41,30 @@ class _Spec:
     depth: Path | None
     pose: Path | np.ndarray | None
     pose_what: str = ""
+    size: tuple[int, int] | None = None  # (H, W) the layout's camera says the image has
+    size_what: str = ""
 
 
-def pose_from_centre_quaternion(centre_3, quat_wxyz, what: str = "pose") -> np.ndarray:
-    """cam_to_world from a camera centre and a world-to-camera rotation quaternion (w, x, y, z)."""
+def _rotation_from_quaternion(quat_wxyz, what: str = "pose") -> np.ndarray:
+    """(3, 3) rotation of a unit Hamilton quaternion (w, x, y, z); DataError naming `what` if
+    its norm is off 1 by more than 1 % (a wrong column, not rounding)."""
     q = np.asarray(quat_wxyz, dtype=np.float64)
     norm = float(np.linalg.norm(q))
     if not np.isfinite(norm) or abs(norm - 1.0) > 1e-2:
         raise DataError(f"{what}: quaternion norm is {norm:.4g}, not 1")
     w, x, y, z = q / norm
-    R_cw = np.array(
+    return np.array(
         [
             [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
             [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
             [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
         ]
     )
+
+
+def pose_from_centre_quaternion(centre_3, quat_wxyz, what: str = "pose") -> np.ndarray:
+    """cam_to_world from a camera centre and a world-to-camera rotation quaternion (w, x, y, z)."""
+    R_cw = _rotation_from_quaternion(quat_wxyz, what)
     T = np.eye(4)
     T[:3, :3] = R_cw.T
     T[:3, 3] = np.asarray(centre_3, dtype=np.float64)
@@ -92,6 +100,24 @@ def load_intrinsics_file(path: str | Path, size: tuple[int, int] | None = None) 
     return check_intrinsics(K, str(path))
 
 
+def _intrinsics_from_corner_origin(fx, fy, cx, cy, what: str) -> np.ndarray:
+    """K (pixel centres at integers, OpenCV) of a principal point given with the top-left
+    pixel's centre at (0.5, 0.5), as COLMAP and nerfstudio write it: (cx, cy) - 0.5."""
+    K = np.array([[fx, 0.0, cx - 0.5], [0.0, fy, cy - 0.5], [0.0, 0.0, 1.0]], dtype=np.float64)
+    return check_intrinsics(K, what)
+
+
+def _tracking_lost(pose_path: Path) -> str | None:
+    """The reason to leave a frame out when its pose file holds INF (12-Scenes, ScanNet: the
+    tracker lost the camera), else None; an unreadable file is left for `_build` to report."""
+    try:
+        if "inf" in pose_path.read_text().lower():
+            return f"{pose_path}: tracking lost (INF pose)"
+    except OSError:
+        pass
+    return None
+
+
 def _info_matrix(text: str) -> np.ndarray:
     vals = [float(v) for v in text.split()]
     if len(vals) != 16:
@@ -111,24 +137,33 @@ def _resolve_intrinsics(intrinsics, folder: Path, specs: list[_Spec], skip_bad: 
     ):
         return check_intrinsics(np.asarray(intrinsics, dtype=np.float64), "intrinsics")
     if intrinsics is None:
-        for cand in (folder / "camera-intrinsics.txt", folder.parent / "camera-intrinsics.txt"):
-            if cand.exists():
-                intrinsics = cand
-                break
-        else:
+        intrinsics = _find_intrinsics_file(folder)
+        if intrinsics is None:
             raise DataError(
                 f"{folder}: no camera-intrinsics.txt here or in the parent folder; "
                 "pass intrinsics= (a 3x3 K or a file)"
             )
-    size = None
+    return load_intrinsics_file(intrinsics, _first_size(specs, skip_bad))
+
+
+def _first_size(specs: list[_Spec], skip_bad: bool) -> tuple[int, int] | None:
+    """(H, W) of the first readable colour image (of the first image unless `skip_bad`: a bad
+    one is then reported by `_build`), None if there is none."""
     for s in specs:
         try:
-            size = _image_header(s.color)[0]
-            break
+            return _image_header(s.color)[0]
         except DataError:
             if not skip_bad:
-                break
-    return load_intrinsics_file(intrinsics, size)
+                return None
+    return None
+
+
+def _find_intrinsics_file(folder: Path) -> Path | None:
+    """``camera-intrinsics.txt`` in `folder`, else in its parent (3DMatch layout), or None."""
+    for cand in (folder / "camera-intrinsics.txt", folder.parent / "camera-intrinsics.txt"):
+        if cand.exists():
+            return cand
+    return None
 
 
 def _image_header(path: Path) -> tuple[tuple[int, int], str]:
@@ -202,6 +237,7 @@ def _build(
     depth_scale: float = 1000.0,
     image_size: tuple[int, int] | None = None,
     K_native: bool = True,
+    depth_resized: bool = False,
     skip_bad: bool = False,
     skipped: list[tuple[str, str]] | None = None,
     where: str = "",
@@ -209,7 +245,9 @@ def _build(
     """Validate every spec, then make lazily loading Frames; DataError or skip on the bad ones.
 
     `K` (one, or one per spec) is of the image as stored when `K_native`, else of the output
-    (`image_size`) image already.
+    (`image_size`) image already. `depth_resized` (without `depth_camera`): a depth map of
+    another size than its image (registered, of the same view: nerfstudio's rule) is resized
+    to it by nearest neighbour; otherwise it must have the image's size, or `depth_camera`'s.
     """
     if pose_of is None:
         pose_of = "depth" if depth_camera is not None else "rgb"
@@ -237,6 +275,11 @@ def _build(
             native = headers[i]
             if isinstance(native, DataError):
                 raise native
+            if s.size is not None and native != s.size:
+                raise DataError(
+                    f"{s.color}: image is {native[1]}x{native[0]}, {s.size_what} says "
+                    f"{s.size[1]}x{s.size[0]}"
+                )
             if image_size is None and native != common:
                 raise DataError(
                     f"{s.color}: image is {native[1]}x{native[0]}, the others are "
@@ -259,7 +302,14 @@ def _build(
                 expect = depth_camera.size if depth_camera is not None else out_size
                 if mode not in ("I;16", "I;16B", "I;16L", "I", "F") and s.depth.suffix != ".tiff":
                     raise DataError(f"{s.depth}: depth must be a 16-bit PNG (mm), got mode {mode}")
-                if dsize != expect and (depth_camera is not None or dsize != native):
+                if depth_resized:
+                    aspect_gap = abs(dsize[1] * native[0] / (dsize[0] * native[1]) - 1.0)
+                    if aspect_gap > 0.02:
+                        raise DataError(
+                            f"{s.depth}: depth map is {dsize[1]}x{dsize[0]}, not of the "
+                            f"{native[1]}x{native[0]} image's aspect ratio"
+                        )
+                elif dsize != expect and (depth_camera is not None or dsize != native):
                     raise DataError(
                         f"{s.depth}: depth map is {dsize[1]}x{dsize[0]}, expected "
                         f"{expect[1]}x{expect[0]}"

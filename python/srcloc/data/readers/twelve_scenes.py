@@ -14,6 +14,7 @@ from srcloc.data.readers.build import (
     _check_split,
     _info_matrix,
     _Spec,
+    _tracking_lost,
 )
 from srcloc.errors import DataError
 from srcloc.geometry import scale_intrinsics
@@ -103,12 +104,10 @@ class TwelveScenes:
             if (lo <= int(stem.split("-")[1]) <= hi) != test:
                 continue
             pose = self.data / f"{stem}.pose.txt"
-            try:
-                if "inf" in pose.read_text().lower():
-                    lost.append((stem, f"{pose}: tracking lost (INF pose)"))
-                    continue
-            except OSError:
-                pass  # reported as a missing pose by _build
+            reason = _tracking_lost(pose)
+            if reason is not None:
+                lost.append((stem, reason))
+                continue
             specs.append(
                 _Spec(stem, self.data / f"{stem}.color.jpg", self.data / f"{stem}.depth.png", pose)
             )
