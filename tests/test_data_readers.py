@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import importlib.util
+import json
 import pickle
 import shutil
 import warnings
@@ -10,7 +12,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from scipy.spatial.transform import Rotation
+from scipy.spatial.transform import Rotation, Slerp
 
 from conftest import depth_to_png, write_frames_folder
 from srcloc.data import (
@@ -19,11 +21,24 @@ from srcloc.data import (
     SevenScenes,
     TwelveScenes,
     few_shot,
+    read_colmap,
     read_frames,
+    read_nerfstudio,
+    read_scannet,
+    read_tum,
     synthetic,
 )
-from srcloc.data.readers import SEVEN_SCENES_DEPTH_TO_RGB, SEVEN_SCENES_K_DEPTH, SEVEN_SCENES_K_RGB
+from srcloc.data.frame import camera_points
+from srcloc.data.readers import (
+    SEVEN_SCENES_DEPTH_TO_RGB,
+    SEVEN_SCENES_K_DEPTH,
+    SEVEN_SCENES_K_RGB,
+    TUM_DEFAULT_K,
+    scale_intrinsics,
+)
+from srcloc.data.registration import transform
 from srcloc.errors import DataError, InputError
+from srcloc.geometry import pose_errors_cm_deg
 
 SMALL = (96, 128)
 K_SMALL = np.array([[100.0, 0, 63.5], [0, 100.0, 47.5], [0, 0, 1]])
@@ -419,3 +434,350 @@ def test_ace_layout(tmp_path, small_frames):
     with pytest.warns(UserWarning):
         part = AceLayout(root, skip_bad=True).split("train")
     assert len(part) == 2 and "calibration missing" in part.skipped[0][1]
+
+
+# --- capture formats: the samples in tests/data/formats (written by make_samples.py) ----------
+
+FORMATS = Path(__file__).resolve().parent / "data" / "formats"
+
+
+def _load_sample_writer():
+    """make_samples.py as a module: the samples' ground truth (phases, K, sizes) is its own."""
+    spec = importlib.util.spec_from_file_location("make_samples", FORMATS / "make_samples.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+SAMPLES = _load_sample_writer()
+
+
+def _sample(name: str, tmp_path: Path | None = None) -> Path:
+    """The repository's sample of one format (a failure, never a skip, if it is missing); a
+    copy under `tmp_path` to break."""
+    folder = FORMATS / name
+    if not folder.is_dir():
+        pytest.fail(f"the {name} sample is missing: {folder} (make_samples.py writes it)")
+    if tmp_path is None:
+        return folder
+    return Path(shutil.copytree(folder, tmp_path / name))
+
+
+def _truth(phases) -> list[np.ndarray]:
+    sc = synthetic.scene(SAMPLES.SEED)
+    return [sc.pose_at(p) for p in phases]
+
+
+def _assert_depth_is(depth: np.ndarray, png: Path, units_per_m: float) -> None:
+    """`depth` is the PNG's values in metres, 0 (invalid) exactly where the PNG is 0."""
+    raw = cv2.imread(str(png), cv2.IMREAD_UNCHANGED)
+    assert depth.dtype == np.float32 and depth.shape == raw.shape
+    np.testing.assert_array_equal(depth == 0, raw == 0)
+    assert np.all(depth[SAMPLES.HOLE] == 0) and (raw > 0).mean() > 0.9
+    np.testing.assert_allclose(depth[raw > 0], raw[raw > 0] / units_per_m, rtol=1e-6)
+
+
+def assert_views_agree(a, b, *, tol_m: float = 0.03) -> None:
+    """Frame A's depth, lifted with A's K and pose and projected with B's, lands on B's depth.
+
+    Independent of how the sample was written: a wrong axis convention, pose direction or
+    depth unit puts A's points behind B, outside it or at other depths.
+    """
+    v, u = np.nonzero(a.depth > 0)
+    z_a = a.depth[v, u].astype(np.float64)
+    world = transform(a.cam_to_world, camera_points(a.K, u.astype(float), v.astype(float), z_a))
+    p = transform(np.linalg.inv(b.cam_to_world), world)
+    z = p[:, 2]
+    front = z > 0.1
+    uv = p[front] @ b.K.T
+    ub, vb = np.rint(uv[:, 0] / uv[:, 2]), np.rint(uv[:, 1] / uv[:, 2])
+    H, W = b.size
+    inside = (ub >= 0) & (ub < W) & (vb >= 0) & (vb < H)
+    assert inside.sum() > 0.3 * len(z), "A's points mostly miss B"
+    z_b = b.depth[vb[inside].astype(int), ub[inside].astype(int)]
+    seen = z_b > 0
+    agree = np.abs(z_b[seen] - z[front][inside][seen]) < tol_m
+    assert agree.mean() > 0.9, f"only {agree.mean():.2f} of A's points agree with B's depth"
+
+
+def _one_line(exc: pytest.ExceptionInfo) -> str:
+    message = str(exc.value)
+    assert "\n" not in message
+    return message
+
+
+# COLMAP
+
+
+def test_colmap_sample_binary_and_text(tmp_path):
+    folder = _sample("colmap")
+    frames = read_colmap(folder)  # sparse/0/*.bin, preferred over the .txt beside them
+    assert [f.name for f in frames] == [f"frame_{i:03d}" for i in range(4)]
+    assert frames.skipped == []
+    Ks = {1: SAMPLES.K_A, 2: SAMPLES.K_B}
+    for i, (f, T) in enumerate(zip(frames, _truth(SAMPLES.PHASES), strict=True)):
+        np.testing.assert_allclose(f.cam_to_world, T, atol=1e-9)
+        np.testing.assert_allclose(f.K, Ks[SAMPLES.COLMAP_CAMERA[i]], atol=1e-12)
+        assert f.image.shape == (*SAMPLES.SIZE, 3)
+        _assert_depth_is(f.depth, folder / "depth" / f"{f.name}.png", 1000.0)
+    assert_views_agree(frames[0], frames[1])
+    assert_views_agree(frames[3], frames[2])
+    # The text model (as model_converter writes it) reads the same.
+    copy = _sample("colmap", tmp_path)
+    for p in (copy / "sparse" / "0").glob("*.bin"):
+        p.unlink()
+    text = read_colmap(copy)
+    for got, want in zip(text, frames, strict=True):
+        assert got.name == want.name
+        np.testing.assert_allclose(got.cam_to_world, want.cam_to_world, atol=1e-12)
+        np.testing.assert_allclose(got.K, want.K, atol=1e-12)
+    shutil.rmtree(copy / "depth")
+    assert not any(f.has_depth for f in read_colmap(copy))
+
+
+def _break_colmap(folder: Path, how: str) -> tuple[str, list[str]]:
+    """Damage a COLMAP sample (text model); the error's fragments, and the frames left."""
+    model = folder / "sparse" / "0"
+    for p in model.glob("*.bin"):
+        p.unlink()
+    cams = model / "cameras.txt"
+    all_frames = [f"frame_{i:03d}" for i in range(4)]
+    if how == "distortion":
+        cams.write_text(cams.read_text().replace("64 48 0 0 0 0", "64 48 0.1 0 0 0"))
+        return r"cameras.txt camera 2: OPENCV camera has distortion", all_frames[:2]
+    if how == "fisheye":
+        cams.write_text(cams.read_text().replace("2 OPENCV ", "2 OPENCV_FISHEYE "))
+        return r"camera 2: camera model OPENCV_FISHEYE is not pinhole-type", all_frames[:2]
+    if how == "missing image":
+        (folder / "images" / "frame_002.jpg").unlink()
+        return r"frame_002.jpg: file is missing", all_frames[:2] + all_frames[3:]
+    if how == "image of another size":
+        cv2.imwrite(str(folder / "images" / "frame_001.jpg"), np.zeros((50, 60, 3), np.uint8))
+        return r"frame_001.jpg: image is 60x50, .*camera 1 says 128x96", [
+            all_frames[0],
+            *all_frames[2:],
+        ]
+    if how == "bad quaternion":
+        images = model / "images.txt"
+        images.write_text(
+            images.read_text().replace("3 0.53785335314376459", "3 1.53785335314376459")
+        )
+        return r"images.txt line 4: quaternion norm", all_frames[1:]
+    raise AssertionError(how)
+
+
+@pytest.mark.parametrize(
+    "how", ["distortion", "fisheye", "missing image", "image of another size", "bad quaternion"]
+)
+def test_broken_colmap_names_the_file(tmp_path, how):
+    folder = _sample("colmap", tmp_path)
+    fragment, left = _break_colmap(folder, how)
+    with pytest.raises(DataError, match=fragment) as exc:
+        read_colmap(folder)
+    _one_line(exc)
+    with pytest.warns(UserWarning, match="skipped"):
+        frames = read_colmap(folder, skip_bad=True)
+    assert [f.name for f in frames] == left
+
+
+def test_colmap_model_errors(tmp_path):
+    folder = _sample("colmap", tmp_path)
+    images_bin = folder / "sparse" / "0" / "images.bin"
+    images_bin.write_bytes(images_bin.read_bytes()[:150])
+    with pytest.raises(DataError, match=r"images.bin: truncated at byte"):
+        read_colmap(folder)
+    cams = folder / "sparse" / "0" / "cameras.txt"
+    for p in (folder / "sparse" / "0").glob("*.bin"):
+        p.unlink()
+    cams.write_text("1 PINHOLE 128 96 110 105 62.8\n")
+    with pytest.raises(DataError, match=r"cameras.txt line 1: .*PINHOLE takes 4 parameters"):
+        read_colmap(folder)
+    shutil.rmtree(folder / "sparse")
+    with pytest.raises(DataError, match="no COLMAP model"):
+        read_colmap(folder)
+
+
+# TUM RGB-D
+
+
+def test_tum_sample_associates_by_timestamp(tmp_path):
+    folder = _sample("tum")
+    with pytest.warns(UserWarning, match="skipped 1 bad frame"):
+        frames = read_tum(folder)
+    stamps = [f"{SAMPLES.TUM_T0 + i * SAMPLES.TUM_FRAME_S:.6f}" for i in range(5)]
+    assert [f.name for f in frames] == stamps[1:]
+    assert frames.skipped[0][0] == stamps[0]  # before the ground truth starts
+    assert "rgb.txt line 4: no ground truth on both sides within 0.02 s" in frames.skipped[0][1]
+    for f, T in zip(frames, _truth(SAMPLES.PHASES), strict=True):
+        np.testing.assert_allclose(f.cam_to_world, T, atol=2e-6)  # 6 decimals in the file
+        np.testing.assert_allclose(f.K, SAMPLES.K_A)  # camera-intrinsics.txt
+        lag = f"{float(f.name) + SAMPLES.TUM_DEPTH_LAG_S:.6f}"
+        _assert_depth_is(f.depth, folder / "depth" / f"{lag}.png", 5000.0)
+    assert_views_agree(frames[0], frames[1])
+    assert_views_agree(frames[3], frames[2])
+
+
+def test_tum_interpolates_the_pose_between_samples(tmp_path):
+    folder = _sample("tum", tmp_path)
+    gt = folder / "groundtruth.txt"
+    t = f"{SAMPLES.TUM_T0 + 2 * SAMPLES.TUM_FRAME_S:.6f}"  # frames[1]'s sample goes
+    gt.write_text("".join(ln for ln in gt.read_text().splitlines(True) if not ln.startswith(t)))
+    with pytest.warns(UserWarning):
+        frame = read_tum(folder)[1]
+    rows = {ln.split()[0]: np.array(ln.split()[1:], float) for ln in gt.read_text().splitlines()
+            if not ln.startswith("#")}  # fmt: skip
+    gap = SAMPLES.TUM_GT_S
+    before, after = (rows[f"{float(t) + d:.6f}"] for d in (-gap, gap))
+    halfway = Slerp([0, 1], Rotation.from_quat([before[3:], after[3:]]))(0.5)
+    # Halfway to within float64's resolution of 1.3e9 s timestamps (~2e-7 s of 0.02 s).
+    np.testing.assert_allclose(frame.cam_to_world[:3, :3], halfway.as_matrix(), atol=1e-6)
+    np.testing.assert_allclose(frame.cam_to_world[:3, 3], (before[:3] + after[:3]) / 2, atol=1e-6)
+    # And near the true pose: the chord of 20 ms of the (fast) synthetic walk.
+    t_cm, r_deg = pose_errors_cm_deg(frame.cam_to_world, _truth([SAMPLES.PHASES[1]])[0])
+    assert t_cm < 0.2 and r_deg < 0.2
+
+
+def test_tum_default_intrinsics_only_for_640x480(tmp_path):
+    folder = _sample("tum", tmp_path)
+    (folder / "camera-intrinsics.txt").unlink()
+    with pytest.raises(DataError, match="images are 128x96; TUM's default .*camera-intrinsics"):
+        read_tum(folder)
+    for p in (folder / "rgb").iterdir():
+        cv2.imwrite(str(p), np.zeros((480, 640, 3), np.uint8))
+    for p in (folder / "depth").iterdir():
+        cv2.imwrite(str(p), np.full((480, 640), 5000, np.uint16))
+    with pytest.warns(UserWarning):
+        frames = read_tum(folder)
+    np.testing.assert_allclose(frames[0].K, TUM_DEFAULT_K)
+    np.testing.assert_allclose(frames[0].depth, 1.0)
+
+
+def test_broken_tum_names_the_file(tmp_path):
+    folder = _sample("tum", tmp_path)
+    depth_txt = folder / "depth.txt"
+    good = depth_txt.read_text()
+    # Depth timestamps a second off: no image has depth within 0.02 s.
+    lines = [ln if ln.startswith("#") else f"{float(ln.split()[0]) + 1:.6f} {ln.split()[1]}"
+             for ln in good.splitlines()]  # fmt: skip
+    depth_txt.write_text("\n".join(lines) + "\n")
+    with pytest.warns(UserWarning), pytest.raises(DataError, match="no usable frames") as exc:
+        read_tum(folder)
+    assert "rgb.txt line 4: no depth image within 0.02 s" in _one_line(exc)
+    depth_txt.write_text(good)
+    gt = folder / "groundtruth.txt"
+    gt_text = gt.read_text()
+    gt.write_text(gt_text.replace(" 0.646032 ", " 0.9 ", 1))
+    with pytest.raises(DataError, match=r"groundtruth.txt line 5: quaternion norm"):
+        read_tum(folder)
+    gt.write_text(gt_text + "1305031103.0 1 2 3\n")
+    last = len(gt_text.splitlines()) + 1
+    with pytest.raises(DataError, match=rf"groundtruth.txt line {last}: 4 fields, want 8"):
+        read_tum(folder)
+    gt.unlink()
+    with pytest.raises(DataError, match=r"groundtruth.txt: file is missing"):
+        read_tum(folder)
+
+
+# nerfstudio
+
+
+def test_nerfstudio_sample_opengl_poses(tmp_path):
+    path = _sample("nerfstudio") / "transforms.json"
+    frames = read_nerfstudio(path)
+    assert [f.name for f in frames] == [f"images/frame_{i + 1:05d}" for i in range(4)]
+    for i, (f, T) in enumerate(zip(frames, _truth(SAMPLES.PHASES), strict=True)):
+        np.testing.assert_allclose(f.cam_to_world, T, atol=1e-9)
+        np.testing.assert_allclose(f.K, SAMPLES.nerfstudio_K(i), atol=1e-12)
+        _assert_depth_is(f.depth, path.parent / "depth" / f"frame_{i + 1:05d}.png", 1000.0)
+    assert_views_agree(frames[0], frames[1])
+    assert_views_agree(frames[3], frames[2])
+    assert [f.name for f in read_nerfstudio(path.parent)] == [f.name for f in frames]
+    # A smaller depth map of the same view is resized to its image, as nerfstudio does.
+    copy = _sample("nerfstudio", tmp_path)
+    small = cv2.imread(str(copy / "depth" / "frame_00002.png"), cv2.IMREAD_UNCHANGED)[::2, ::2]
+    cv2.imwrite(str(copy / "depth" / "frame_00002.png"), small)
+    depth = read_nerfstudio(copy)[1].depth
+    assert depth.shape == SAMPLES.SIZE
+    np.testing.assert_allclose(depth[::2, ::2], small / 1000.0, rtol=1e-6)
+
+
+def _edit_json(path: Path, edit) -> None:
+    meta = json.loads(path.read_text())
+    edit(meta)
+    path.write_text(json.dumps(meta))
+
+
+def test_broken_nerfstudio_names_the_field(tmp_path):
+    folder = _sample("nerfstudio", tmp_path)
+    path = folder / "transforms.json"
+    good = path.read_text()
+    _edit_json(path, lambda m: m.update(k1=0.05))
+    with pytest.raises(DataError, match=r"transforms.json frames\[0\]: distortion .*'k1': 0.05"):
+        read_nerfstudio(path)
+    path.write_text(good)
+    _edit_json(path, lambda m: m.pop("fl_x"))  # frame 3 (frames[2]) has its own
+    with pytest.raises(DataError, match=r"frames\[0\]: no fl_x") as exc:
+        read_nerfstudio(path)
+    _one_line(exc)
+    with pytest.warns(UserWarning, match="skipped 3 bad frame"):
+        assert [f.name for f in read_nerfstudio(path, skip_bad=True)] == ["images/frame_00004"]
+    path.write_text(good)
+    _edit_json(path, lambda m: m.update(camera_model="OPENCV_FISHEYE"))
+    with pytest.raises(DataError, match="camera_model 'OPENCV_FISHEYE' is not a pinhole"):
+        read_nerfstudio(path)
+    path.write_text(good)
+    _edit_json(path, lambda m: m["frames"][1].update(transform_matrix=[[1, 0, 0], [0, 1, 0]]))
+    with pytest.raises(DataError, match=r"frames\[1\] transform_matrix: pose must be a 4x4"):
+        read_nerfstudio(path)
+    path.write_text(good)
+    (folder / "depth" / "frame_00002.png").unlink()
+    with pytest.raises(DataError, match=r"depth/frame_00002.png: file is missing"):
+        read_nerfstudio(path)
+    path.write_text(good[:-20])
+    with pytest.raises(DataError, match=r"transforms.json: not a readable JSON file"):
+        read_nerfstudio(folder)
+
+
+# ScanNet
+
+
+def test_scannet_sample_registers_depth_into_colour(tmp_path):
+    folder = _sample("scannet")
+    with pytest.warns(UserWarning, match="pose/40.txt: tracking lost"):
+        frames = read_scannet(folder)
+    assert [f.name for f in frames] == ["0", "20", "60", "80"]
+    assert frames.skipped[0][0] == "40" and "INF" in frames.skipped[0][1]
+    K_rgb = scale_intrinsics(
+        SAMPLES._K(SAMPLES.SCANNET_COLOR_INTRINSIC),
+        SAMPLES.SCANNET_COLOR_SIZE,
+        SAMPLES.SCANNET_DEPTH_SIZE,
+    )
+    sc = synthetic.scene(SAMPLES.SEED)
+    for f, T in zip(frames, _truth(SAMPLES.PHASES), strict=True):
+        assert f.size == SAMPLES.SCANNET_DEPTH_SIZE and f.image.shape == (*f.size, 3)
+        np.testing.assert_allclose(f.cam_to_world, T, atol=1e-6)  # "%f" pose files
+        np.testing.assert_allclose(f.K, K_rgb, atol=1e-5)
+        truth = sc.render(T, K_rgb, f.size).depth
+        frac_ok, coverage = registered_fraction(f.depth, truth, tol_m=3e-3)
+        assert frac_ok > 0.99 and coverage > 0.85
+    assert_views_agree(frames[0], frames[1])
+    assert_views_agree(frames[3], frames[2])
+
+
+def test_broken_scannet_names_the_file(tmp_path):
+    folder = _sample("scannet", tmp_path)
+    (folder / "depth" / "20.png").unlink()
+    with pytest.raises(DataError, match=r"depth/20.png: file is missing"):
+        read_scannet(folder)
+    with pytest.warns(UserWarning, match="skipped 2 bad frame"):
+        assert [f.name for f in read_scannet(folder, skip_bad=True)] == ["0", "60", "80"]
+    extrinsic = folder / "intrinsic" / "extrinsic_color.txt"
+    M = np.eye(4)
+    M[0, 3] = 0.025
+    np.savetxt(extrinsic, M)
+    with pytest.raises(DataError, match="extrinsic_color.txt: not the identity"):
+        read_scannet(folder)
+    extrinsic.unlink()
+    (folder / "intrinsic" / "intrinsic_depth.txt").unlink()
+    with pytest.raises(DataError, match="intrinsic_depth.txt: intrinsics file is missing"):
+        read_scannet(folder)

@@ -14,7 +14,11 @@ from srcloc.data.readers import (
     DepthCamera,
     SevenScenes,
     TwelveScenes,
+    read_colmap,
     read_frames,
+    read_nerfstudio,
+    read_scannet,
+    read_tum,
 )
 
 __all__ = [
@@ -26,5 +30,9 @@ __all__ = [
     "SevenScenes",
     "TwelveScenes",
     "few_shot",
+    "read_colmap",
     "read_frames",
+    "read_nerfstudio",
+    "read_scannet",
+    "read_tum",
 ]
