@@ -19,7 +19,16 @@ def _one_line_error(result: subprocess.CompletedProcess, code: int, *fragments: 
 
 def test_unknown_dataset_kind(tmp_path):
     result = run_cli("map", "nonsense:foo", "-o", str(tmp_path / "m.srcloc"))
-    _one_line_error(result, 1, "dataset spec 'nonsense:foo'", "frames:DIR")
+    _one_line_error(
+        result,
+        1,
+        "dataset spec 'nonsense:foo'",
+        "frames:DIR",
+        "colmap:DIR",
+        "nerfstudio:FILE",
+        "scannet:DIR",
+        "tum:DIR",
+    )
     assert not (tmp_path / "m.srcloc").exists()
 
 

@@ -37,8 +37,10 @@ from srcloc.data.readers import (
     scale_intrinsics,
 )
 from srcloc.data.registration import transform
+from srcloc.distributed.scenes import scene_name
 from srcloc.errors import DataError, InputError
 from srcloc.geometry import pose_errors_cm_deg
+from srcloc.specs import expand_specs, open_dataset
 
 SMALL = (96, 128)
 K_SMALL = np.array([[100.0, 0, 63.5], [0, 100.0, 47.5], [0, 0, 1]])
@@ -781,3 +783,24 @@ def test_broken_scannet_names_the_file(tmp_path):
     (folder / "intrinsic" / "intrinsic_depth.txt").unlink()
     with pytest.raises(DataError, match="intrinsic_depth.txt: intrinsics file is missing"):
         read_scannet(folder)
+
+
+# Specs of the command line
+
+
+def test_capture_format_specs_open_one_sequence():
+    cases = {
+        "colmap": FORMATS / "colmap",
+        "nerfstudio": FORMATS / "nerfstudio" / "transforms.json",
+        "scannet": FORMATS / "scannet",
+        "tum": FORMATS / "tum",
+    }
+    for kind, path in cases.items():
+        spec = f"{kind}:{path}"
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # the samples' skipped frames
+            dataset = open_dataset(spec)
+        assert len(dataset.train) == 4 and dataset.test is dataset.train  # no split
+        assert expand_specs([spec]) == [spec]
+        assert scene_name(spec) == kind  # the nerfstudio file is named after its folder
+    assert scene_name(f"nerfstudio:{FORMATS / 'nerfstudio'}") == "nerfstudio"

@@ -13,7 +13,21 @@ KINDS = {
     "12scenes": "12-Scenes layout: 12scenes:ROOT/SCENE",
     "cambridge": "Cambridge Landmarks with DSAC++ rendered depth: cambridge:ROOT/SCENE",
     "ace": "ACE/DSAC* layout (rgb/ poses/ calibration/ depth/): ace:DIR",
+    "colmap": "COLMAP model (cameras/images .txt or .bin) with images/ and depth/: colmap:DIR",
+    "nerfstudio": "nerfstudio / ARKit transforms.json with depth: nerfstudio:FILE (or its DIR)",
+    "scannet": "ScanNet scan exported from .sens (color/ depth/ pose/ intrinsic/): scannet:DIR",
+    "tum": "TUM RGB-D sequence (rgb.txt depth.txt groundtruth.txt): tum:DIR",
     "synthetic": "the built-in synthetic room: synthetic or synthetic:SEED",
+}
+
+
+# The kinds that are one sequence, and the srcloc.data reader of each.
+_SEQUENCES = {
+    "frames": "read_frames",
+    "colmap": "read_colmap",
+    "nerfstudio": "read_nerfstudio",
+    "scannet": "read_scannet",
+    "tum": "read_tum",
 }
 
 
@@ -21,8 +35,9 @@ KINDS = {
 class Dataset:
     """`train` is what mapping may draw its few shots from; `test` the query frames.
 
-    A single sequence (frames:, synthetic) has no split: both are the whole sequence and
-    evaluation leaves out the frames the model was mapped from.
+    A single sequence (frames:, colmap:, nerfstudio:, scannet:, tum:, synthetic) has no
+    split: both are the whole sequence and evaluation leaves out the frames the model was
+    mapped from.
     """
 
     spec: str
@@ -50,8 +65,8 @@ def open_dataset(spec: str) -> Dataset:
     from srcloc import data
 
     kind, path = parse_spec(spec)
-    if kind == "frames":
-        frames = data.read_frames(path)
+    if kind in _SEQUENCES:
+        frames = getattr(data, _SEQUENCES[kind])(path)
         return Dataset(spec, frames, frames)
     if kind == "synthetic":
         from srcloc.data import synthetic

@@ -28,9 +28,13 @@ _FAIL_HOOK_ENV = "SRCLOC_TEST_FAIL_FIRST_ATTEMPT"
 
 
 def scene_name(spec: str) -> str:
-    """The file stem of a spec's model: its scene folder's name, ``synthetic-SEED``, ..."""
+    """The file stem of a spec's model: its scene folder's name (a nerfstudio file's folder),
+    ``synthetic-SEED``, ..."""
     kind, path = parse_spec(spec)
-    name = f"synthetic-{path or 0}" if kind == "synthetic" else Path(path).name
+    folder = Path(path)
+    if kind == "nerfstudio" and folder.suffix == ".json":
+        folder = folder.parent
+    name = f"synthetic-{path or 0}" if kind == "synthetic" else folder.name
     if not name or not re.fullmatch(r"[\w.+-]+", name) or name.startswith("."):
         raise InputError(f"dataset spec {spec!r}: cannot name a model file after {name!r}")
     return name
