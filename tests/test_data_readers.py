@@ -750,7 +750,7 @@ def test_scannet_sample_registers_depth_into_colour(tmp_path):
     assert [f.name for f in frames] == ["0", "20", "60", "80"]
     assert frames.skipped[0][0] == "40" and "INF" in frames.skipped[0][1]
     K_rgb = scale_intrinsics(
-        SAMPLES._K(SAMPLES.SCANNET_COLOR_INTRINSIC),
+        SAMPLES.K_33(SAMPLES.SCANNET_COLOR_INTRINSIC),
         SAMPLES.SCANNET_COLOR_SIZE,
         SAMPLES.SCANNET_DEPTH_SIZE,
     )

@@ -62,7 +62,7 @@ def tum_phase(t: float) -> float:
     return TUM_PHASES[0] + (t - TUM_T0) / TUM_FRAME_S * 0.012
 
 
-def _K(K_23: np.ndarray) -> np.ndarray:
+def K_33(K_23: np.ndarray) -> np.ndarray:
     return np.vstack([K_23, [0.0, 0.0, 1.0]])
 
 
@@ -192,7 +192,7 @@ def write_scannet() -> None:
     """A scan as SensReader's reader.py exports it: color/N.jpg, depth/N.png (uint16 mm, the
     depth camera's), pose/N.txt (camera-to-world; -inf when tracking was lost), intrinsic/."""
     d = _fresh("scannet")
-    K_c, K_d = _K(SCANNET_COLOR_INTRINSIC), _K(SCANNET_DEPTH_INTRINSIC)
+    K_c, K_d = K_33(SCANNET_COLOR_INTRINSIC), K_33(SCANNET_DEPTH_INTRINSIC)
     phases = iter(PHASES)
     for n in SCANNET_IDS:
         phase = 0.5 if n == SCANNET_LOST else next(phases)  # the lost frame looks elsewhere
