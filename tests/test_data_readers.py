@@ -762,6 +762,7 @@ def test_scannet_sample_registers_depth_into_colour(tmp_path):
         truth = sc.render(T, K_rgb, f.size).depth
         frac_ok, coverage = registered_fraction(f.depth, truth, tol_m=3e-3)
         assert frac_ok > 0.99 and coverage > 0.85
+        assert np.all(f.depth[:7, :11] == 0)  # the depth camera's hole, not filled in
     assert_views_agree(frames[0], frames[1])
     assert_views_agree(frames[3], frames[2])
 
