@@ -85,6 +85,10 @@ def test_bench_mapping_rejects_too_few_frames():
     _one_line_error(run_cli("bench", "mapping", "--frames", "1"), 1, "--frames")
 
 
+def test_bench_sequence_rejects_too_short_a_video():
+    _one_line_error(run_cli("bench", "sequence", "--queries", "3"), 1, "--queries")
+
+
 def test_bench_mapping_with_a_missing_folder(tmp_path):
     # The folder is read before any mapping starts, so this fails at once.
     result = run_cli("bench", "mapping", "--data", str(tmp_path / "nowhere"), "--frames", "2")

@@ -94,13 +94,14 @@ def _bench_args(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "what",
         nargs="?",
-        choices=["all", "mapping", "viewpoints", "temporal"],
+        choices=["all", "mapping", "viewpoints", "temporal", "sequence"],
         default="all",
         help="all: every stage beside the baselines (default); mapping: map_scene wall time "
         "on --frames frames of the synthetic room and of --data, with the accuracy reached; "
         "viewpoints: synthetic rooms (--seeds) queried from views displaced off the mapping "
         "walk; temporal: each --data folder mapped from its first half, queried on its "
-        "second, beside the baselines",
+        "second, beside the baselines; sequence: videos (a synthetic walk at 30 fps with a "
+        "cut, each --data folder) localized frame by frame alone and tracked",
     )
     p.add_argument(
         "--data",
@@ -112,7 +113,8 @@ def _bench_args(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--queries",
         type=int,
-        help="query frames (default 20; `bench viewpoints`: per displacement)",
+        help="query frames (default 20; `bench viewpoints`: per displacement; `bench "
+        "sequence`: the synthetic video's, default 40)",
     )
     p.add_argument(
         "--seeds", type=int, nargs="+", default=[0, 3], help="rooms of `bench viewpoints` (0 3)"

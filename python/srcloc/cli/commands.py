@@ -215,6 +215,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     from srcloc.bench import (
         run_bench,
         run_mapping_bench,
+        run_sequence_bench,
         run_temporal_bench,
         run_viewpoints_bench,
     )
@@ -236,6 +237,17 @@ def _cmd_bench(args: argparse.Namespace) -> int:
             degrade=args.degrade,
             peer=not args.no_peer,
             localize_config=LocalizeConfig(num_threads=max(args.threads)),
+            progress=not args.json,
+        )
+        emit(args, {"table": lines}, "\n".join(lines))
+        return 0
+    if args.what == "sequence":
+        if args.queries is not None and args.queries < 4:
+            raise InputError(f"--queries: the video needs at least 4 frames, got {args.queries}")
+        lines = run_sequence_bench(
+            args.data or (),
+            frames=args.queries or 40,
+            threads=args.threads,
             progress=not args.json,
         )
         emit(args, {"table": lines}, "\n".join(lines))
