@@ -149,15 +149,7 @@ pub fn localize(
     check_request(k_33, options)?;
     outputs.check(scene)?;
     let started = Instant::now();
-    let [c, gh, gw] = outputs.grid_chw;
-    let query = Query {
-        scene,
-        outputs,
-        unit_hwc: unit_cells(outputs.features_chw, c, gh * gw),
-        k: Intrinsics::new(*k_33)?,
-        k_33: *k_33,
-        options,
-    };
+    let query = Query::new(scene, outputs, k_33, options)?;
     let valid: Vec<usize> = (0..outputs.leaf.len())
         .filter(|&i| outputs.leaf[i] >= 0)
         .collect();
@@ -213,15 +205,8 @@ pub fn track(
         ));
     };
     let started = Instant::now();
-    let [c, gh, gw] = outputs.grid_chw;
-    let query = Query {
-        scene,
-        outputs,
-        unit_hwc: unit_cells(outputs.features_chw, c, gh * gw),
-        k: Intrinsics::new(*k_33)?,
-        k_33: *k_33,
-        options,
-    };
+    let [_, gh, gw] = outputs.grid_chw;
+    let query = Query::new(scene, outputs, k_33, options)?;
     let mut state = State {
         pose: None,
         inliers: vec![false; gh * gw],
@@ -340,6 +325,26 @@ impl State {
         for (&cell, &inlier) in stage.cells.iter().zip(&stage.inliers) {
             self.inliers[cell] = inlier;
         }
+    }
+}
+
+impl<'a> Query<'a> {
+    /// The query's inputs, with its descriptors made unit rows once and K checked.
+    fn new(
+        scene: &'a Scene,
+        outputs: &'a NetworkOutputs<'a>,
+        k_33: &Matrix3<f64>,
+        options: &'a LocalizeOptions,
+    ) -> Result<Self, QueryError> {
+        let [c, gh, gw] = outputs.grid_chw;
+        Ok(Self {
+            scene,
+            outputs,
+            unit_hwc: unit_cells(outputs.features_chw, c, gh * gw),
+            k: Intrinsics::new(*k_33)?,
+            k_33: *k_33,
+            options,
+        })
     }
 }
 
