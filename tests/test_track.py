@@ -26,30 +26,24 @@ def _right(loc, frame, cm: float = 5.0, deg: float = 5.0) -> bool:
     return t_cm < cm and r_deg < deg
 
 
-def test_a_real_video_is_tracked_as_well_as_each_frame_alone(sun3d_mapped):
+def test_a_real_video_is_tracked_as_well_as_frames_are_localized_alone(sun3d_mapped):
     # All 50 consecutive frames of fragment 1 (30 fps), 10 of them the mapping frames.
     frames, model = sun3d_mapped
     tracked = list(model.track(frames, CFG))
-    alone = [model.localize(f.image, f.K, CFG) for f in frames]
     # The first frame has no prior; after it, every frame is tracked, without the classifier.
     assert [loc.tracked for loc in tracked] == [False] + [True] * (len(frames) - 1)
     assert all(loc.timings_ms["classifier"] == 0.0 for loc in tracked[1:])
-    assert all(loc.timings_ms["classifier"] > 0.0 for loc in alone)
-    assert all(loc.found for loc in tracked + alone)
-    errors = {
-        how: np.array(
-            [
-                pose_errors_cm_deg(loc.cam_to_world, f.cam_to_world)
-                for loc, f in zip(locs, frames, strict=True)
-            ]
-        )
-        for how, locs in (("tracked", tracked), ("alone", alone))
-    }
-    right = {how: np.mean((e[:, 0] < 5) & (e[:, 1] < 5)) for how, e in errors.items()}
-    median = {how: np.median(e, axis=0) for how, e in errors.items()}
-    assert right["tracked"] >= right["alone"] >= 0.95
-    # The same or better: the medians within 10 % (SUN3D's poses are good to ~1-2 cm).
-    assert np.all(median["tracked"] <= 1.1 * median["alone"]), median
+    assert tracked[0].timings_ms["classifier"] > 0.0
+    errors = np.array(
+        [
+            pose_errors_cm_deg(loc.cam_to_world, f.cam_to_world)
+            for loc, f in zip(tracked, frames, strict=True)
+        ]
+    )
+    # The bounds test_end_to_end sets each frame localized alone (SUN3D's poses are good to
+    # ~1-2 cm): tracking is no less accurate.
+    assert np.all(np.median(errors, axis=0) < [2.0, 0.75])
+    assert np.mean((errors[:, 0] < 5) & (errors[:, 1] < 5)) >= 0.95
 
 
 def test_a_cut_to_another_part_of_the_room_is_relocalized_at_once(synthetic_mapped):
