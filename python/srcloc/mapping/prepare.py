@@ -38,6 +38,9 @@ class ScenePool:
     timings: dict[str, float] = field(default_factory=dict)
     n_points: int = 0
     bank: DescriptorBank | None = None  # the unaugmented views' cells, for matching
+    # (V,) probabilities of drawing each training view; None: uniform (mapping). An update
+    # (srcloc.mapping.update) weighs its few rehearsed old views against the many new ones.
+    view_weights: np.ndarray | None = None
 
 
 def holdout_indices(n: int, k: int) -> list[int]:
@@ -46,6 +49,59 @@ def holdout_indices(n: int, k: int) -> list[int]:
     if k == 0:
         return []
     return sorted({int(round((i + 1) * (n - 1) / (k + 1))) for i in range(k)})
+
+
+def training_views(
+    frames: Sequence, cfg: MapConfig, held: Sequence[int]
+) -> tuple[list, list, list[int], float]:
+    """(training views, held-out frames, indices of the frames themselves among the training
+    views, seconds spent on novel views): every frame not in ``held`` with its
+    ``cfg.aug_views`` augmented copies, then ``cfg.novel_views`` novel views per frame, all
+    drawn from generators of ``cfg.seed``."""
+    held = set(held)
+    rng = np.random.default_rng(cfg.seed)
+    train_views, held_views, originals = [], [], []
+    for i, f in enumerate(frames):
+        if i in held:
+            held_views.append(f)
+            continue
+        originals.append(len(train_views))
+        train_views.append(f)
+        for a in range(cfg.aug_views):
+            train_views.append(augment_frame(f, rng, cfg, f"{f.name}#aug{a}"))
+    # Its own generator: the augmented views stay those of a run without novel views.
+    novel_rng = np.random.default_rng([cfg.seed, 0x40E1])
+    t0 = time.perf_counter()
+    train_views += novel_views([train_views[i] for i in originals], novel_rng, cfg)
+    return train_views, held_views, originals, time.perf_counter() - t0
+
+
+def extract_views(
+    views: list,
+    bank_views: set[int],
+    extractor: Extractor,
+    tree,
+    store_dtype: torch.dtype,
+    progress=None,
+) -> tuple[torch.Tensor, torch.Tensor, dict[int, np.ndarray]]:
+    """The views' features (V, C, h, w) in ``store_dtype`` and tree paths (V, L, h, w), and
+    the fine descriptors at the grid pixels of the views in ``bank_views`` (the frames
+    themselves, whose cells the bank holds), by view index; ``progress``: a tqdm-like bar
+    advanced once per view."""
+    from srcloc.data.labels import label_frames
+
+    if not views:
+        return torch.zeros(0), torch.zeros(0, dtype=torch.int64), {}
+    feats, fine = [], {}
+    for i, v in enumerate(views):
+        grid, fine_map = extractor.extract_levels(v.image)
+        feats.append(grid.to(store_dtype))
+        if i in bank_views and fine_map is not None:
+            fine[i] = fine_rows_at_grid(fine_map, extractor.fine_stride_px)
+        if progress is not None:
+            progress.update(1)
+    paths = torch.from_numpy(np.asarray(label_frames(views, tree), dtype=np.int64))
+    return torch.stack(feats), paths, fine
 
 
 def prepare_scene(
@@ -58,7 +114,7 @@ def prepare_scene(
     """
     from srcloc.data.frame import check_frames
     from srcloc.data.fusion import fuse
-    from srcloc.data.labels import grid_world_points, label_frames
+    from srcloc.data.labels import grid_world_points
     from srcloc.partition import PartitionTree
 
     cfg.validate(len(frames))
@@ -87,44 +143,18 @@ def prepare_scene(
 
     if extractor is None:
         extractor = get_extractor(cfg.extractor, cfg.extractor_weights)
-    held = set(holdout_indices(len(frames), cfg.holdout_frames))
-    rng = np.random.default_rng(cfg.seed)
-    train_views, held_views, originals = [], [], []
-    for i, f in enumerate(frames):
-        if i in held:
-            held_views.append(f)
-            continue
-        originals.append(len(train_views))
-        train_views.append(f)
-        for a in range(cfg.aug_views):
-            train_views.append(augment_frame(f, rng, cfg, f"{f.name}#aug{a}"))
-    # Its own generator: the augmented views stay those of a run without novel views.
-    novel_rng = np.random.default_rng([cfg.seed, 0x40E1])
-    t0 = time.perf_counter()
-    train_views += novel_views([train_views[i] for i in originals], novel_rng, cfg)
-    timings["novel_views_s"] = time.perf_counter() - t0
+    train_views, held_views, originals, timings["novel_views_s"] = training_views(
+        frames, cfg, holdout_indices(len(frames), cfg.holdout_frames)
+    )
 
     t0 = time.perf_counter()
     store_dtype = torch.bfloat16 if cfg.use_bf16 else torch.float32
-
-    def extract_all(views: list, bank_views: set[int]):
-        """The views' features and paths, and the fine descriptors at the grid pixels of
-        the views in ``bank_views`` (the frames themselves, whose cells the bank holds)."""
-        if not views:
-            return torch.zeros(0), torch.zeros(0, dtype=torch.int64), {}
-        feats, fine = [], {}
-        for i, v in enumerate(views):
-            grid, fine_map = extractor.extract_levels(v.image)
-            feats.append(grid.to(store_dtype))
-            if i in bank_views and fine_map is not None:
-                fine[i] = fine_rows_at_grid(fine_map, extractor.fine_stride_px)
-            if progress is not None:
-                progress.update(1)
-        paths = torch.from_numpy(np.asarray(label_frames(views, tree), dtype=np.int64))
-        return torch.stack(feats), paths, fine
-
-    feats, paths, fine = extract_all(train_views, set(originals))
-    hfeats, hpaths, hfine = extract_all(held_views, set(range(len(held_views))))
+    feats, paths, fine = extract_views(
+        train_views, set(originals), extractor, tree, store_dtype, progress
+    )
+    hfeats, hpaths, hfine = extract_views(
+        held_views, set(range(len(held_views))), extractor, tree, store_dtype, progress
+    )
     timings["features_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     has_fine = extractor.fine_stride_px > 0
@@ -156,4 +186,4 @@ def prepare_scene(
     )
 
 
-__all__ = ["ScenePool", "holdout_indices", "prepare_scene"]
+__all__ = ["ScenePool", "extract_views", "holdout_indices", "prepare_scene", "training_views"]
