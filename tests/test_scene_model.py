@@ -105,7 +105,7 @@ def test_the_file_stores_half_precision_weights_and_8_bit_descriptors(tmp_path):
     d = model.to_dict()
     assert all(v.dtype in (torch.float16, torch.int64) for v in d["classifier_state"].values())
     assert d["bank"]["codes"].dtype == torch.int8
-    assert "leaf_candidates" not in d  # read back from the tree
+    assert d["leaf_candidates"] is None  # read back from the tree (an update's are stored)
     # The model in memory already holds what the file holds.
     for k, v in model.classifier_state.items():
         assert torch.equal(v, d["classifier_state"][k].to(v.dtype)), k

@@ -31,6 +31,8 @@ __all__ = [
 _LAZY = {
     "MapConfig": "srcloc.mapping",
     "map_scene": "srcloc.mapping",
+    "UpdateConfig": "srcloc.mapping",
+    "update_scene": "srcloc.mapping",
     "SceneModel": "srcloc.scene_model",
     "evaluate": "srcloc.evaluation",
     "Localization": "srcloc.localize",

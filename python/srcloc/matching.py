@@ -73,7 +73,11 @@ class DescriptorBank:
     lie in leaf ``l``. Row ``i``'s unit descriptor is ``basis_CK @ codes_MK[i]`` normalised
     (:meth:`from_descriptors`). ``fine_codes_MC``: each row's direction on the extractor's
     fine map of ``fine_stride_px`` (int8, :func:`quantize_rows`), for the feature-metric
-    refinement; None in models mapped before it or with an extractor without one."""
+    refinement; None in models mapped before it or with an extractor without one.
+    ``cells_M``: where each row was seen, the flat index ``view · h · w + i · w + j`` of its
+    cell (i, j) on the ``grid_hw`` = (h, w) grid of the bank's ``view``-th view (int32), so
+    that an update can rehearse the mapping views (:meth:`view_maps`); None in models mapped
+    before issue #33."""
 
     codes_MK: torch.Tensor  # int8
     basis_CK: torch.Tensor  # float32, orthonormal columns
@@ -81,6 +85,8 @@ class DescriptorBank:
     leaf_starts: np.ndarray  # (n_leaves + 1,) int64
     fine_codes_MC: torch.Tensor | None = None  # int8
     fine_stride_px: int = 0
+    cells_M: np.ndarray | None = None  # int32
+    grid_hw: tuple[int, int] = (0, 0)
 
     @classmethod
     def from_descriptors(
@@ -90,6 +96,35 @@ class DescriptorBank:
         descriptors = F.normalize(torch.as_tensor(descriptors_MC).float(), dim=1)
         basis = principal_basis(descriptors, BANK_DIMENSIONS)
         return cls(quantize_rows(descriptors @ basis), basis, points_M3, leaf_starts)
+
+    @staticmethod
+    def _cells_of(
+        feats: Sequence[torch.Tensor],
+        points: Sequence[np.ndarray],
+        fine: Sequence[np.ndarray] | None,
+        first_view: int,
+    ) -> tuple[torch.Tensor, np.ndarray, np.ndarray | None, np.ndarray]:
+        """The cells with depth of views given as ``(C, h, w)`` descriptor maps and their
+        ``(h, w, 3)`` grid world points: descriptors (M, C) float32, points (M, 3), fine rows
+        (M, c) or None, flat cell indices (M,) of views numbered from ``first_view``."""
+        descs, pts, fines, cells = [], [], [], []
+        for i, (f, p) in enumerate(zip(feats, points, strict=True)):
+            if tuple(f.shape[1:]) != tuple(p.shape[:2]):
+                raise InputError(f"feats {tuple(f.shape)} and points {p.shape} grids differ")
+            p = p.reshape(-1, 3)
+            ok = np.isfinite(p).all(axis=1)
+            descs.append(f.reshape(f.shape[0], -1).T[torch.from_numpy(ok)].float())
+            pts.append(p[ok])
+            cells.append((first_view + i) * len(p) + np.flatnonzero(ok))
+            if fine is not None:
+                fines.append(fine[i].reshape(-1, fine[i].shape[-1])[ok])
+        channels = feats[0].shape[0] if len(feats) else 0
+        return (
+            torch.cat(descs) if descs else torch.zeros(0, channels),
+            np.concatenate(pts) if pts else np.zeros((0, 3)),
+            np.concatenate(fines) if fines else None,
+            np.concatenate(cells).astype(np.int32) if cells else np.zeros(0, np.int32),
+        )
 
     @classmethod
     def build(
@@ -104,19 +139,7 @@ class DescriptorBank:
         """Bank of the cells with depth of views given as ``(C, h, w)`` descriptor maps and
         their ``(h, w, 3)`` grid world points (NaN = no depth); ``fine``: each view's
         ``(h, w, c)`` fine descriptors at its grid pixels (:func:`fine_rows_at_grid`)."""
-        descs, pts, fines = [], [], []
-        for i, (f, p) in enumerate(zip(feats, points, strict=True)):
-            if tuple(f.shape[1:]) != tuple(p.shape[:2]):
-                raise InputError(f"feats {tuple(f.shape)} and points {p.shape} grids differ")
-            p = p.reshape(-1, 3)
-            ok = np.isfinite(p).all(axis=1)
-            descs.append(f.reshape(f.shape[0], -1).T[torch.from_numpy(ok)].float())
-            pts.append(p[ok])
-            if fine is not None:
-                fines.append(fine[i].reshape(-1, fine[i].shape[-1])[ok])
-        points_M3 = np.concatenate(pts) if pts else np.zeros((0, 3))
-        channels = feats[0].shape[0] if len(feats) else 0
-        descriptors = torch.cat(descs) if descs else torch.zeros(0, channels)
+        descriptors, points_M3, fine_Mc, cells = cls._cells_of(feats, points, fine, 0)
         leaf = np.asarray(tree.leaf_of(points_M3), dtype=np.int64) if len(points_M3) else []
         order = np.argsort(leaf, kind="stable")
         bank = cls.from_descriptors(
@@ -124,10 +147,82 @@ class DescriptorBank:
             points_M3[order].astype(np.float32),
             np.searchsorted(np.asarray(leaf)[order], np.arange(n_leaves + 1)),
         )
-        if fines:
-            bank.fine_codes_MC = quantize_rows(np.concatenate(fines)[order])
+        if fine_Mc is not None:
+            bank.fine_codes_MC = quantize_rows(fine_Mc[order])
             bank.fine_stride_px = int(fine_stride_px)
+        if len(feats):
+            bank.cells_M, bank.grid_hw = cells[order], tuple(int(n) for n in feats[0].shape[1:])
         return bank
+
+    @property
+    def n_views(self) -> int:
+        """How many views the bank's rows come from (0 without ``cells_M``)."""
+        if self.cells_M is None or len(self.cells_M) == 0:
+            return 0
+        return int(self.cells_M.max()) // (self.grid_hw[0] * self.grid_hw[1]) + 1
+
+    def extended(
+        self,
+        feats: Sequence[torch.Tensor],
+        points: Sequence[np.ndarray],
+        tree,
+        fine: Sequence[np.ndarray] | None = None,
+        relabel: bool = False,
+    ) -> DescriptorBank:
+        """This bank with the cells of more views (as :meth:`build` takes them, on the same
+        grid) added after its own, coded in this bank's basis, all rows sorted by their
+        ``tree`` leaf (a row's place within its leaf: old rows first, as they were).
+        ``relabel``: ``tree`` is another tree than the bank's, so its own rows are sorted
+        anew by their leaves in it."""
+        if self.cells_M is None:
+            raise InputError("bank: it holds no cell positions (mapped before issue #33)")
+        if len(feats) and tuple(feats[0].shape[1:]) != tuple(self.grid_hw):
+            grid = tuple(feats[0].shape[1:])
+            raise InputError(f"feats: grid {grid} is not the bank's {tuple(self.grid_hw)}")
+        if (fine is None) != (self.fine_codes_MC is None):
+            raise InputError("fine: give fine rows exactly when the bank has them")
+        descriptors, points_M3, fine_Mc, cells = self._cells_of(feats, points, fine, self.n_views)
+        if relabel:
+            n_leaves = int(tree.n_leaves)
+            old_leaf = np.asarray(tree.leaf_of(self.points_M3.astype(np.float64)), np.int64)
+        else:
+            n_leaves = len(self.leaf_starts) - 1
+            old_leaf = np.repeat(np.arange(n_leaves), np.diff(self.leaf_starts))
+        new_leaf = np.asarray(tree.leaf_of(points_M3), np.int64) if len(points_M3) else []
+        leaf = np.concatenate([old_leaf, np.asarray(new_leaf, np.int64)])
+        order = np.argsort(leaf, kind="stable")
+        new_codes = quantize_rows(F.normalize(descriptors, dim=1) @ self.basis_CK.float())
+        codes = torch.cat([self.codes_MK, new_codes])[torch.from_numpy(order)]
+        all_points = np.concatenate([self.points_M3, points_M3.astype(np.float32)])[order]
+        bank = DescriptorBank(
+            codes.contiguous(),
+            self.basis_CK,
+            all_points,
+            np.searchsorted(leaf[order], np.arange(n_leaves + 1)),
+            cells_M=np.concatenate([self.cells_M, cells])[order].astype(np.int32),
+            grid_hw=self.grid_hw,
+        )
+        if fine_Mc is not None:
+            fine_codes = torch.cat([self.fine_codes_MC, quantize_rows(fine_Mc)])
+            bank.fine_codes_MC = fine_codes[torch.from_numpy(order)].contiguous()
+            bank.fine_stride_px = self.fine_stride_px
+        return bank
+
+    def view_maps(self) -> tuple[torch.Tensor, np.ndarray]:
+        """The bank's views as the classifier saw them, as far as the bank knows them:
+        ``(V, C, h, w)`` float32 maps of the decoded unit rows at their cells, zero at the
+        cells without a row (no depth), and the ``(V, h, w, 3)`` world points of the cells
+        (NaN where no row)."""
+        if self.cells_M is None:
+            raise InputError("bank: it holds no cell positions (mapped before issue #33)")
+        h, w = self.grid_hw
+        n_views, channels = self.n_views, self.basis_CK.shape[0]
+        maps = np.zeros((n_views * h * w, channels), np.float32)
+        maps[self.cells_M] = self._rows_MC
+        points = np.full((n_views * h * w, 3), np.nan)
+        points[self.cells_M] = self.points_M3
+        feats = torch.from_numpy(maps.reshape(n_views, h, w, channels)).permute(0, 3, 1, 2)
+        return feats.contiguous(), points.reshape(n_views, h, w, 3)
 
     def __len__(self) -> int:
         return len(self.points_M3)
@@ -142,6 +237,9 @@ class DescriptorBank:
         if self.fine_codes_MC is not None:
             d["fine_codes"] = self.fine_codes_MC.contiguous()
             d["fine_stride_px"] = int(self.fine_stride_px)
+        if self.cells_M is not None:
+            d["cells"] = torch.from_numpy(np.ascontiguousarray(self.cells_M, np.int32))
+            d["grid_hw"] = [int(n) for n in self.grid_hw]
         return d
 
     @classmethod
@@ -152,7 +250,17 @@ class DescriptorBank:
         if "codes" not in d:
             return cls.from_descriptors(d["descriptors"], points, starts)
         fine = d.get("fine_codes")
-        return cls(d["codes"], d["basis"], points, starts, fine, int(d.get("fine_stride_px", 0)))
+        cells = d["cells"].numpy() if d.get("cells") is not None else None
+        return cls(
+            d["codes"],
+            d["basis"],
+            points,
+            starts,
+            fine,
+            int(d.get("fine_stride_px", 0)),
+            cells,
+            tuple(int(n) for n in d.get("grid_hw", (0, 0))),
+        )
 
     def check(self, n_leaves: int, channels: int, where: str = "descriptor bank") -> None:
         """Raise :class:`ModelFileError` (prefixed with ``where``, e.g. the model file) unless
@@ -188,6 +296,16 @@ class DescriptorBank:
             raise ModelFileError(
                 f"{where}: bank fine codes {tuple(fine.shape)} {fine.dtype} at stride "
                 f"{self.fine_stride_px} px are not int8 rows of its {m} cells"
+            )
+        cells = self.cells_M
+        if cells is not None and (
+            cells.shape != (m,)
+            or min(self.grid_hw) < 1
+            or (m and (cells.min() < 0 or len(np.unique(cells)) != m))
+        ):
+            raise ModelFileError(
+                f"{where}: bank cells {cells.shape} on grid {self.grid_hw} are not distinct "
+                f"cells of its {m} rows"
             )
 
     @cached_property

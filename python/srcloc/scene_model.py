@@ -15,6 +15,11 @@ the bank's descriptors as int8 codes in the scene's 64 principal directions
 centres are not stored twice (they are read back from the tree). A model holds its weights
 at float16 precision in memory too (:func:`stored_precision`), so a mapped model and the
 file it writes localize alike.
+
+Format 4 (issue #33, models that grow: :func:`srcloc.mapping.update_scene`) adds the bank's
+cell positions (``bank["cells"]``, ``bank["grid_hw"]``), from which an update rehearses the
+mapping views, and ``leaf_candidates`` where they are no longer the tree's (an update adds
+candidates to the leaves that its new points reach beyond); format-3 files still load.
 """
 
 from __future__ import annotations
@@ -34,7 +39,7 @@ from srcloc.fileio import atomic_write
 from srcloc.matching import DescriptorBank
 from srcloc.models.classifier import ClassifierConfig, HierarchicalClassifier
 
-FORMAT_VERSION = 3
+FORMAT_VERSION = 4
 MAGIC = "srcloc-scene-model"
 
 
@@ -131,7 +136,18 @@ class SceneModel:
             "training_log": {k: list(v) for k, v in self.training_log.items()},
             "info": dict(self.info),
             "bank": None if self.bank is None else self.bank.to_dict(),
+            "leaf_candidates": self._grown_candidates(),
         }
+
+    def _grown_candidates(self) -> torch.Tensor | None:
+        """The leaf candidates as float32 where they differ from the tree's (an update grew
+        them), else None: the file then reads them from the tree."""
+        tree_candidates = self.tree().leaf_candidates
+        if tree_candidates.shape == self.leaf_candidates.shape and np.array_equal(
+            tree_candidates, self.leaf_candidates, equal_nan=True
+        ):
+            return None
+        return torch.from_numpy(np.ascontiguousarray(self.leaf_candidates, np.float32))
 
     def save(self, path: str | os.PathLike) -> None:
         """Write the model to ``path`` atomically (temp file beside it, then rename)."""
@@ -189,6 +205,8 @@ class SceneModel:
                 except ModelFileError as exc:
                     raise ModelFileError(f"{where}: partition tree: {exc}") from exc
                 candidates, centres = tree.leaf_candidates, tree.leaf_centers
+                if version >= 4 and d.get("leaf_candidates") is not None:
+                    candidates = d["leaf_candidates"].numpy()
             else:
                 candidates, centres = d["leaf_candidates"].numpy(), d["leaf_centers"].numpy()
             model = cls(

@@ -11,7 +11,8 @@ One job a module:
   :func:`train_classifier` (Adam, weight average, early stop on held-out frames);
 - :mod:`~srcloc.mapping.reptile`: :func:`reptile`, a meta-learned initialisation over scenes;
 - :mod:`~srcloc.mapping.init_file`: reading and writing such initialisations;
-- :mod:`~srcloc.mapping.pipeline`: :func:`map_scene`, all of the above end to end.
+- :mod:`~srcloc.mapping.pipeline`: :func:`map_scene`, all of the above end to end;
+- :mod:`~srcloc.mapping.update`: :func:`update_scene`, more frames added to a mapped scene.
 """
 
 from srcloc.mapping.augment import augment_frame
@@ -21,12 +22,14 @@ from srcloc.mapping.pipeline import map_scene
 from srcloc.mapping.prepare import ScenePool, holdout_indices, prepare_scene
 from srcloc.mapping.reptile import reptile
 from srcloc.mapping.train import evaluate_pool, sample_batch, train_classifier, training_step
+from srcloc.mapping.update import UpdateConfig, update_scene
 
 __all__ = [
     "INIT_FORMAT_VERSION",
     "INIT_MAGIC",
     "MapConfig",
     "ScenePool",
+    "UpdateConfig",
     "augment_frame",
     "evaluate_pool",
     "holdout_indices",
@@ -38,4 +41,5 @@ __all__ = [
     "save_init",
     "train_classifier",
     "training_step",
+    "update_scene",
 ]

@@ -26,13 +26,17 @@ from srcloc.models.classifier import (
 def sample_batch(
     pool: ScenePool, rng: np.random.Generator, batch: int, crop: tuple[int, int]
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """``batch`` random ``crop`` (rows, cols) windows of random training views: float32
-    features (B, C, h, w), channels-last, and int64 paths (B, L, h, w)."""
+    """``batch`` random ``crop`` (rows, cols) windows of random training views (uniform, or
+    by ``pool.view_weights``): float32 features (B, C, h, w), channels-last, and int64 paths
+    (B, L, h, w)."""
     n_views, _, h, w = pool.feats_VCHW.shape
     ch, cw = min(crop[0], h), min(crop[1], w)
     xs, ys = [], []
     for _ in range(batch):
-        v = int(rng.integers(n_views))
+        if pool.view_weights is None:
+            v = int(rng.integers(n_views))
+        else:
+            v = int(rng.choice(n_views, p=pool.view_weights))
         r, c = int(rng.integers(h - ch + 1)), int(rng.integers(w - cw + 1))
         xs.append(pool.feats_VCHW[v, :, r : r + ch, c : c + cw])
         ys.append(pool.paths_VLHW[v, :, r : r + ch, c : c + cw])
