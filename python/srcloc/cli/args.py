@@ -38,6 +38,20 @@ def _map_args(p: argparse.ArgumentParser) -> None:
     _common_args(p)
 
 
+def _update_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("model", help="scene model file (.srcloc) to add frames to")
+    p.add_argument("dataset", help="dataset spec of the frames to add: frames:DIR, ace:DIR, ...")
+    p.add_argument("-o", "--output", required=True, help="updated scene model file to write")
+    p.add_argument(
+        "--shots", type=int, help="add this many frames spread over the spec (default: all)"
+    )
+    p.add_argument(
+        "--steps", type=int, help="classifier fine-tuning steps (default: UpdateConfig's)"
+    )
+    p.add_argument("--force", action="store_true", help="add frames that look like another scene's")
+    _common_args(p)
+
+
 def _localize_args(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "paths",
@@ -185,6 +199,7 @@ def _eval_many_args(p: argparse.ArgumentParser) -> None:
 
 SUBCOMMANDS: dict[str, tuple[str, Builder]] = {
     "map": ("build a scene model from a few posed RGB-D frames", _map_args),
+    "update": ("add posed RGB-D frames to a mapped scene (a map that grows)", _update_args),
     "localize": ("estimate the pose of query images in a mapped scene", _localize_args),
     "eval": ("localize a dataset's query frames and report errors and recalls", _eval_args),
     "pretrain": ("meta-learn a classifier initialisation over several scenes", _pretrain_args),

@@ -56,6 +56,38 @@ def _cmd_map(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_update(args: argparse.Namespace) -> int:
+    from srcloc.data import few_shot
+    from srcloc.mapping import UpdateConfig, update_scene
+    from srcloc.scene_model import SceneModel
+    from srcloc.specs import open_dataset
+
+    _threads(args)
+    model = SceneModel.load(args.model)
+    frames = open_dataset(args.dataset).train
+    if args.shots is not None:
+        frames = few_shot(frames, args.shots)
+    overrides = {"steps": args.steps} if args.steps is not None else {}
+    config = UpdateConfig(
+        seed=args.seed, num_threads=args.threads, progress=not args.json, **overrides
+    )
+    updated = update_scene(model, frames, config, force=args.force)
+    updated.save(args.output)
+    record = updated.info["updates"][-1]
+    info = {
+        "model": args.output,
+        "frames_added": len(frames),
+        "frames": updated.info["n_frames"],
+        "bytes": Path(args.output).stat().st_size,
+        "seen_share": max(record["seen_shares"]),
+        "outside_share": record["outside_share"],
+        "grown_leaves": record["grown_leaves"],
+        "seconds": record["timings"]["total_s"],
+    }
+    emit(args, info, "\n".join(f"{k:24}{v}" for k, v in info.items()))
+    return 0
+
+
 def _read_image(path: str) -> np.ndarray:
     from PIL import Image, UnidentifiedImageError
 
@@ -306,6 +338,7 @@ def _cmd_extractor_study(args: argparse.Namespace) -> int:
 def _commands() -> dict[str, Callable[[argparse.Namespace], int]]:
     return {
         "map": _cmd_map,
+        "update": _cmd_update,
         "localize": _cmd_localize,
         "eval": _cmd_eval,
         "pretrain": _cmd_pretrain,
