@@ -31,6 +31,7 @@ from srcloc.data import synthetic
 from srcloc.data.frame import Frame
 from srcloc.data.synthetic import DEFAULT_K
 from srcloc.errors import InputError
+from srcloc.export import export_model, read_export
 from srcloc.mapping import map_scene, update_scene
 from srcloc.scene_model import FORMAT_VERSION, SceneModel
 
@@ -105,7 +106,7 @@ def test_an_updated_model_file_loads_and_localizes_alike(grown, tmp_path):
         update_scene(v3, near_new[:1], UPDATE_CONFIG)
 
 
-def test_frames_inside_the_tree_keep_it_and_grow_its_bank(grown):
+def test_frames_inside_the_tree_keep_it_and_grow_its_bank(grown, tmp_path):
     old, _, _, _, _ = grown
     inside = between([2, 8])  # between old mapping views
     updated = update_scene(old, inside, dataclasses.replace(UPDATE_CONFIG, steps=5))
@@ -121,6 +122,11 @@ def test_frames_inside_the_tree_keep_it_and_grow_its_bank(grown):
     assert np.all(counts >= old_counts) and record["grown_leaves"] == np.sum(counts > old_counts)
     # Grown or not, the candidates localize (the query core takes any width up to 64).
     assert recall(errors_cm_deg(updated, between([5]))) == 1.0
+    # The native export carries them (tests/test_native.py reads exports in Rust).
+    export_model(updated, tmp_path / "grown.srcnative")
+    arrays = read_export(tmp_path / "grown.srcnative").arrays
+    np.testing.assert_array_equal(arrays["leaf_candidates"], updated.leaf_candidates)
+    np.testing.assert_array_equal(arrays["bank_codes"], updated.bank.codes_MK.numpy())
 
 
 def test_an_update_is_deterministic_for_a_seed(grown):
