@@ -5,10 +5,12 @@
 //!
 //! `localize_images EXPORT --intrinsics K.txt [--threads N] [--warmup N]
 //! [--projected never|rescue|always] [--min-confidence X] [--no-featuremetric] [--stdin]
-//! [--network-outputs] INPUT...` (each INPUT an image, or with `--network-outputs` the prefix of the networks'
-//! raw outputs, see `localize_one`, so that a test can feed Python's and this path the
-//! same arrays; `K.txt`:
-//! the 9 values of K, row-major, whitespace-separated; `--warmup` localizes the first image
+//! [--network-outputs] [--prior POSE.txt] INPUT...` (each INPUT an image, or with
+//! `--network-outputs` the prefix of the networks' raw outputs, see `localize_one`, so that
+//! a test can feed Python's and this path the same arrays; `K.txt`:
+//! the 9 values of K, row-major, whitespace-separated; `--prior`: 16 values, a 4 × 4
+//! camera-to-world pose, row-major, from which every input is tracked
+//! (`Localizer::track_with`) instead of localized; `--warmup` localizes the first image
 //! N times first, unreported; `--projected` sets `LocalizeOptions::match_projected` and
 //! `--min-confidence` its `min_confidence`, both else their defaults; `--no-featuremetric`
 //! turns its `featuremetric` off; `--stdin`: then one
@@ -22,7 +24,7 @@ use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
-use nalgebra::{Matrix3, Matrix4};
+use nalgebra::{Isometry3, Matrix3, Matrix4, Rotation3, Translation3, UnitQuaternion};
 use serde_json::{Value, json};
 use srcloc_native::{
     GRID_STRIDE, Localization, LocalizeOptions, Localizer, NativeError, NetworkOutputs,
@@ -76,7 +78,8 @@ fn print_defaults() {
 
 const USAGE: &str = "usage: localize_images EXPORT --intrinsics K.txt [--threads N] [--warmup N] \
                      [--projected never|rescue|always] [--min-confidence X] \
-                     [--no-featuremetric] [--stdin] [--network-outputs] INPUT...";
+                     [--no-featuremetric] [--stdin] [--network-outputs] [--prior POSE.txt] \
+                     INPUT...";
 
 /// The command line: the export, K, the options and the inputs.
 struct Args {
@@ -86,6 +89,7 @@ struct Args {
     warmup: usize,
     from_stdin: bool,
     network_outputs: bool,
+    prior_cam_to_world: Option<Isometry3<f64>>,
     options: LocalizeOptions,
     inputs: Vec<PathBuf>,
 }
@@ -108,7 +112,8 @@ fn parse_projected(value: &str) -> Result<ProjectedMatch, String> {
     }
 }
 
-fn read_intrinsics(path: &Path) -> Result<Matrix3<f64>, String> {
+/// The `n` whitespace-separated numbers of the text file `path`.
+fn read_values(path: &Path, n: usize, what: &str) -> Result<Vec<f64>, String> {
     let text = std::fs::read_to_string(path).map_err(|e| format!("{}: {e}", path.display()))?;
     let values: Vec<f64> = text
         .split_whitespace()
@@ -117,15 +122,35 @@ fn read_intrinsics(path: &Path) -> Result<Matrix3<f64>, String> {
                 .map_err(|e| format!("{}: {e}", path.display()))
         })
         .collect::<Result<_, _>>()?;
-    if values.len() != 9 {
-        return Err(format!("{}: expected the 9 values of K", path.display()));
+    if values.len() != n {
+        return Err(format!(
+            "{}: expected the {n} values of {what}",
+            path.display()
+        ));
     }
-    Ok(Matrix3::from_row_slice(&values))
+    Ok(values)
+}
+
+fn read_intrinsics(path: &Path) -> Result<Matrix3<f64>, String> {
+    Ok(Matrix3::from_row_slice(&read_values(path, 9, "K")?))
+}
+
+/// A camera-to-world pose file, its rotation block taken as a rotation as it is (as
+/// `srcloc._core` takes one after its checks, so that both read a pose file alike; the test
+/// writes poses srcloc itself estimated).
+fn read_pose(path: &Path) -> Result<Isometry3<f64>, String> {
+    let m = Matrix4::from_row_slice(&read_values(path, 16, "a 4 x 4 pose")?);
+    let r = Rotation3::from_matrix_unchecked(m.fixed_view::<3, 3>(0, 0).into_owned());
+    Ok(Isometry3::from_parts(
+        Translation3::new(m[(0, 3)], m[(1, 3)], m[(2, 3)]),
+        UnitQuaternion::from_rotation_matrix(&r),
+    ))
 }
 
 fn parse_args(args: &[String]) -> Result<Args, String> {
     let (mut export, mut k_path, mut inputs) = (None, None, Vec::new());
     let (mut threads, mut warmup, mut from_stdin, mut network_outputs) = (None, 0, false, false);
+    let mut prior_cam_to_world = None;
     let mut options = LocalizeOptions::default();
     let mut it = args.iter();
     while let Some(arg) = it.next() {
@@ -136,6 +161,7 @@ fn parse_args(args: &[String]) -> Result<Args, String> {
             "--warmup" => warmup = parse_number(arg, value()?)?,
             "--stdin" => from_stdin = true,
             "--network-outputs" => network_outputs = true,
+            "--prior" => prior_cam_to_world = Some(read_pose(Path::new(value()?))?),
             "--projected" => options.match_projected = parse_projected(value()?)?,
             "--min-confidence" => options.min_confidence = parse_number(arg, value()?)?,
             "--no-featuremetric" => options.featuremetric = false,
@@ -154,6 +180,7 @@ fn parse_args(args: &[String]) -> Result<Args, String> {
         warmup,
         from_stdin,
         network_outputs,
+        prior_cam_to_world,
         options,
         inputs,
     })
@@ -199,20 +226,22 @@ fn localize_one(
             prob: &prob,
             fine: None,
         };
-        return localizer
-            .localize_outputs(&outputs, &args.k, &args.options)
-            .map_err(at);
+        return match &args.prior_cam_to_world {
+            Some(prior) => localizer.track_outputs(&outputs, &args.k, prior, &args.options),
+            None => localizer.localize_outputs(&outputs, &args.k, &args.options),
+        }
+        .map_err(at);
     }
     let (data, h, w) = read_ppm(path)?;
     let image = RgbImage::new(&data, h, w).map_err(at)?;
+    let once = || match &args.prior_cam_to_world {
+        Some(prior) => localizer.track_with(&image, &args.k, prior, &args.options),
+        None => localizer.localize_with(&image, &args.k, &args.options),
+    };
     for _ in 0..warmup {
-        localizer
-            .localize_with(&image, &args.k, &args.options)
-            .map_err(at)?;
+        once().map_err(at)?;
     }
-    localizer
-        .localize_with(&image, &args.k, &args.options)
-        .map_err(at)
+    once().map_err(at)
 }
 
 fn json_line(path: &Path, found: &Localization) -> Value {

@@ -3,7 +3,7 @@
 //! `srcloc.localize.Localizer.localize` does with `LocalizeConfig(bf16=False)`.
 //!
 //! ```no_run
-//! use nalgebra::Matrix3;
+//! use nalgebra::{Isometry3, Matrix3};
 //! use srcloc_native::{Localizer, RgbImage};
 //!
 //! let localizer = Localizer::open("scene.srcnative".as_ref())?;
@@ -36,7 +36,7 @@ use std::path::{Path, PathBuf};
 use std::sync::{Mutex, OnceLock};
 use std::time::Instant;
 
-use nalgebra::Matrix3;
+use nalgebra::{Isometry3, Matrix3};
 use ort::session::Session;
 use ort::session::builder::GraphOptimizationLevel;
 use ort::value::Tensor;
@@ -216,6 +216,33 @@ impl Localizer {
         k_33: &Matrix3<f64>,
         options: &LocalizeOptions,
     ) -> Result<Localization, NativeError> {
+        self.query(image, k_33, None, options)
+    }
+
+    /// The pose of one frame of a video from `prior_cam_to_world` (camera → world: the
+    /// previous frame's pose, a motion model's prediction, odometry), `query_core::track`:
+    /// the extractor, then the projected match from the prior in place of the classifier and
+    /// the RANSAC. A rejected pose (`cam_to_world` `None`) is the caller's cue to
+    /// [`Self::localize_with`] the frame instead; Python's `Localizer.track` predicts the
+    /// prior at constant velocity and does so.
+    pub fn track_with(
+        &self,
+        image: &RgbImage,
+        k_33: &Matrix3<f64>,
+        prior_cam_to_world: &Isometry3<f64>,
+        options: &LocalizeOptions,
+    ) -> Result<Localization, NativeError> {
+        self.query(image, k_33, Some(prior_cam_to_world), options)
+    }
+
+    /// [`Self::localize_with`], or with a prior [`Self::track_with`].
+    fn query(
+        &self,
+        image: &RgbImage,
+        k_33: &Matrix3<f64>,
+        prior_cam_to_world: Option<&Isometry3<f64>>,
+        options: &LocalizeOptions,
+    ) -> Result<Localization, NativeError> {
         // Before the networks, so that a bad option costs no inference.
         query_core::check_request(k_33, options)?;
         let t0 = Instant::now();
@@ -228,8 +255,14 @@ impl Localizer {
         let grid_chw = [self.export.channels, h / GRID_STRIDE, w / GRID_STRIDE];
         let (features, fine) = self.run_extractor(pixels_hw3, [h, w], grid_chw)?;
         let t1 = Instant::now();
-        let (leaf, prob) = self.run_classifier(&features, grid_chw)?;
-        let t2 = Instant::now();
+        // Tracking runs no classifier: its time is 0, not the instant between two clocks.
+        let (leaf, prob, t2) = match prior_cam_to_world {
+            Some(_) => (Vec::new(), Vec::new(), t1),
+            None => {
+                let (leaf, prob) = self.run_classifier(&features, grid_chw)?;
+                (leaf, prob, Instant::now())
+            }
+        };
         let outputs = NetworkOutputs {
             features_chw: &features,
             grid_chw,
@@ -241,7 +274,10 @@ impl Localizer {
                 stride_px: self.export.fine_stride_px,
             }),
         };
-        let mut found = self.localize_outputs(&outputs, &k, options)?;
+        let mut found = match prior_cam_to_world {
+            Some(prior) => self.track_outputs(&outputs, &k, prior, options)?,
+            None => self.localize_outputs(&outputs, &k, options)?,
+        };
         let ms = |a: Instant, b: Instant| 1e3 * (b - a).as_secs_f64();
         found.timings.extractor_ms = ms(t0, t1);
         found.timings.classifier_ms = ms(t1, t2);
@@ -262,6 +298,24 @@ impl Localizer {
             &self.export.scene,
             outputs,
             k_33,
+            options,
+        )?)
+    }
+
+    /// What [`Self::track_with`] does after the extractor, on outputs computed elsewhere
+    /// (`leaf` and `prob` unread, may be empty).
+    pub fn track_outputs(
+        &self,
+        outputs: &NetworkOutputs<'_>,
+        k_33: &Matrix3<f64>,
+        prior_cam_to_world: &Isometry3<f64>,
+        options: &LocalizeOptions,
+    ) -> Result<Localization, NativeError> {
+        Ok(query_core::track(
+            &self.export.scene,
+            outputs,
+            k_33,
+            prior_cam_to_world,
             options,
         )?)
     }
