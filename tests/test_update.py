@@ -150,7 +150,7 @@ def test_frames_of_another_scene_are_refused_unless_forced(grown):
     assert forced.info["n_frames"] == 17
 
 
-def test_bad_frames_are_one_lineerrors_cm_deg(grown):
+def test_bad_frames_are_one_line_errors(grown):
     old, _, new, _, _ = grown
     no_depth = Frame(new[0].image, None, new[0].K, new[0].cam_to_world, name="nodepth")
     with pytest.raises(InputError, match=r"frames\[0\] \('nodepth'\): updating needs depth"):
