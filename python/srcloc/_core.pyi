@@ -57,6 +57,8 @@ class PartitionTree:
 
 # --- pnp (crates/srcloc_py/src/pnp.rs); wrapped by srcloc.pnp ---
 
+MAX_CANDIDATES: int  # candidates per pixel the RANSAC takes (ransac_core::MAX_CANDIDATES)
+
 def ransac_defaults() -> dict[str, object]:
     """``ransac_core::RansacOptions::default()`` under srcloc.pnp.ransac's keyword names."""
 

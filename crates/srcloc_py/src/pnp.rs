@@ -204,6 +204,7 @@ fn pnp_synthetic_problem<'py>(
 }
 
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add("MAX_CANDIDATES", MAX_CANDIDATES)?;
     m.add_function(wrap_pyfunction!(ransac_defaults, m)?)?;
     m.add_function(wrap_pyfunction!(pnp_estimate, m)?)?;
     m.add_function(wrap_pyfunction!(pnp_synthetic_problem, m)?)

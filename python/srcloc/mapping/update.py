@@ -26,15 +26,13 @@ from dataclasses import asdict, dataclass
 import numpy as np
 import torch
 
+from srcloc import _core
 from srcloc.errors import InputError
 from srcloc.mapping.config import MapConfig
 from srcloc.mapping.prepare import ScenePool, extract_views, training_views
 from srcloc.mapping.train import train_classifier
 from srcloc.models.extractors import GRID_STRIDE, Extractor
 from srcloc.threads import torch_threads
-
-# At most this many candidates per leaf: ransac_core's MAX_CANDIDATES.
-_MAX_CANDIDATES = 64
 
 
 @dataclass
@@ -112,7 +110,7 @@ def grow_candidates(
     added: dict[int, np.ndarray] = {}
     for leaf in np.unique(leaf_P[outside_P]):
         pts = points_P3[outside_P & (leaf_P == leaf)]
-        room = min(max_new, _MAX_CANDIDATES - int(counts[leaf]))
+        room = min(max_new, _core.MAX_CANDIDATES - int(counts[leaf]))
         k = min(room, math.ceil(len(pts) / points_per_candidate))
         if k < 1:
             continue
