@@ -5,9 +5,12 @@
  *
  * For each NAME, QUERY_DIR holds NAME.ppm (binary 8-bit RGB), NAME.K.txt (K's 9 values,
  * row-major) and NAME.cam_to_world.txt (the true camera-to-world pose, 16 values,
- * row-major), as srcloc.export.write_query_files writes them. Exit status 0 when every
- * query is found within 2 cm / 1 degree of its ground truth and opening a folder that is
- * not an export returns SRCLOC_ERR_BAD_FILE with a one-line message. */
+ * row-major), as srcloc.export.write_query_files writes them. Each query after the first is
+ * also tracked (srcloc_localizer_track) from the pose found for the one before it, as a
+ * video's frame would be. Exit status 0 when every query is found, localized and tracked,
+ * within 2 cm / 1 degree of its ground truth, the tracked ones without the classifier, and
+ * opening a folder that is not an export returns SRCLOC_ERR_BAD_FILE with a one-line
+ * message. */
 #include <math.h>
 #include <stdint.h>
 #include <stdio.h>
@@ -91,6 +94,8 @@ int main(int argc, char **argv) {
     options.num_threads = 2;
 
     char path[4096];
+    double previous[16];
+    int have_previous = 0;
     for (int q = 3; q < argc; q++) {
         const char *name = argv[q];
         double k_33[9], truth[16];
@@ -105,16 +110,40 @@ int main(int argc, char **argv) {
             failures++;
             continue;
         }
-        SrclocLocalization found;
+        SrclocLocalization found, tracked;
         status = srcloc_localizer_localize(localizer, pixels, height * width * 3, height, width,
                                            k_33, &options, &found);
+        SrclocStatus track_status = SRCLOC_OK;
+        if (status == SRCLOC_OK && have_previous)
+            track_status = srcloc_localizer_track(localizer, pixels, height * width * 3, height,
+                                                  width, k_33, previous, &options, &tracked);
         free(pixels);
-        if (status != SRCLOC_OK) {
-            fprintf(stderr, "%s: %s: %s\n", name, srcloc_status_name(status),
+        if (status != SRCLOC_OK || track_status != SRCLOC_OK) {
+            fprintf(stderr, "%s: %s: %s\n", name,
+                    srcloc_status_name(status != SRCLOC_OK ? status : track_status),
                     srcloc_last_error_message());
             failures++;
             continue;
         }
+        if (have_previous) {
+            double tc = 0.0;
+            for (int i = 0; i < 3; i++)
+                tc += pow(tracked.cam_to_world[i * 4 + 3] - truth[i * 4 + 3], 2);
+            tc = sqrt(tc);
+            double tr = rotation_error_deg(tracked.cam_to_world, truth);
+            printf("%s tracked: found=%d %.2f cm %.3f deg from the truth, confidence %.3f; "
+                   "classifier %.0f, total %.0f ms\n",
+                   name, tracked.found, tc * 100.0, tr, tracked.confidence,
+                   tracked.classifier_ms, tracked.total_ms);
+            if (!tracked.found || !(tc < MAX_CENTRE_ERROR_M) || !(tr < MAX_ROTATION_ERROR_DEG) ||
+                tracked.classifier_ms != 0.0) {
+                fprintf(stderr, "FAIL: %s tracked outside %.0f cm / %.0f deg or classified\n",
+                        name, MAX_CENTRE_ERROR_M * 100, MAX_ROTATION_ERROR_DEG);
+                failures++;
+            }
+        }
+        memcpy(previous, found.cam_to_world, sizeof previous);
+        have_previous = found.found;
         double dc = 0.0;
         for (int i = 0; i < 3; i++) dc += pow(found.cam_to_world[i * 4 + 3] - truth[i * 4 + 3], 2);
         dc = sqrt(dc);

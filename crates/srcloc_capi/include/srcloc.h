@@ -8,7 +8,7 @@
 
 // Version of this C ABI (the header's macro; [`srcloc_capi_version`] returns the
 // library's).
-#define SRCLOC_CAPI_VERSION 7
+#define SRCLOC_CAPI_VERSION 8
 
 // Most levels a [`SrclocBuildOptions`] can describe.
 #define SRCLOC_MAX_LEVELS 8
@@ -358,6 +358,26 @@ SrclocStatus srcloc_localizer_localize(const SrclocLocalizer *localizer,
                                        const double *k_33,
                                        const SrclocLocalizeOptions *options,
                                        SrclocLocalization *out);
+
+// The pose of one frame of a video from a prior pose (the previous frame's, odometry's):
+// [`srcloc_localizer_localize`] with the projected match from the prior in place of the
+// classifier and the RANSAC (`query_core::track`, docs/design.md §1 step 8). A rejected
+// pose (`found` 0) is the cue to [`srcloc_localizer_localize`] the frame instead.
+//
+// - `prior_cam_to_world_44`: the prior, camera → world, 16 row-major `double`s, rigid.
+// - The other arguments as [`srcloc_localizer_localize`]'s.
+//
+// # Safety
+// As [`srcloc_localizer_localize`]; `prior_cam_to_world_44` must point to 16 `double`s.
+SrclocStatus srcloc_localizer_track(const SrclocLocalizer *localizer,
+                                    const uint8_t *rgb_hw3,
+                                    size_t rgb_len,
+                                    size_t height,
+                                    size_t width,
+                                    const double *k_33,
+                                    const double *prior_cam_to_world_44,
+                                    const SrclocLocalizeOptions *options,
+                                    SrclocLocalization *out);
 
 // Frees a localizer from [`srcloc_localizer_open`]; null is a no-op.
 //

@@ -12,6 +12,7 @@ use srcloc_native::{
 use crate::ffi::{
     Failure, fill, free_handle, guard, handle_ref, input, new_handle, options_or, output, path_arg,
 };
+use crate::ransac::pose_from_rows;
 use crate::{
     SRCLOC_ERR_BAD_FILE, SRCLOC_ERR_INVALID_INPUT, SRCLOC_ERR_IO, SRCLOC_ERR_RUNTIME, SrclocStatus,
 };
@@ -342,18 +343,83 @@ pub unsafe extern "C" fn srcloc_localizer_localize(
     options: *const SrclocLocalizeOptions,
     out: *mut SrclocLocalization,
 ) -> SrclocStatus {
+    // SAFETY: the caller's contract.
+    unsafe {
+        query(
+            localizer, rgb_hw3, rgb_len, height, width, k_33, None, options, out,
+        )
+    }
+}
+
+/// The pose of one frame of a video from a prior pose (the previous frame's, odometry's):
+/// [`srcloc_localizer_localize`] with the projected match from the prior in place of the
+/// classifier and the RANSAC (`query_core::track`, docs/design.md §1 step 8). A rejected
+/// pose (`found` 0) is the cue to [`srcloc_localizer_localize`] the frame instead.
+///
+/// - `prior_cam_to_world_44`: the prior, camera → world, 16 row-major `double`s, rigid.
+/// - The other arguments as [`srcloc_localizer_localize`]'s.
+///
+/// # Safety
+/// As [`srcloc_localizer_localize`]; `prior_cam_to_world_44` must point to 16 `double`s.
+#[unsafe(no_mangle)]
+#[allow(clippy::too_many_arguments)]
+pub unsafe extern "C" fn srcloc_localizer_track(
+    localizer: *const SrclocLocalizer,
+    rgb_hw3: *const u8,
+    rgb_len: usize,
+    height: usize,
+    width: usize,
+    k_33: *const f64,
+    prior_cam_to_world_44: *const f64,
+    options: *const SrclocLocalizeOptions,
+    out: *mut SrclocLocalization,
+) -> SrclocStatus {
+    // SAFETY: the caller's contract.
+    unsafe {
+        let prior = Some(prior_cam_to_world_44);
+        query(
+            localizer, rgb_hw3, rgb_len, height, width, k_33, prior, options, out,
+        )
+    }
+}
+
+/// [`srcloc_localizer_localize`], or with a prior [`srcloc_localizer_track`].
+///
+/// # Safety
+/// As theirs.
+#[allow(clippy::too_many_arguments)]
+unsafe fn query(
+    localizer: *const SrclocLocalizer,
+    rgb_hw3: *const u8,
+    rgb_len: usize,
+    height: usize,
+    width: usize,
+    k_33: *const f64,
+    prior_cam_to_world_44: Option<*const f64>,
+    options: *const SrclocLocalizeOptions,
+    out: *mut SrclocLocalization,
+) -> SrclocStatus {
     guard(|| {
         // SAFETY (all): the caller's contract.
         let localizer = unsafe { handle_ref(localizer, "localizer") }?;
         let out = unsafe { output(out, 1, "out") }?;
         let pixels = unsafe { input(rgb_hw3, rgb_len, "rgb_hw3") }?;
         let k = unsafe { input(k_33, 9, "K") }?;
+        let prior = match prior_cam_to_world_44 {
+            Some(rows) => {
+                let rows = unsafe { input(rows, 16, "prior_cam_to_world_44") }?;
+                Some(pose_from_rows(rows, "prior_cam_to_world_44")?)
+            }
+            None => None,
+        };
         let default = LocalizeOptions::default().into();
         let options = unsafe { options_or(options, default) }?.to_native()?;
         let image = RgbImage::new(pixels, height, width)?;
-        let found = localizer
-            .0
-            .localize_with(&image, &Matrix3::from_row_slice(k), &options)?;
+        let k = Matrix3::from_row_slice(k);
+        let found = match &prior {
+            Some(prior) => localizer.0.track_with(&image, &k, prior, &options)?,
+            None => localizer.0.localize_with(&image, &k, &options)?,
+        };
         let (e, t) = (found.evidence, found.timings);
         out[0] = SrclocLocalization {
             found: i32::from(found.cam_to_world.is_some()),

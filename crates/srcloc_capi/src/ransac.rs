@@ -265,8 +265,8 @@ pub unsafe extern "C" fn srcloc_ransac(
     unsafe { new_handle(out_estimate, "out_estimate", estimate) }
 }
 
-fn pose_from_rows(m: &[f64]) -> Result<Isometry3<f64>, Failure> {
-    let arg = "cam_from_world_44";
+/// A rigid 4 × 4 pose from its 16 row-major values; `arg` names it in the error.
+pub(crate) fn pose_from_rows(m: &[f64], arg: &str) -> Result<Isometry3<f64>, Failure> {
     let m = Matrix4::from_row_slice(m);
     if m.iter().any(|v| !v.is_finite()) {
         return Err(Failure::invalid(arg, "contains NaN or inf"));
@@ -312,7 +312,8 @@ pub unsafe extern "C" fn srcloc_refine(
         // SAFETY: the caller's contract.
         let (refine_options, num_threads) = unsafe { options_or(options, default) }?.to_core();
         // SAFETY: the caller's contract.
-        let pose = pose_from_rows(unsafe { input(cam_from_world_44, 16, "cam_from_world_44") }?)?;
+        let rows = unsafe { input(cam_from_world_44, 16, "cam_from_world_44") }?;
+        let pose = pose_from_rows(rows, "cam_from_world_44")?;
         // SAFETY: the caller's contract.
         let (corr, k) =
             unsafe { problem(pixels, pixels_len, candidates, candidates_len, q, k_33) }?;
