@@ -85,6 +85,15 @@ def test_bench_mapping_rejects_too_few_frames():
     _one_line_error(run_cli("bench", "mapping", "--frames", "1"), 1, "--frames")
 
 
+@pytest.mark.parametrize(
+    "command",
+    [["map", "synthetic"], ["update", "m.srcloc", "synthetic"], ["pretrain", "synthetic:1"]],
+)
+def test_a_missing_output_folder_is_one_line_before_any_work(command, tmp_path):
+    missing = tmp_path / "no such folder" / "out.srcloc"
+    _one_line_error(run_cli(*command, "-o", str(missing)), 1, "-o", "does not exist")
+
+
 def test_bench_sequence_rejects_too_short_a_video():
     _one_line_error(run_cli("bench", "sequence", "--queries", "3"), 1, "--queries")
 

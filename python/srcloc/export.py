@@ -45,6 +45,7 @@ from typing import Any
 import numpy as np
 
 from srcloc.errors import InputError, ModelFileError
+from srcloc.fileio import writable_parent
 
 # 2: the projected match's calibration, `projected_confidence`. 3: the fine map
 # (`fine_HWC`, `bank_fine`, `fine_stride_px`) of the feature-metric refinement.
@@ -167,7 +168,7 @@ def export_model(model, output: str | os.PathLike) -> dict[str, Any]:
         SPREAD_BLOCKS,
     )
 
-    target = Path(output)
+    target = writable_parent(output, "output")
     if target.exists() and not (target.is_dir() and (target / MANIFEST).is_file()):
         if not (target.is_dir() and not any(target.iterdir())):
             raise InputError(f"output: {target} exists and is not a srcloc export folder")

@@ -16,6 +16,7 @@ from srcloc.cli.args import SUBCOMMANDS
 from srcloc.cli.many import cmd_eval_many, cmd_map_many
 from srcloc.cli.output import EXIT_ERROR, EXIT_INTERRUPTED, emit
 from srcloc.errors import DataError, InputError, SrclocError
+from srcloc.fileio import writable_parent
 
 
 def _threads(args: argparse.Namespace) -> None:
@@ -33,6 +34,7 @@ def _cmd_map(args: argparse.Namespace) -> int:
     from srcloc.specs import open_dataset
 
     _threads(args)
+    writable_parent(args.output, "-o")
     dataset = open_dataset(args.dataset)
     shots = few_shot(dataset.train, args.shots)
     overrides = {"steps": args.steps} if args.steps is not None else {}
@@ -63,6 +65,7 @@ def _cmd_update(args: argparse.Namespace) -> int:
     from srcloc.specs import open_dataset
 
     _threads(args)
+    writable_parent(args.output, "-o")
     model = SceneModel.load(args.model)
     frames = open_dataset(args.dataset).train
     if args.shots is not None:
@@ -207,6 +210,7 @@ def _cmd_pretrain(args: argparse.Namespace) -> int:
     from srcloc.specs import open_dataset
 
     _threads(args)
+    writable_parent(args.output, "-o")
     scenes = [few_shot(open_dataset(spec).train, args.shots) for spec in args.datasets]
     config = MapConfig(seed=args.seed, num_threads=args.threads, progress=not args.json)
     reptile(scenes, config, outer_steps=args.outer_steps, out_path=args.output, seed=args.seed)
