@@ -216,12 +216,18 @@ class Localizer:
         from srcloc.threads import torch_threads
 
         cfg = (config or LocalizeConfig()).validate()
+        with torch_threads(cfg.num_threads):
+            features, fine, K, extractor_ms = self._extracted(image_HW3, K_33)
+            return self.localize_features(features, K, cfg, extractor_ms, fine)
+
+    def _extracted(self, image_HW3: np.ndarray, K_33: np.ndarray):
+        """The query at the working size: its (C, H/8, W/8) features, its fine map, K scaled
+        with it, and the milliseconds of the resize and the extractor; torch runs on the
+        threads the caller set."""
         t0 = time.perf_counter()
         image, K = to_working_size(image_HW3, K_33, self.image_size)
-        with torch_threads(cfg.num_threads):
-            features, fine = self.extractor.extract_levels(image)
-            extractor_ms = 1e3 * (time.perf_counter() - t0)
-            return self.localize_features(features, K, cfg, extractor_ms, fine)
+        features, fine = self.extractor.extract_levels(image)
+        return features, fine, K, 1e3 * (time.perf_counter() - t0)
 
     def track(
         self, frames: Iterable, config: LocalizeConfig | None = None
@@ -252,11 +258,8 @@ class Localizer:
         accepted: list[np.ndarray] = []  # the accepted poses of the last consecutive frames
         for i, frame in enumerate(frames):
             image_HW3, K_33 = _image_and_K(frame, i)
-            t0 = time.perf_counter()
-            image, K = to_working_size(image_HW3, K_33, self.image_size)
             with torch_threads(cfg.num_threads):
-                features, fine = self.extractor.extract_levels(image)
-                extractor_ms = 1e3 * (time.perf_counter() - t0)
+                features, fine, K, extractor_ms = self._extracted(image_HW3, K_33)
                 loc, tracking_ms = None, 0.0
                 if accepted:
                     loc = self.localize_features(
