@@ -39,7 +39,6 @@ def run_sequence_bench(
     from srcloc.data import read_frames, synthetic
     from srcloc.demo import demo_frames
     from srcloc.errors import InputError
-    from srcloc.evaluation import pose_errors_cm_deg
     from srcloc.localize import LocalizeConfig
     from srcloc.mapping import MapConfig, map_scene
 
@@ -81,9 +80,7 @@ def run_sequence_bench(
                 ms = [sum(r.timings_ms["total"] for r in run) / len(run) for run in results]
                 best = results[ms.index(min(ms))]
                 report = report_of(names, truths, best)
-                pairs = zip(best, truths, strict=True)
-                errors = [pose_errors_cm_deg(r.cam_to_world, truth) for r, truth in pairs]
-                right = [t_cm < 5.0 and r_deg < 5.0 for t_cm, r_deg in errors]
+                right = [row.t_err_cm < 5.0 and row.r_err_deg < 5.0 for row in report.rows]
                 lines.append(
                     f"{cell} | {n} | {method} | {accuracy_cells(report)} | {min(ms):.0f} | "
                     f"{sum(r.tracked for r in best)}/{len(best)} | "
