@@ -207,13 +207,19 @@ def check_frames(
             )
 
 
+def check_count(n, what: str) -> None:
+    """Raise an InputError naming `what`, the function that takes `n`, unless `n` is a
+    positive integer (not a bool)."""
+    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
+        raise InputError(f"{what}: n must be a positive integer, got {n!r}")
+
+
 def few_shot(frames: Sequence[Frame], n: int) -> list[Frame]:
     """`n` frames spread uniformly over the sequence (the paper's protocol), deterministic.
 
     Picks indices round(linspace(0, len - 1, n)); all frames when n >= len(frames).
     """
-    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
-        raise InputError(f"few_shot: n must be a positive integer, got {n!r}")
+    check_count(n, "few_shot")
     if len(frames) == 0:
         raise InputError("few_shot: frames is empty")
     if n >= len(frames):

@@ -19,7 +19,7 @@ import math
 import cv2
 import numpy as np
 
-from srcloc.data.frame import Frame, check_intrinsics, check_rigid
+from srcloc.data.frame import Frame, check_count, check_intrinsics, check_rigid
 from srcloc.data.room import MIP_LEVELS, Box, Face, box_face, boxes_overlap, build_atlas, random_box
 from srcloc.data.textures import TEXEL_M
 from srcloc.errors import InputError
@@ -258,8 +258,7 @@ class SyntheticScene:
 
     def trajectory(self, n: int, seed: int = 0) -> list[np.ndarray]:
         """`n` cam_to_world poses evenly spaced around one loop (see `pose_at`)."""
-        if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
-            raise InputError(f"trajectory: n must be a positive integer, got {n!r}")
+        check_count(n, "trajectory")
         return [self.pose_at(i / n, seed) for i in range(int(n))]
 
 
@@ -282,8 +281,7 @@ def make_frames(
     offset=0 gives the mapping views; e.g. offset=0.5 gives views halfway between them.
     """
     sc = scene(int(seed))
-    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
-        raise InputError(f"make_frames: n must be a positive integer, got {n!r}")
+    check_count(n, "make_frames")
     return [
         sc.render(
             sc.pose_at((i + offset) / n, seed),
@@ -303,8 +301,7 @@ WALK_LOOP_FRAMES = 300
 def walk_frames(n: int, seed: int = 0, *, start: float = 0.0) -> list[Frame]:
     """`n` consecutive frames of a video along the loop of scene `seed` from phase `start`:
     phases start + i / WALK_LOOP_FRAMES (`srcloc bench sequence`, tracking tests)."""
-    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
-        raise InputError(f"walk_frames: n must be a positive integer, got {n!r}")
+    check_count(n, "walk_frames")
     sc = scene(int(seed))
     phases = [float(start) + i / WALK_LOOP_FRAMES for i in range(int(n))]
     return [sc.render(sc.pose_at(s, seed), name=f"walk-{seed}-{s:.6f}") for s in phases]
@@ -330,8 +327,7 @@ def off_path_frames(
     displacement that would leave the room's free space goes the opposite way.
     """
     sc = scene(int(seed))
-    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
-        raise InputError(f"off_path_frames: n must be a positive integer, got {n!r}")
+    check_count(n, "off_path_frames")
     frames = []
     for i in range(int(n)):
         s = (i + offset) / n
