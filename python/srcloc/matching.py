@@ -155,6 +155,12 @@ class DescriptorBank:
         return bank
 
     @property
+    def row_leaves(self) -> np.ndarray:
+        """(M,) int64 the leaf of each row (the rows are sorted by leaf)."""
+        n_leaves = len(self.leaf_starts) - 1
+        return np.repeat(np.arange(n_leaves), np.diff(self.leaf_starts))
+
+    @property
     def n_views(self) -> int:
         """How many views the bank's rows come from (0 without ``cells_M``)."""
         if self.cells_M is None or len(self.cells_M) == 0:
@@ -186,8 +192,7 @@ class DescriptorBank:
             n_leaves = int(tree.n_leaves)
             old_leaf = np.asarray(tree.leaf_of(self.points_M3.astype(np.float64)), np.int64)
         else:
-            n_leaves = len(self.leaf_starts) - 1
-            old_leaf = np.repeat(np.arange(n_leaves), np.diff(self.leaf_starts))
+            n_leaves, old_leaf = len(self.leaf_starts) - 1, self.row_leaves
         new_leaf = np.asarray(tree.leaf_of(points_M3), np.int64) if len(points_M3) else []
         leaf = np.concatenate([old_leaf, np.asarray(new_leaf, np.int64)])
         order = np.argsort(leaf, kind="stable")

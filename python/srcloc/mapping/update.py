@@ -211,11 +211,10 @@ def update_scene(
         frames = [f.loaded() if hasattr(f, "loaded") else f for f in frames]
         points_P3, _ = fuse(frames, voxel_m=mcfg.voxel_m)
         leaf_P = np.asarray(tree.leaf_of(points_P3), np.int64)
-        old_leaf = np.repeat(np.arange(model.n_leaves), np.diff(bank.leaf_starts))
         reach_m = float(
             np.quantile(
                 candidate_distance_m(
-                    bank.points_M3.astype(np.float64), old_leaf, model.leaf_candidates
+                    bank.points_M3.astype(np.float64), bank.row_leaves, model.leaf_candidates
                 ),
                 ucfg.reach_quantile,
             )
