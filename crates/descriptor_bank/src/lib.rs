@@ -15,7 +15,7 @@ mod dot;
 mod error;
 mod projected;
 pub use error::BankError;
-pub use projected::{PosedCamera, ProjectedOptions, QueryGrid, best_projected_cells};
+pub use projected::{PosedCamera, ProjectedOptions, QueryGrid, best_projected_cells, visible_rows};
 
 use dot::dot;
 

@@ -138,8 +138,24 @@ pub fn best_projected_cells(
             ),
         ));
     }
-    let buckets = CellBuckets::visible(points_m3, query, camera, options);
+    let buckets = CellBuckets::visible(points_m3, query.grid_hw, query.stride_px, camera, options);
     Ok(buckets.best_rows(bank_rows, c, query, options.radius_cells))
+}
+
+/// The rows of `points_m3` that `camera` projects into a grid of `grid_hw` cells of
+/// `stride_px` pixels and that pass `options`' depth test there, in row order: the points
+/// [`best_projected_cells`] matches among, for a caller that compares them otherwise (the
+/// tracked step's fine map).
+pub fn visible_rows(
+    points_m3: &[[f64; 3]],
+    grid_hw: [usize; 2],
+    stride_px: f64,
+    camera: &PosedCamera,
+    options: &ProjectedOptions,
+) -> Vec<usize> {
+    let mut rows = CellBuckets::visible(points_m3, grid_hw, stride_px, camera, options).rows;
+    rows.sort_unstable();
+    rows
 }
 
 /// The bank rows whose points pass the depth test, bucketed by the query grid cell their
@@ -152,11 +168,11 @@ struct CellBuckets {
 impl CellBuckets {
     fn visible(
         points_m3: &[[f64; 3]],
-        query: &QueryGrid,
+        [gh, gw]: [usize; 2],
+        stride: f64,
         camera: &PosedCamera,
         options: &ProjectedOptions,
     ) -> Self {
-        let ([gh, gw], stride) = (query.grid_hw, query.stride_px);
         // Each visible point's grid cell and depth; then the cells' nearest depth.
         let landed: Vec<Option<(usize, f64)>> = points_m3
             .par_iter()
