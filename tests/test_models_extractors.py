@@ -62,6 +62,11 @@ def test_aliked_grid_features_match_kornia_dense_map_pooled():
     torch.testing.assert_close(fine.norm(dim=2), torch.ones(120, 160), atol=1e-4, rtol=0)
     cos = (F.normalize(dense[0, :32], dim=0).permute(1, 2, 0) * fine).sum(2)
     assert float(cos[4:-4, 4:-4].min()) > 0.999 and float(cos.mean()) > 0.97, float(cos.mean())
+    # The fine map first and the rest from its state (a tracked frame, then a relocalized
+    # one) are the same maps.
+    fine_first, state = ex.extract_fine(img)
+    torch.testing.assert_close(fine_first, fine)
+    torch.testing.assert_close(ex.extract_rest(state), feats)
     # Batch and single-image paths agree; bad images are input errors.
     batch = ex.extract([img, img[::-1].copy()])
     torch.testing.assert_close(batch[0], feats)

@@ -68,16 +68,41 @@ class Extractor(nn.Module, abc.ABC):
     def forward_levels(self, images_B3HW: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
         """:meth:`forward_batch` and the fine map ``(B, H/s, W/s, c)`` float32, each pixel a
         unit vector (None for an extractor without one)."""
-        return self.forward_batch(images_B3HW), None
+        fine, state = self.forward_fine(images_B3HW)
+        return self.forward_rest(state), fine
+
+    def forward_fine(self, images_B3HW: torch.Tensor) -> tuple[torch.Tensor | None, object]:
+        """The fine map alone (None for an extractor without one), and what
+        :meth:`forward_rest` finishes the descriptor maps from: a tracked video frame needs
+        only the fine map, and a frame that must be relocalized pays for the rest only then.
+        Without a fine map, the state is the images."""
+        return None, images_B3HW
+
+    def forward_rest(self, state) -> torch.Tensor:
+        """The ``(B, C, H/8, W/8)`` descriptor maps of :meth:`forward_batch` from
+        :meth:`forward_fine`'s state."""
+        return self.forward_batch(state)
 
     @torch.inference_mode()
     def extract_levels(self, image: np.ndarray) -> tuple[torch.Tensor, torch.Tensor | None]:
         """One ``(H, W, 3) uint8`` image's ``(C, H/8, W/8)`` descriptor map and its
         ``(H/s, W/s, c)`` fine map of unit vectors (None without one), float32."""
+        fine, state = self.extract_fine(image)
+        return self.extract_rest(state), fine
+
+    @torch.inference_mode()
+    def extract_fine(self, image: np.ndarray) -> tuple[torch.Tensor | None, object]:
+        """One ``(H, W, 3) uint8`` image's ``(H/s, W/s, c)`` fine map (None without one) and
+        the state :meth:`extract_rest` finishes its descriptor map from."""
         if not isinstance(image, np.ndarray) or image.ndim != 3:
             raise InputError(f"image: expected one (H, W, 3) uint8 image, got {type(image)}")
-        grid, fine = self.forward_levels(self._as_batch(image))
-        return grid[0], None if fine is None else fine[0]
+        fine, state = self.forward_fine(self._as_batch(image))
+        return None if fine is None else fine[0], state
+
+    @torch.inference_mode()
+    def extract_rest(self, state) -> torch.Tensor:
+        """The ``(C, H/8, W/8)`` descriptor map of the image :meth:`extract_fine` read."""
+        return self.forward_rest(state)[0]
 
     @torch.inference_mode()
     def extract(self, images: np.ndarray | Sequence[np.ndarray]) -> torch.Tensor:
@@ -145,29 +170,34 @@ class AlikedExtractor(Extractor):
     def forward_batch(self, images_B3HW: torch.Tensor) -> torch.Tensor:
         return self.forward_levels(images_B3HW)[0]
 
-    def forward_levels(self, images_B3HW: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward_fine(self, images_B3HW: torch.Tensor) -> tuple[torch.Tensor, object]:
         net = self.net
         h, w = images_B3HW.shape[-2:]
-        gh, gw = h // GRID_STRIDE, w // GRID_STRIDE
         half = F.interpolate(images_B3HW, scale_factor=0.5, mode="bilinear", antialias=True)
         half = _pad_to_multiple(half, 32)
         x1 = net.block1(half)
+        level1 = net.gate(net.conv1(x1))
+        # Level 1 itself, at half resolution, is the fine map: each pixel's direction, as
+        # (B, H/2, W/2, 32) rows (level 1 is channels-last already, so this is no copy).
+        fine = F.normalize(level1[..., : h // 2, : w // 2], p=2, dim=1).permute(0, 2, 3, 1)
+        return fine.float().contiguous(), (x1, level1, (h, w))
+
+    def forward_rest(self, state) -> torch.Tensor:
+        net = self.net
+        x1, level1, (h, w) = state
+        gh, gw = h // GRID_STRIDE, w // GRID_STRIDE
         x2 = net.block2(net.pool2(x1))
         x3 = net.block3(net.pool4(x2))
         x4 = net.block4(net.pool4(x3))
         # Half-resolution level 1 is 4x the grid, level 2 2x: average-pool them onto it (the
         # cell's footprint); levels 3 and 4 are coarser: bilinear, centre-aligned.
-        ph, pw = half.shape[-2] // 4, half.shape[-1] // 4
-        level1 = net.gate(net.conv1(x1))
+        ph, pw = x1.shape[-2] // 4, x1.shape[-1] // 4
         f1 = F.avg_pool2d(level1, 4)
         f2 = F.avg_pool2d(net.gate(net.conv2(x2)), 2)
         f3 = F.interpolate(net.gate(net.conv3(x3)), size=(ph, pw), mode="bilinear")
         f4 = F.interpolate(net.gate(net.conv4(x4)), size=(ph, pw), mode="bilinear")
         fmap = torch.cat([f1, f2, f3, f4], dim=1)[..., :gh, :gw]
-        # Level 1 itself, at half resolution, is the fine map: each pixel's direction, as
-        # (B, H/2, W/2, 32) rows (level 1 is channels-last already, so this is no copy).
-        fine = F.normalize(level1[..., : h // 2, : w // 2], p=2, dim=1).permute(0, 2, 3, 1)
-        return F.normalize(fmap, p=2, dim=1).float().contiguous(), fine.float().contiguous()
+        return F.normalize(fmap, p=2, dim=1).float().contiguous()
 
 
 class SuperPointExtractor(Extractor):
