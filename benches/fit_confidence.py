@@ -1,6 +1,7 @@
 """Fit the confidence of `srcloc.confidence` and check it on scenes the fit never saw.
 
     python benches/fit_confidence.py --out out/confidence [--threads 2] [--no-held-out]
+    python benches/fit_confidence.py --out out/confidence --track
 
 Maps four scenes with the default MapConfig (cached in OUT as <scene>.srcloc): two to fit
 on (the synthetic room of seed 1, SUN3D fragment 2) and two held out (the synthetic room of
@@ -34,6 +35,17 @@ stays 0.5 it accepts and rejects exactly the same poses at the default ``min_con
 The printed constants are the fitted ones times ``a``; ``--rows OUT/evidence.json`` refits
 from rows collected before. It prints the calibration error (``srcloc.evaluation.Report``'s
 bins) of the own rows of both sets before and after.
+
+``--track`` fits the tracked step's calibration instead (``TRACK_FITTED``, over
+:data:`srcloc.confidence.TRACK_FEATURES`), on the same models: each scene's video at its
+frame rate (``VIDEO``: the synthetic room's walk, every frame of the SUN3D fragment), every
+frame tracked (:meth:`srcloc.localize.Localizer.track_fine`) from the prior
+:meth:`~srcloc.localize.Localizer.track` would give it (constant velocity from the true poses
+of the two frames before) and from that prior moved further (``PRIOR_OFFSETS``, as a fast
+motion or a wrong previous pose would), and the other scenes' frames tracked from the own
+video's priors, which must be rejected. A row is right where the tracked pose is within
+5 cm / 5°; the fit is the regularised logistic regression and the temperature of the other
+fits, and the held-out scenes report accept rates and the calibration error of their rows.
 """
 
 from __future__ import annotations
@@ -59,6 +71,12 @@ THRESHOLDS = (0.1, 0.2, 0.3, 0.5, 0.7, 0.9)
 OFF_PATH = ((0.25, 15.0, 12), (0.5, 0.0, 12), (0.5, 30.0, 12), (1.0, 45.0, 12))
 # Row kinds of the model's own scene; only "own" rows are fitted on.
 OWN_KINDS = ("own", "off-path")
+# The tracked step's video of each scene: the synthetic room's walk (frames at 30 fps from
+# phase 0.1, as `srcloc bench sequence`), the SUN3D fragment's every frame.
+VIDEO = {"synthetic": 40}
+# (translation cm, rotation deg) ranges by which a prior is moved off the predicted one:
+# small enough to converge sometimes, and far outside the basin.
+PRIOR_OFFSETS = {"near": ((2.0, 5.0), (1.0, 3.0)), "far": ((10.0, 40.0), (5.0, 20.0))}
 # The keys of a row that are not its evidence.
 ROW_KEYS = ("model", "kind", "correct", "t_err_cm", "confidence")
 
@@ -162,6 +180,131 @@ def collect(scenes: dict, other_synthetic: int, out: Path, threads: int) -> list
     return rows
 
 
+def video_of(kind: str, what) -> list:
+    """The scene's video at its frame rate (:data:`VIDEO`)."""
+    from srcloc.data import read_frames, synthetic
+
+    if kind == "synthetic":
+        return synthetic.walk_frames(VIDEO["synthetic"], what, start=0.1)
+    return read_frames(str(SUN3D / what))
+
+
+def moved(cam_to_world: np.ndarray, offset: tuple, rng) -> np.ndarray:
+    """``cam_to_world`` moved by a random translation and rotation in ``offset``'s ranges
+    ((lo, hi) cm, (lo, hi) deg), in the camera's frame."""
+    from scipy.spatial.transform import Rotation
+
+    (t_lo, t_hi), (r_lo, r_hi) = offset
+    unit = rng.normal(size=(2, 3))
+    unit /= np.linalg.norm(unit, axis=1, keepdims=True)
+    delta = np.eye(4)
+    delta[:3, :3] = Rotation.from_rotvec(unit[0] * np.radians(rng.uniform(r_lo, r_hi))).as_matrix()
+    delta[:3, 3] = unit[1] * rng.uniform(t_lo, t_hi) / 100.0
+    return cam_to_world @ delta
+
+
+def track_rows(model, scene: str, video: list, foreign: list, threads: int) -> list[dict]:
+    """One row per tracked frame of ``video`` and prior kind ("predicted", each of
+    :data:`PRIOR_OFFSETS`), and per frame of ``foreign`` tracked from the video's predicted
+    priors: the tracked step's evidence, its pose error and whether it is right."""
+    from srcloc.evaluation import pose_errors_cm_deg
+    from srcloc.localize import LocalizeConfig, predicted_cam_to_world, to_working_size
+
+    localizer = model.localizer()
+    config = LocalizeConfig(min_confidence=0.0, num_threads=threads).validate()
+    rng = np.random.default_rng(0)
+    rows = []
+
+    def add(kind: str, frame, prior: np.ndarray, truth=None) -> None:
+        image, K = to_working_size(frame.image, frame.K, localizer.image_size)
+        fine, _ = localizer.extractor.extract_fine(image)
+        loc = localizer.track_fine(fine, K, config, 0.0, prior)
+        t_cm = r_deg = float("inf")
+        if truth is not None and loc.estimated_cam_to_world is not None:
+            t_cm, r_deg = pose_errors_cm_deg(loc.estimated_cam_to_world, truth)
+        correct = bool(t_cm <= 5.0 and r_deg <= 5.0)
+        rows.append(
+            {
+                "model": scene,
+                "kind": kind,
+                "correct": correct,
+                "t_err_cm": t_cm,
+                "confidence": loc.confidence,
+                **loc.evidence,
+            }
+        )
+
+    priors = [
+        predicted_cam_to_world([video[i - 2].cam_to_world, video[i - 1].cam_to_world])
+        for i in range(2, len(video))
+    ]
+    for frame, prior in zip(video[2:], priors, strict=True):
+        add("predicted", frame, prior, frame.cam_to_world)
+        for kind, offset in PRIOR_OFFSETS.items():
+            add(kind, frame, moved(prior, offset, rng), frame.cam_to_world)
+    for frame, prior in zip(foreign, priors[:: max(1, len(priors) // len(foreign))], strict=False):
+        add("foreign", frame, prior)
+    return rows
+
+
+def collect_track(scenes: dict, out: Path, threads: int) -> list[dict]:
+    """The tracked step's rows of every scene's model on its video and the others' frames."""
+    from srcloc.threads import torch_threads
+
+    with torch_threads(threads):
+        videos = {name: video_of(*spec) for name, spec in scenes.items()}
+        rows = []
+        for name, spec in scenes.items():
+            model = model_of(name, *spec, out, threads)
+            foreign = [f for o, v in videos.items() if o != name for f in v[::4]]
+            rows += track_rows(model, name, videos[name], foreign, threads)
+            print(f"collected the tracked rows of {name}", flush=True)
+    return rows
+
+
+def fit_track(args, out: Path) -> None:
+    """``--track``: the tracked step's calibration (see the module's docstring)."""
+    from srcloc.confidence import TRACK_FEATURES, track_confidence_of, track_feature_vector
+
+    path = out / "track_evidence.json"
+    if args.rows:
+        saved = json.loads(Path(args.rows).read_text())
+    else:
+        saved = {
+            "fit": collect_track(FIT_SCENES, out, args.threads),
+            "test": [] if args.no_held_out else collect_track(TEST_SCENES, out, args.threads),
+        }
+        path.write_text(json.dumps(saved, indent=1, default=float))
+    fit_rows = [r for r in saved["fit"] if r["track_points"] > 0]
+    x = np.array([track_feature_vector(evidence(r)) for r in fit_rows])
+    labels = np.array([r["correct"] for r in fit_rows])
+    weights, intercept = logistic_fit(x, labels, args.c)
+    a = temperature(labels, 1.0 / (1.0 + np.exp(-(x @ weights + intercept))))
+    print(f"temperature a = {a:.4f} (the printed constants are the fit times a)")
+    fit = (a * weights, a * intercept)
+    print_coefficients("TRACK_FITTED", TRACK_FEATURES, *fit)
+    for title, rows in (("fit scenes", saved["fit"]), ("held-out scenes", saved["test"])):
+        if not rows:
+            continue
+        shipped = np.array([track_confidence_of(evidence(r)) for r in rows])
+        x = np.array([track_feature_vector(evidence(r)) for r in rows])
+        fitted = np.where(
+            [r["track_points"] > 0 for r in rows], 1.0 / (1.0 + np.exp(-(x @ fit[0] + fit[1]))), 0.0
+        )
+        for name, p in (("fitted", fitted), ("as shipped", shipped)):
+            print(f"{title}, {name}: calibration error {calibration_error(rows, p):.3f}")
+            for threshold in THRESHOLDS:
+                parts = []
+                for kind in ("predicted", *PRIOR_OFFSETS, "foreign"):
+                    for right in (True, False):
+                        sel = np.array([r["kind"] == kind and r["correct"] == right for r in rows])
+                        if sel.any():
+                            share = 100 * (p[sel] >= threshold).mean()
+                            what = f"{kind} {'right' if right else 'wrong'}"
+                            parts.append(f"{what} {share:.1f} % of {sel.sum()}")
+                print(f"  >= {threshold:.1f}: " + ", ".join(parts))
+
+
 def logistic_fit(x: np.ndarray, labels: np.ndarray, c: float) -> tuple[np.ndarray, float]:
     """(weights, intercept) of a logistic regression of ``labels`` on the rows of ``x``."""
     from sklearn.linear_model import LogisticRegression
@@ -237,15 +380,14 @@ def sharpened(p: np.ndarray, a: float) -> np.ndarray:
     return np.where((p > 0) & (p < 1), 1.0 / (1.0 + np.exp(-a * z)), p)
 
 
-def temperature(rows: list[dict], p: np.ndarray) -> float:
-    """The ``a`` of σ(a · logit p) of least log loss on ``rows`` (correct: own and right)
+def temperature(labels: np.ndarray, p: np.ndarray) -> float:
+    """The ``a`` of σ(a · logit p) of least log loss on rows of ``labels`` (right or not)
     against Platt's targets, (N₊ + 1) / (N₊ + 2) for a right pose and 1 / (N₋ + 2) for the
     others: the fit scenes' rows are separable at p = 0.5, where 0/1 targets drive ``a`` to
     infinity and claim a certainty no finite sample shows (Platt 1999). Rows at exactly 0 or
     1 (no pose, or a suspect camera model) say nothing of ``a`` and are left out."""
     from scipy.optimize import minimize_scalar
 
-    labels = np.array([r["kind"] in OWN_KINDS and r["correct"] for r in rows])
     keep = (p > 0) & (p < 1)
     z, labels = np.log(p[keep]) - np.log(1.0 - p[keep]), labels[keep]
     n_right, n_other = labels.sum(), (~labels).sum()
@@ -282,9 +424,15 @@ def main() -> None:
         "--no-held-out", action="store_true", help="fit only (skip mapping the held-out scenes)"
     )
     parser.add_argument("--rows", help="an evidence.json of an earlier run: fit on its rows")
+    parser.add_argument(
+        "--track", action="store_true", help="fit the tracked step's calibration instead"
+    )
     args = parser.parse_args()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    if args.track:
+        fit_track(args, out)
+        return
     from srcloc.confidence import (
         COEFFICIENTS,
         FEATURES,
@@ -309,11 +457,12 @@ def main() -> None:
     leaf_fit = logistic_fit(leaf_x, np.array([correct[i] for i in leaf_rows]), args.c)
     projected_x = np.array([projected_feature_vector(evidence(r)) for r in fit_rows])
     projected_fit = logistic_fit(projected_x, np.array(correct), args.c)
-    a = temperature(fit_rows, default_confidence(*fitted_stages(fit_rows, leaf_fit, projected_fit)))
+    labels = np.array(correct)
+    a = temperature(labels, default_confidence(*fitted_stages(fit_rows, leaf_fit, projected_fit)))
     print(f"temperature a = {a:.4f} (the printed constants are the fits times a)")
     print_coefficients("FITTED", FEATURES, *(a * v for v in leaf_fit))
     print_coefficients("PROJECTED_FITTED", PROJECTED_FEATURES, *(a * v for v in projected_fit))
-    a_shipped = temperature(fit_rows, default_confidence(*shipped_stages(fit_rows)))
+    a_shipped = temperature(labels, default_confidence(*shipped_stages(fit_rows)))
     print(f"temperature of srcloc.confidence as shipped: {a_shipped:.4f}; its constants times it:")
     for title, names, table in (
         ("FITTED", FEATURES, COEFFICIENTS),

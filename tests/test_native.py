@@ -219,10 +219,10 @@ def test_the_same_network_outputs_give_the_same_pose_bit_for_bit(native, project
 
 
 def test_a_tracked_frame_is_the_same_pose_in_rust(native, tmp_path):
-    # query_core::track from one prior (the Python pose of a frame two before the query):
-    # on the same torch outputs the Python `_core.localize_grid(prior_cam_to_world=...)` and
-    # the native `Localizer::track_outputs` agree bit for bit, and from the image the
-    # native `track_with` agrees with `Localizer.localize_features(prior)` to the parity.
+    # query_core::track from one prior (the Python pose of a frame two before the query): on
+    # the same torch fine map the Python `_core.track_fine` and the native
+    # `Localizer::track_outputs` agree bit for bit, and from the image the native
+    # `track_with` agrees with `Localizer.track_fine` to the parity.
     from srcloc import _core
 
     frames, model, _, queries, _, _ = native
@@ -231,15 +231,11 @@ def test_a_tracked_frame_is_the_same_pose_in_rust(native, tmp_path):
     before, query = frames[11], frames[13]
     prior = model.localize(before.image, before.K, cfg).cam_to_world
     np.savetxt(tmp_path / "prior.txt", prior.reshape(1, 16))
-    features, fine = localizer.extractor.extract_levels(query.image)
-    leaf, prob = localizer.leaves(features, cfg)  # the example reads them; tracking does not
+    fine, _ = localizer.extractor.extract_fine(query.image)
     prefix = tmp_path / query.name
-    features.numpy().astype("<f4").tofile(f"{prefix}.features_CHW.f32")
-    leaf.astype("<i8").tofile(f"{prefix}.leaf_N.i64")
-    prob.astype("<f4").tofile(f"{prefix}.prob_N.f32")
-    python = _core.localize_grid(
-        localizer.scene, features.numpy(), None, None, query.K, cfg, prior_cam_to_world=prior
-    )
+    fine.numpy().astype("<f4").tofile(f"{prefix}.fine_HWC.f32")
+    stride = localizer.extractor.fine_stride_px
+    python = _core.track_fine(localizer.scene, fine.numpy(), stride, query.K, cfg, prior)
     common = ("--intrinsics", str(queries / f"{query.name}.K.txt"), "--threads", "2")
     common += ("--prior", str(tmp_path / "prior.txt"))
     (rust,) = _localize_native(native, [], "--network-outputs", *common, str(prefix))
@@ -247,10 +243,11 @@ def test_a_tracked_frame_is_the_same_pose_in_rust(native, tmp_path):
     np.testing.assert_array_equal(rust["estimated_cam_to_world"], python["estimated_cam_to_world"])
     assert rust["evidence"] == python["evidence"]
     assert rust["confidence"] == python["confidence"]
+    assert python["evidence"]["track_points"] > 0
     assert rust["timings_ms"]["ransac"] == 0.0
     (rust,) = _localize_native(native, [query.name], *common)
-    tracked = localizer.localize_features(features, query.K, cfg, 0.0, fine, prior)
-    assert rust["found"] and tracked.found
+    tracked = localizer.track_fine(fine, query.K, cfg, 0.0, prior)
+    assert rust["found"] and tracked.found and tracked.tracked
     apart_cm, apart_deg = pose_errors_cm_deg(np.array(rust["cam_to_world"]), tracked.cam_to_world)
     assert apart_cm < PARITY_CM and apart_deg < PARITY_DEG
     assert rust["timings_ms"]["classifier"] == 0.0

@@ -30,9 +30,11 @@ def test_a_real_video_is_tracked_as_well_as_frames_are_localized_alone(sun3d_map
     # All 50 consecutive frames of fragment 1 (30 fps), 10 of them the mapping frames.
     frames, model = sun3d_mapped
     tracked = list(model.track(frames, CFG))
-    # The first frame has no prior; after it, every frame is tracked, without the classifier.
-    assert [loc.tracked for loc in tracked] == [False] + [True] * (len(frames) - 1)
-    assert all(loc.timings_ms["classifier"] == 0.0 for loc in tracked[1:])
+    # The first frame has no prior; after it, nearly every frame is tracked, on the fine
+    # map alone (no classifier).
+    flags = [loc.tracked for loc in tracked]
+    assert not flags[0] and np.mean(flags[1:]) >= 0.9
+    assert all(loc.timings_ms["classifier"] == 0.0 for loc in tracked if loc.tracked)
     assert tracked[0].timings_ms["classifier"] > 0.0
     errors = np.array(
         [
@@ -65,8 +67,9 @@ def test_a_cut_to_another_part_of_the_room_is_relocalized_at_once(synthetic_mapp
 
 
 def test_a_wrong_prior_is_not_accepted(synthetic_mapped):
-    # The projected match from a pose 30 cm and 10 degrees off finds no match that agrees:
-    # its calibrated confidence rejects it, which is what sends track() to relocalize.
+    # From a pose 30 cm and 10 degrees off the refinement on the fine map finds no pose whose
+    # points agree with it: the tracked step's calibrated confidence rejects it, which is
+    # what sends track() to relocalize. From the true pose it stays there.
     _, queries, model = synthetic_mapped
     localizer = model.localizer()
     query = queries[3]
@@ -76,11 +79,13 @@ def test_a_wrong_prior_is_not_accepted(synthetic_mapped):
         [[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]]
     )
     off[:3, 3] += [0.3, 0.0, 0.0]
-    features, fine = localizer.extractor.extract_levels(query.image)
+    fine, _ = localizer.extractor.extract_fine(query.image)
     for prior, accepted in ((query.cam_to_world, True), (off, False)):
-        loc = localizer.localize_features(features, query.K, CFG, 0.0, fine, prior)
-        assert loc.found is accepted
+        loc = localizer.track_fine(fine, query.K, CFG, 0.0, prior)
+        assert loc.found is accepted and loc.tracked is accepted
         assert _right(loc, query, cm=1.0, deg=1.0) is accepted
+        assert loc.evidence["track_points"] > 1000
+        assert (loc.evidence["track_agreement"] > 0.5) is accepted
 
 
 def test_bad_input(synthetic_mapped):
@@ -88,7 +93,7 @@ def test_bad_input(synthetic_mapped):
     with pytest.raises(InputError, match=r"frames\[1\]: expected an \(image, K\) pair"):
         list(model.track([mapping[0], "frame"], CFG))
     without_bank = Localizer(dataclasses.replace(model, bank=None))
-    with pytest.raises(InputError, match="no descriptor bank to track with"):
+    with pytest.raises(InputError, match="no descriptor bank with fine descriptors to track"):
         list(without_bank.track(mapping[:1], CFG))
 
 

@@ -126,16 +126,25 @@ class QueryScene:
 def localize_grid(
     scene: QueryScene,
     features_CHW: npt.ArrayLike,
-    leaf_N: npt.ArrayLike | None,
-    prob_N: npt.ArrayLike | None,
+    leaf_N: npt.ArrayLike,
+    prob_N: npt.ArrayLike,
     K_33: npt.ArrayLike,
     config: object,
     fine_HWC: npt.ArrayLike | None = None,
     fine_stride_px: int = 0,
-    prior_cam_to_world: npt.ArrayLike | None = None,
 ) -> dict[str, object]:
-    """The pose of one query from its network outputs (from a prior pose, without leaf_N and
-    prob_N: query_core::track); keys as srcloc.localize.Localization."""
+    """The pose of one query from its network outputs; keys as srcloc.localize.Localization."""
+
+def track_fine(
+    scene: QueryScene,
+    fine_HWC: npt.ArrayLike,
+    fine_stride_px: int,
+    K_33: npt.ArrayLike,
+    config: object,
+    prior_cam_to_world: npt.ArrayLike,
+) -> dict[str, object]:
+    """One video frame's pose from a prior and its fine map alone (query_core::track); keys
+    as srcloc.localize.Localization."""
 
 def sample_fine_map(
     fine_HWC: npt.ArrayLike, stride_px: int, pixels_N2: npt.ArrayLike
@@ -146,10 +155,13 @@ def decode_bank_rows(codes_MK: npt.ArrayLike, basis_CK: npt.ArrayLike) -> npt.ND
     """(M, C) unit descriptors of a bank's int8 codes in its orthonormal basis."""
 
 def confidence_calibration() -> dict[str, object]:
-    """The fitted calibrations: features, coefficients, projected_*, spread_blocks."""
+    """The fitted calibrations: features, coefficients, projected_*, track_*, spread_blocks."""
 
-def confidence_features(evidence: dict[str, float]) -> tuple[list[float], list[float]]:
-    """FEATURES and PROJECTED_FEATURES of an evidence dict, in order."""
+def confidence_features(
+    evidence: dict[str, float],
+) -> tuple[list[float], list[float], list[float]]:
+    """FEATURES, PROJECTED_FEATURES and TRACK_FEATURES of an evidence dict, in order."""
 
-def confidence_of(evidence: dict[str, float]) -> tuple[float, float]:
-    """The match refinement's and the projected match's probabilities of an evidence dict."""
+def confidence_of(evidence: dict[str, float]) -> tuple[float, float, float]:
+    """The match refinement's, the projected match's and the tracked step's probabilities of
+    an evidence dict."""

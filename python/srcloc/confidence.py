@@ -12,7 +12,10 @@ A view far from every mapping frame can be right and still have few such pixels,
 its leaves are mostly wrong. The projected match (:attr:`srcloc.localize.LocalizeConfig.
 match_projected`) then gathers, for every pixel, the bank cell the pose itself projects
 there; a right pose finds many that agree with it, a wrong one few. A second logistic model,
-over that stage's evidence (:data:`PROJECTED_FEATURES`), judges the pose it refines.
+over that stage's evidence (:data:`PROJECTED_FEATURES`), judges the pose it refines. A
+third, over the tracked step's (:data:`TRACK_FEATURES`: how many bank points the pose
+brings into the image and how many of them agree with the query's fine map), judges a video
+frame's pose tracked from a prior.
 
 Both sets of coefficients are fitted by ``benches/fit_confidence.py`` on scenes that the
 checks in ``tests/test_confidence.py`` never see; docs/design.md §1 "Confidence" says how.
@@ -35,6 +38,9 @@ COEFFICIENTS: dict[str, float] = dict(_CALIBRATION["coefficients"])
 PROJECTED_FEATURES: tuple[str, ...] = tuple(_CALIBRATION["projected_features"])
 # A logistic regression over PROJECTED_FEATURES, fitted the same way.
 PROJECTED_COEFFICIENTS: dict[str, float] = dict(_CALIBRATION["projected_coefficients"])
+TRACK_FEATURES: tuple[str, ...] = tuple(_CALIBRATION["track_features"])
+# A logistic regression over TRACK_FEATURES, fitted by benches/fit_confidence.py --track.
+TRACK_COEFFICIENTS: dict[str, float] = dict(_CALIBRATION["track_coefficients"])
 # LocalizeConfig.min_confidence's default, chosen on the fit scenes (benches/fit_confidence.py).
 DEFAULT_MIN_CONFIDENCE: float = _core.localize_defaults()["min_confidence"]
 
@@ -49,6 +55,11 @@ def projected_feature_vector(ev: dict) -> np.ndarray:
     return np.array(_core.confidence_features(ev)[1])
 
 
+def track_feature_vector(ev: dict) -> np.ndarray:
+    """TRACK_FEATURES of an evidence dict, in order."""
+    return np.array(_core.confidence_features(ev)[2])
+
+
 def confidence_of(ev: dict) -> float:
     """Probability in [0, 1] that the pose behind evidence ``ev`` is within 5 cm / 5°,
     judged by the match refinement (before any projected match)."""
@@ -59,6 +70,12 @@ def projected_confidence_of(ev: dict) -> float:
     """The same probability for the pose the projected match refined, judged by that
     stage's evidence (0 where it did not run)."""
     return _core.confidence_of(ev)[1]
+
+
+def track_confidence_of(ev: dict) -> float:
+    """The same probability for a tracked pose (:meth:`srcloc.localize.Localizer.track`),
+    judged by the tracked step's evidence (0 where the frame was not tracked)."""
+    return _core.confidence_of(ev)[2]
 
 
 def unrelated_images(height: int = 480, width: int = 640, seed: int = 0) -> list[np.ndarray]:

@@ -195,6 +195,7 @@ class Localizer:
         self.image_size = tuple(int(v) for v in model.info["image_size"])
         bank = model.bank
         self.has_bank = bank is not None
+        self.can_track = False
         arrays = {}
         if bank is not None:
             arrays = dict(
@@ -203,6 +204,8 @@ class Localizer:
                 bank_points_M3=bank.points_M3,
                 bank_leaf_starts=bank.leaf_starts,
             )
+            # The tracked step reads the fine map alone, so it needs the bank's fine rows.
+            self.can_track = bank.fine_codes_MC is not None and self.extractor.fine_stride_px > 0
             if bank.fine_codes_MC is not None:
                 arrays.update(
                     bank_fine_MC=bank.fine_codes_MC.numpy(), fine_stride_px=bank.fine_stride_px
@@ -217,17 +220,11 @@ class Localizer:
 
         cfg = (config or LocalizeConfig()).validate()
         with torch_threads(cfg.num_threads):
-            features, fine, K, extractor_ms = self._extracted(image_HW3, K_33)
+            t0 = time.perf_counter()
+            image, K = to_working_size(image_HW3, K_33, self.image_size)
+            features, fine = self.extractor.extract_levels(image)
+            extractor_ms = 1e3 * (time.perf_counter() - t0)
             return self.localize_features(features, K, cfg, extractor_ms, fine)
-
-    def _extracted(self, image_HW3: np.ndarray, K_33: np.ndarray):
-        """The query at the working size: its (C, H/8, W/8) features, its fine map, K scaled
-        with it, and the milliseconds of the resize and the extractor; torch runs on the
-        threads the caller set."""
-        t0 = time.perf_counter()
-        image, K = to_working_size(image_HW3, K_33, self.image_size)
-        features, fine = self.extractor.extract_levels(image)
-        return features, fine, K, 1e3 * (time.perf_counter() - t0)
 
     def track(
         self, frames: Iterable, config: LocalizeConfig | None = None
@@ -237,42 +234,42 @@ class Localizer:
         works). ``frames`` yields ``(image_HW3, K_33)`` pairs or objects with ``.image`` and
         ``.K`` (:class:`srcloc.data.Frame`).
 
-        A frame is first *tracked*: the pose the accepted poses of the last two frames
-        predict (constant velocity; the last one's alone after a frame without a pose) is the
-        prior of
-        ``query_core::track``, the projected match and its refinement in place of the
-        classifier, the RANSAC and the match in the leaves, judged by that stage's calibrated
-        confidence. Where there is no prior or the tracked pose's confidence is below
-        ``min_confidence``, the frame is *relocalized* (:meth:`localize`, on the features
-        already extracted). A cut to another part of the scene costs two: the frame after
-        the cut is predicted from the motion across it, and only the next from two poses
-        on its side.
-        :attr:`Localization.tracked` says which; ``timings_ms["tracking"]`` holds the time of a
-        tracking attempt that fell back (it is in ``total``).
+        A frame is first *tracked*: the extractor computes its fine map alone, and the pose
+        the accepted poses of the last two frames predict (constant velocity; the last one's
+        alone after a frame without a pose) is the prior of ``query_core::track``, the
+        feature-metric refinement from it, coarse to fine, judged by the tracked step's
+        calibrated confidence. Where there is no prior or the tracked pose's confidence is
+        below ``min_confidence``, the extractor finishes the frame's descriptor maps and the
+        frame is *relocalized* (:meth:`localize`). A cut to another part of the scene costs
+        two: the frame after the cut is predicted from the motion across it, and only the
+        next from two poses on its side. The model needs a descriptor bank with fine
+        descriptors (:class:`InputError` otherwise). :attr:`Localization.tracked` says which; ``timings_ms["tracking"]`` holds the
+        time of a tracking attempt that fell back (it is in ``total``).
         """
         from srcloc.threads import torch_threads
 
         cfg = (config or LocalizeConfig()).validate()
-        if not self.has_bank:
-            raise InputError("model: has no descriptor bank to track with; localize each frame")
+        if not self.can_track:
+            raise InputError(
+                "model: has no descriptor bank with fine descriptors to track with; "
+                "localize each frame"
+            )
         accepted: list[np.ndarray] = []  # the accepted poses of the last consecutive frames
         for i, frame in enumerate(frames):
             image_HW3, K_33 = _image_and_K(frame, i)
             with torch_threads(cfg.num_threads):
-                features, fine, K, extractor_ms = self._extracted(image_HW3, K_33)
+                t0 = time.perf_counter()
+                image, K = to_working_size(image_HW3, K_33, self.image_size)
+                fine, state = self.extractor.extract_fine(image)
+                fine_ms = 1e3 * (time.perf_counter() - t0)
                 loc, tracking_ms = None, 0.0
                 if accepted:
-                    loc = self.localize_features(
-                        features,
-                        K,
-                        cfg,
-                        extractor_ms,
-                        fine,
-                        prior_cam_to_world=_predicted(accepted),
-                    )
-                    loc.tracked = loc.found
-                    tracking_ms = loc.timings_ms["total"] - extractor_ms
+                    loc = self.track_fine(fine, K, cfg, fine_ms, predicted_cam_to_world(accepted))
+                    tracking_ms = loc.timings_ms["total"] - fine_ms
                 if loc is None or not loc.found:
+                    t1 = time.perf_counter()
+                    features = self.extractor.extract_rest(state)
+                    extractor_ms = fine_ms + 1e3 * (time.perf_counter() - t1)
                     loc = self.localize_features(features, K, cfg, extractor_ms, fine)
                     if tracking_ms:
                         loc.timings_ms["tracking"] = tracking_ms
@@ -300,20 +297,13 @@ class Localizer:
         cfg: LocalizeConfig,
         extractor_ms: float,
         fine=None,
-        prior_cam_to_world: np.ndarray | None = None,
     ) -> Localization:
         """:meth:`localize` from the query's (C, H/8, W/8) float32 features at the working
         size and the extractor's ``(H/s, W/s, c)`` fine map (None: no feature-metric
-        refinement), K scaled to it; torch runs on the threads the caller set. With
-        ``prior_cam_to_world`` (4, 4) it is :meth:`track`'s step from that pose: the
-        classifier does not run."""
+        refinement), K scaled to it; torch runs on the threads the caller set."""
         t1 = time.perf_counter()
-        leaf, prob, classifier_ms = None, None, 0.0
-        if prior_cam_to_world is None:
-            leaf, prob = self.leaves(features, cfg)
-            classifier_ms = 1e3 * (time.perf_counter() - t1)
-        # float() is free for the float32 the extractors return, and reads any other dtype.
-        fine_map = None if fine is None else fine.float().numpy()
+        leaf, prob = self.leaves(features, cfg)
+        classifier_ms = 1e3 * (time.perf_counter() - t1)
         found = _core.localize_grid(
             self.scene,
             features.float().numpy(),
@@ -321,30 +311,55 @@ class Localizer:
             prob,
             K,
             cfg,
-            fine_map,
+            None if fine is None else _fine_array(fine),
             self.extractor.fine_stride_px,
+        )
+        timings = {"extractor": extractor_ms, "classifier": classifier_ms}
+        return _localization(found, timings, extractor_ms + 1e3 * (time.perf_counter() - t1))
+
+    def track_fine(
+        self, fine, K: np.ndarray, cfg: LocalizeConfig, extractor_ms: float, prior_cam_to_world
+    ) -> Localization:
+        """:meth:`track`'s step from ``prior_cam_to_world`` (4, 4) on the frame's
+        ``(H/s, W/s, c)`` fine map alone (``query_core::track``), K at the working size."""
+        t1 = time.perf_counter()
+        found = _core.track_fine(
+            self.scene,
+            _fine_array(fine),
+            self.extractor.fine_stride_px,
+            K,
+            cfg,
             prior_cam_to_world,
         )
-        timings = {
-            "extractor": extractor_ms,
-            "classifier": classifier_ms,
-            **found["timings_ms"],
-        }
-        timings["total"] = extractor_ms + 1e3 * (time.perf_counter() - t1)
-        return Localization(
-            found["cam_to_world"],
-            found["inliers"],
-            found["n_inliers"],
-            found["score"],
-            timings,
-            confidence=found["confidence"],
-            estimated_cam_to_world=found["estimated_cam_to_world"],
-            evidence=found["evidence"],
-            intrinsics_suspect=found["intrinsics_suspect"],
-        )
+        timings = {"extractor": extractor_ms, "classifier": 0.0}
+        loc = _localization(found, timings, extractor_ms + 1e3 * (time.perf_counter() - t1))
+        loc.tracked = loc.found
+        return loc
 
 
-def _predicted(accepted: list[np.ndarray]) -> np.ndarray:
+def _fine_array(fine) -> np.ndarray:
+    # float() is free for the float32 the extractors return, and reads any other dtype.
+    return fine.float().numpy()
+
+
+def _localization(found: dict, timings: dict, total_ms: float) -> Localization:
+    """A :class:`Localization` of ``_core``'s result dict, the networks' ``timings`` (ms)
+    first and ``total_ms`` the whole query's."""
+    timings = {**timings, **found["timings_ms"], "total": total_ms}
+    return Localization(
+        found["cam_to_world"],
+        found["inliers"],
+        found["n_inliers"],
+        found["score"],
+        timings,
+        confidence=found["confidence"],
+        estimated_cam_to_world=found["estimated_cam_to_world"],
+        evidence=found["evidence"],
+        intrinsics_suspect=found["intrinsics_suspect"],
+    )
+
+
+def predicted_cam_to_world(accepted: list[np.ndarray]) -> np.ndarray:
     """The next frame's cam_to_world (4, 4) from the last (at most two) accepted ones: at
     constant velocity, the last motion (in the camera's frame) once more."""
     if len(accepted) == 1:

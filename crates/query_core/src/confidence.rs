@@ -25,6 +25,13 @@ pub const PROJECTED_FEATURES: [&str; 4] = [
     "projected_spread",
 ];
 
+/// The features the tracked step's calibration weighs (`tracking`): the share of the bank
+/// points in the image that agree with the fine map. The points' count, mean similarity and
+/// the spread of the agreeing ones over the image added nothing on the held-out scenes, and
+/// a spread is high even where only a tenth of the points agree (benches/fit_confidence.py
+/// `--track`, docs/measurements.md "Sequences").
+pub const TRACK_FEATURES: [&str; 1] = ["track_agreement"];
+
 /// Image blocks (rows, columns) whose coverage by inliers is the spread: 6 × 8 of the grid.
 pub const SPREAD_BLOCKS: [usize; 2] = [6, 8];
 
@@ -52,6 +59,12 @@ pub const PROJECTED_FITTED: [(&str, f64); 5] = [
     ("projected_spread", 6.6561),
     ("intercept", -32.2217),
 ];
+
+/// The weight of [`TRACK_FEATURES`] and the intercept, fitted by
+/// `benches/fit_confidence.py --track` on the tracked step's own rows (the fit scenes'
+/// videos tracked from predicted and moved priors, and foreign frames), times its
+/// temperature.
+pub const TRACK_FITTED: [(&str, f64); 2] = [("track_agreement", 7.9104), ("intercept", -2.6738)];
 
 /// The match refinement's calibration: a logistic model over named features (an export's
 /// manifest holds it under these field names).
@@ -176,6 +189,13 @@ pub struct Evidence {
     /// How many standard errors more matches the fitted camera model explains than K
     /// (`intrinsics::IntrinsicsFit::gain_z`); 0 where the check did not run.
     pub intrinsics_gain_z: f64,
+    /// Bank points inside the image at the tracked pose (`tracking::Tracked`); this and
+    /// the next two are 0 where the frame was not tracked.
+    pub track_points: usize,
+    /// Their mean cosine with the fine map at their projections.
+    pub track_similarity: f64,
+    /// The fraction of them that agree with it (`tracking::MIN_FINE_COSINE`).
+    pub track_agreement: f64,
 }
 
 /// Fraction of `blocks` (rows, columns) image blocks holding at least one of the
@@ -190,7 +210,8 @@ pub fn spread(inliers_hw: &[bool], height: usize, width: usize, blocks: [usize; 
     occupied.iter().filter(|o| **o).count() as f64 / occupied.len() as f64
 }
 
-/// The value of feature `name` (one of [`FEATURES`] or [`PROJECTED_FEATURES`]) of `ev`.
+/// The value of feature `name` (one of [`FEATURES`], [`PROJECTED_FEATURES`] or
+/// [`TRACK_FEATURES`]) of `ev`.
 pub fn feature(ev: &Evidence, name: &str) -> Option<f64> {
     let ln = |n: usize| (n as f64).ln_1p();
     let fraction = |n: usize, of: usize| n as f64 / of.max(1) as f64;
@@ -205,6 +226,7 @@ pub fn feature(ev: &Evidence, name: &str) -> Option<f64> {
         "projected_inlier_fraction" => fraction(ev.projected_inliers, ev.projected_pixels),
         "projected_similarity" => ev.projected_similarity,
         "projected_spread" => ev.projected_spread,
+        "track_agreement" => ev.track_agreement,
         _ => return None,
     })
 }
@@ -222,6 +244,16 @@ pub fn projected_confidence(calibration: &ProjectedCalibration, ev: &Evidence) -
         return 0.0;
     }
     logistic(&calibration.features, &calibration.coefficients, ev)
+}
+
+/// The same probability for a tracked pose ([`TRACK_FITTED`] over the tracked step's
+/// evidence); 0 where no point was in the image.
+pub fn track_confidence(ev: &Evidence) -> f64 {
+    if ev.track_points == 0 {
+        return 0.0;
+    }
+    let features = TRACK_FEATURES.map(String::from);
+    logistic(&features, &coefficients(&TRACK_FITTED), ev)
 }
 
 /// `σ(Σ w·x + intercept)` over the named `features`, each known (a scene's calibration is

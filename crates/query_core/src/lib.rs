@@ -22,7 +22,7 @@
 //! arrays a query reads, checked once), [`pipeline`] (the stages), [`confidence`] (the
 //! evidence and its fitted calibrations), [`subcell`] (the sub-cell step), [`intrinsics`]
 //! (the camera-model check), [`featuremetric`] (the last stage: the pose on the fine feature
-//! map). No Python, no
+//! map), [`tracking`] (a video frame's pose from a prior on the fine map alone). No Python, no
 //! ONNX Runtime: the bindings run the networks and hand their outputs over.
 #![warn(missing_docs)]
 
@@ -35,6 +35,7 @@ pub mod options;
 pub mod pipeline;
 pub mod scene;
 pub mod subcell;
+pub mod tracking;
 
 pub use confidence::{Calibration, Evidence, ProjectedCalibration};
 pub use error::QueryError;

@@ -25,6 +25,7 @@ use crate::intrinsics::fit_intrinsics;
 use crate::options::{LocalizeOptions, ProjectedMatch};
 use crate::scene::{Bank, Scene};
 use crate::subcell::subcell_shift_cells;
+use crate::tracking::track_fine;
 
 /// The networks' outputs for one query at the working size.
 #[derive(Debug, Clone, Copy)]
@@ -45,25 +46,6 @@ pub struct NetworkOutputs<'a> {
 impl NetworkOutputs<'_> {
     /// The checks of [`localize`]: the features' and the classifier's outputs.
     fn check(&self, scene: &Scene) -> Result<(), QueryError> {
-        self.check_features(scene)?;
-        let [_, gh, gw] = self.grid_chw;
-        let cells = gh * gw;
-        for (arg, len) in [("leaf", self.leaf.len()), ("prob", self.prob.len())] {
-            if len != cells {
-                let reason = format!("has {len} values, the {gh}x{gw} grid {cells}");
-                return Err(QueryError::invalid(arg, reason));
-            }
-        }
-        let n_leaves = scene.n_leaves() as i64;
-        if let Some(bad) = self.leaf.iter().find(|&&l| l >= n_leaves) {
-            let reason = format!("leaf {bad} is not below the scene's {n_leaves} leaves");
-            return Err(QueryError::invalid("leaf", reason));
-        }
-        Ok(())
-    }
-
-    /// The checks of [`track`], which reads the extractor's outputs only.
-    fn check_features(&self, scene: &Scene) -> Result<(), QueryError> {
         let [c, gh, gw] = self.grid_chw;
         let cells = gh * gw;
         if c == 0 || cells == 0 || self.features_chw.len() != c * cells {
@@ -83,6 +65,17 @@ impl NetworkOutputs<'_> {
         let fine_rows = scene.bank.as_ref().and_then(|b| b.fine.as_ref());
         if let (Some(map), Some(rows)) = (self.fine.as_ref(), fine_rows) {
             map.check(rows.channels, rows.stride_px, [gh, gw])?;
+        }
+        for (arg, len) in [("leaf", self.leaf.len()), ("prob", self.prob.len())] {
+            if len != cells {
+                let reason = format!("has {len} values, the {gh}x{gw} grid {cells}");
+                return Err(QueryError::invalid(arg, reason));
+            }
+        }
+        let n_leaves = scene.n_leaves() as i64;
+        if let Some(bad) = self.leaf.iter().find(|&&l| l >= n_leaves) {
+            let reason = format!("leaf {bad} is not below the scene's {n_leaves} leaves");
+            return Err(QueryError::invalid("leaf", reason));
         }
         Ok(())
     }
@@ -180,57 +173,82 @@ pub fn localize(
 }
 
 /// The pose of one frame of a sequence from `prior_cam_to_world` (camera → world: the
-/// previous frame's pose, or a motion model's prediction of this one) in place of the
-/// classifier and the RANSAC: the projected match from the prior and its refinement
-/// (`projected_radius_cells`, `projected_threshold_px`), that stage's calibrated confidence,
-/// the feature-metric refinement and the `min_confidence` rejection, as [`localize`] runs
-/// them. `outputs.leaf` and `outputs.prob` are not read (they may be empty). The
-/// camera-model check does not run (it reads the match in the leaves): K is the one the
-/// sequence was localized with. The scene needs a descriptor bank and a projected
-/// calibration.
+/// previous frame's pose, or a motion model's prediction of this one) and the frame's fine
+/// map alone, in place of the whole query: the feature-metric refinement from the prior,
+/// coarse to fine, on the bank points visible from it (`tracking::track_fine`), judged by the
+/// tracked step's calibrated confidence and rejected below `min_confidence`. Neither the
+/// grid descriptors nor the classifier are read, so a caller can skip all of the extractor
+/// but its first level, and run the rest only for a frame it must relocalize. K is the one
+/// the sequence was localized with (there is no camera-model check). The scene needs a
+/// descriptor bank with fine descriptors.
 pub fn track(
     scene: &Scene,
-    outputs: &NetworkOutputs<'_>,
+    fine: &FineMap<'_>,
     k_33: &Matrix3<f64>,
     prior_cam_to_world: &Isometry3<f64>,
     options: &LocalizeOptions,
 ) -> Result<Localization, QueryError> {
     check_request(k_33, options)?;
-    outputs.check_features(scene)?;
-    let prior = prior_cam_to_world.inverse();
-    let (Some(bank), Some(_)) = (scene.bank.as_ref(), scene.projected_calibration.as_ref()) else {
+    let Some((bank, fine_rows)) = scene
+        .bank
+        .as_ref()
+        .and_then(|bank| Some((bank, bank.fine.as_ref()?)))
+    else {
         return Err(QueryError::invalid(
             "scene",
-            "has no descriptor bank or projected calibration to track with: localize each frame",
+            "has no descriptor bank with fine descriptors to track with: localize each frame",
         ));
     };
-    let started = Instant::now();
-    let [_, gh, gw] = outputs.grid_chw;
-    let query = Query::new(scene, outputs, k_33, options)?;
-    let mut state = State {
-        pose: None,
-        inliers: vec![false; gh * gw],
-        leaf_matches: None,
-    };
-    let mut found = Found {
-        evidence: Evidence::default(),
-        confidence: 0.0,
-        intrinsics_suspect: false,
-        score: f64::NAN,
-    };
-    let mut evidence_time = Duration::ZERO;
-    if let Some(stage) = query.match_projected(bank, &prior)? {
-        state.adopt(&stage);
-        let t = Instant::now();
-        found.confidence = query.projected_evidence(bank, &stage, &state, &mut found.evidence);
-        evidence_time += t.elapsed();
+    if let Some(problem) = fine.shape_problem() {
+        return Err(QueryError::invalid("fine", problem));
     }
-    let clock = Clock {
-        started,
-        matching: started,
-        evidence_time,
-    };
-    Ok(query.finish(state, found, clock))
+    let [h, w, _] = fine.hwc;
+    let (height_px, width_px) = (h * fine.stride_px, w * fine.stride_px);
+    if height_px % GRID_STRIDE != 0 || width_px % GRID_STRIDE != 0 {
+        let reason = format!(
+            "{h}x{w} at stride {} px is not an image of whole {GRID_STRIDE} px cells",
+            fine.stride_px
+        );
+        return Err(QueryError::invalid("fine", reason));
+    }
+    let grid_hw = [height_px / GRID_STRIDE, width_px / GRID_STRIDE];
+    fine.check(fine_rows.channels, fine_rows.stride_px, grid_hw)?;
+    let k = Intrinsics::new(*k_33)?;
+    let started = Instant::now();
+    let prior = prior_cam_to_world.inverse();
+    let tracked = ransac_core::in_pool(options.num_threads, || {
+        track_fine(&k, k_33, &prior, bank, fine_rows, fine, grid_hw)
+    })?;
+    let matched = Instant::now();
+    let mut evidence = Evidence::default();
+    let (mut pose, mut inliers) = (None, vec![false; grid_hw[0] * grid_hw[1]]);
+    if let Some(tracked) = tracked {
+        evidence.track_points = tracked.points;
+        evidence.track_similarity = tracked.similarity;
+        evidence.track_agreement = tracked.agreement;
+        (pose, inliers) = (Some(tracked.pose), tracked.agreeing_cells);
+    }
+    let confidence = confidence::track_confidence(&evidence);
+    let estimated = pose.map(|pose: Isometry3<f64>| pose.inverse().to_homogeneous());
+    let accepted = estimated.is_some() && confidence >= options.min_confidence;
+    let done = Instant::now();
+    let ms = |a: Instant, b: Instant| 1e3 * (b - a).as_secs_f64();
+    Ok(Localization {
+        cam_to_world: if accepted { estimated } else { None },
+        estimated_cam_to_world: estimated,
+        n_inliers: inliers.iter().filter(|v| **v).count(),
+        inliers,
+        score: f64::NAN,
+        confidence,
+        evidence,
+        intrinsics_suspect: false,
+        timings: Timings {
+            match_ms: ms(started, matched),
+            confidence_ms: ms(matched, done),
+            total_ms: ms(started, done),
+            ..Timings::default()
+        },
+    })
 }
 
 /// What a query found before the feature-metric refinement: the evidence and confidence of

@@ -8,7 +8,7 @@
 
 // Version of this C ABI (the header's macro; [`srcloc_capi_version`] returns the
 // library's).
-#define SRCLOC_CAPI_VERSION 8
+#define SRCLOC_CAPI_VERSION 9
 
 // Most levels a [`SrclocBuildOptions`] can describe.
 #define SRCLOC_MAX_LEVELS 8
@@ -141,6 +141,14 @@ typedef struct {
   double intrinsics_gain_z;
   // 1 when that fit disagrees with K (the confidence is then 0), else 0.
   int32_t intrinsics_suspect;
+  // See `ransac_inliers`: the tracked step's evidence
+  // ([`srcloc_localizer_track`]), bank points inside the image at its pose; this and
+  // the next two are 0 where the frame was not tracked.
+  size_t track_points;
+  // See `track_points`: their mean cosine with the fine map at their projections.
+  double track_similarity;
+  // See `track_points`: the fraction of them that agree with it.
+  double track_agreement;
   // Milliseconds per stage (`srcloc_native::Timings`): resize and extractor.
   double extractor_ms;
   // Classifier decoding.
@@ -360,9 +368,11 @@ SrclocStatus srcloc_localizer_localize(const SrclocLocalizer *localizer,
                                        SrclocLocalization *out);
 
 // The pose of one frame of a video from a prior pose (the previous frame's, odometry's):
-// [`srcloc_localizer_localize`] with the projected match from the prior in place of the
-// classifier and the RANSAC (`query_core::track`, docs/design.md §1 step 8). A rejected
-// pose (`found` 0) is the cue to [`srcloc_localizer_localize`] the frame instead.
+// the feature-metric refinement from the prior, coarse to fine, on the extractor's fine
+// map in place of the classifier, the RANSAC and the grid match (`query_core::track`,
+// docs/design.md §1 step 8), judged by the tracked step's confidence (`track_*`). A
+// rejected pose (`found` 0) is the cue to [`srcloc_localizer_localize`] the frame
+// instead. The export must carry the fine map (`srcloc export` writes it).
 //
 // - `prior_cam_to_world_44`: the prior, camera → world, 16 row-major `double`s, rigid.
 // - The other arguments as [`srcloc_localizer_localize`]'s.

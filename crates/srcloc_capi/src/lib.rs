@@ -37,7 +37,7 @@ pub use ransac::*;
 
 /// Version of this C ABI (the header's macro; [`srcloc_capi_version`] returns the
 /// library's).
-pub const SRCLOC_CAPI_VERSION: u32 = 8;
+pub const SRCLOC_CAPI_VERSION: u32 = 9;
 
 /// Status code of every fallible call: [`SRCLOC_OK`] or one of the `SRCLOC_ERR_*` codes.
 pub type SrclocStatus = i32;

@@ -224,6 +224,14 @@ pub struct SrclocLocalization {
     pub intrinsics_gain_z: f64,
     /// 1 when that fit disagrees with K (the confidence is then 0), else 0.
     pub intrinsics_suspect: i32,
+    /// See `ransac_inliers`: the tracked step's evidence
+    /// ([`srcloc_localizer_track`]), bank points inside the image at its pose; this and
+    /// the next two are 0 where the frame was not tracked.
+    pub track_points: usize,
+    /// See `track_points`: their mean cosine with the fine map at their projections.
+    pub track_similarity: f64,
+    /// See `track_points`: the fraction of them that agree with it.
+    pub track_agreement: f64,
     /// Milliseconds per stage (`srcloc_native::Timings`): resize and extractor.
     pub extractor_ms: f64,
     /// Classifier decoding.
@@ -352,9 +360,11 @@ pub unsafe extern "C" fn srcloc_localizer_localize(
 }
 
 /// The pose of one frame of a video from a prior pose (the previous frame's, odometry's):
-/// [`srcloc_localizer_localize`] with the projected match from the prior in place of the
-/// classifier and the RANSAC (`query_core::track`, docs/design.md §1 step 8). A rejected
-/// pose (`found` 0) is the cue to [`srcloc_localizer_localize`] the frame instead.
+/// the feature-metric refinement from the prior, coarse to fine, on the extractor's fine
+/// map in place of the classifier, the RANSAC and the grid match (`query_core::track`,
+/// docs/design.md §1 step 8), judged by the tracked step's confidence (`track_*`). A
+/// rejected pose (`found` 0) is the cue to [`srcloc_localizer_localize`] the frame
+/// instead. The export must carry the fine map (`srcloc export` writes it).
 ///
 /// - `prior_cam_to_world_44`: the prior, camera → world, 16 row-major `double`s, rigid.
 /// - The other arguments as [`srcloc_localizer_localize`]'s.
@@ -442,6 +452,9 @@ unsafe fn query(
             principal_offset: e.principal_offset,
             intrinsics_gain_z: e.intrinsics_gain_z,
             intrinsics_suspect: i32::from(found.intrinsics_suspect),
+            track_points: e.track_points,
+            track_similarity: e.track_similarity,
+            track_agreement: e.track_agreement,
             extractor_ms: t.extractor_ms,
             classifier_ms: t.classifier_ms,
             ransac_ms: t.ransac_ms,

@@ -27,7 +27,7 @@ use std::process::ExitCode;
 use nalgebra::{Isometry3, Matrix3, Matrix4, Rotation3, Translation3, UnitQuaternion};
 use serde_json::{Value, json};
 use srcloc_native::{
-    GRID_STRIDE, Localization, LocalizeOptions, Localizer, NativeError, NetworkOutputs,
+    FineMap, GRID_STRIDE, Localization, LocalizeOptions, Localizer, NativeError, NetworkOutputs,
     OpenOptions, ProjectedMatch, RgbImage,
 };
 
@@ -205,7 +205,8 @@ fn read_raw<T, const N: usize>(
 
 /// The pose of one input: a PPM image, or with `--network-outputs` the prefix of the
 /// networks' raw outputs at the export's working size (`PREFIX.features_CHW.f32`,
-/// `PREFIX.leaf_N.i64`, `PREFIX.prob_N.f32`), K then at the working size too.
+/// `PREFIX.leaf_N.i64`, `PREFIX.prob_N.f32`; with `--prior`, the fine map
+/// `PREFIX.fine_HWC.f32` alone), K then at the working size too.
 fn localize_one(
     localizer: &Localizer,
     args: &Args,
@@ -216,6 +217,19 @@ fn localize_one(
     if args.network_outputs {
         let export = localizer.export();
         let [h, w] = export.image_size;
+        if let Some(prior) = &args.prior_cam_to_world {
+            // Tracking reads the fine map alone, of the bank's channels.
+            let fine = read_raw(path, "fine_HWC.f32", f32::from_le_bytes)?;
+            let s = export.fine_stride_px.max(1);
+            let map = FineMap {
+                data_hwc: &fine,
+                hwc: [h / s, w / s, fine.len() / ((h / s) * (w / s)).max(1)],
+                stride_px: export.fine_stride_px,
+            };
+            return localizer
+                .track_outputs(&map, &args.k, prior, &args.options)
+                .map_err(at);
+        }
         let features = read_raw(path, "features_CHW.f32", f32::from_le_bytes)?;
         let leaf = read_raw(path, "leaf_N.i64", i64::from_le_bytes)?;
         let prob = read_raw(path, "prob_N.f32", f32::from_le_bytes)?;
@@ -226,11 +240,9 @@ fn localize_one(
             prob: &prob,
             fine: None,
         };
-        return match &args.prior_cam_to_world {
-            Some(prior) => localizer.track_outputs(&outputs, &args.k, prior, &args.options),
-            None => localizer.localize_outputs(&outputs, &args.k, &args.options),
-        }
-        .map_err(at);
+        return localizer
+            .localize_outputs(&outputs, &args.k, &args.options)
+            .map_err(at);
     }
     let (data, h, w) = read_ppm(path)?;
     let image = RgbImage::new(&data, h, w).map_err(at)?;

@@ -221,10 +221,11 @@ impl Localizer {
 
     /// The pose of one frame of a video from `prior_cam_to_world` (camera → world: the
     /// previous frame's pose, a motion model's prediction, odometry), `query_core::track`:
-    /// the extractor, then the projected match from the prior in place of the classifier and
-    /// the RANSAC. A rejected pose (`cam_to_world` `None`) is the caller's cue to
-    /// [`Self::localize_with`] the frame instead; Python's `Localizer.track` predicts the
-    /// prior at constant velocity and does so.
+    /// the extractor, then the feature-metric refinement from the prior on its fine map in
+    /// place of the classifier, the RANSAC and the match stages. A rejected pose
+    /// (`cam_to_world` `None`) is the caller's cue to [`Self::localize_with`] the frame
+    /// instead; Python's `Localizer.track` predicts the prior at constant velocity and does
+    /// so. The export needs a fine map.
     pub fn track_with(
         &self,
         image: &RgbImage,
@@ -255,28 +256,34 @@ impl Localizer {
         let grid_chw = [self.export.channels, h / GRID_STRIDE, w / GRID_STRIDE];
         let (features, fine) = self.run_extractor(pixels_hw3, [h, w], grid_chw)?;
         let t1 = Instant::now();
+        let fine = fine.as_ref().map(|(data, hwc)| FineMap {
+            data_hwc: data,
+            hwc: *hwc,
+            stride_px: self.export.fine_stride_px,
+        });
         // Tracking runs no classifier: its time is 0, not the instant between two clocks.
-        let (leaf, prob, t2) = match prior_cam_to_world {
-            Some(_) => (Vec::new(), Vec::new(), t1),
+        let (mut found, t2) = match prior_cam_to_world {
+            Some(prior) => {
+                let Some(fine) = fine.as_ref() else {
+                    return Err(NativeError::invalid(
+                        "prior_cam_to_world",
+                        "this export has no fine map to track with: localize each frame",
+                    ));
+                };
+                (self.track_outputs(fine, &k, prior, options)?, t1)
+            }
             None => {
                 let (leaf, prob) = self.run_classifier(&features, grid_chw)?;
-                (leaf, prob, Instant::now())
+                let t2 = Instant::now();
+                let outputs = NetworkOutputs {
+                    features_chw: &features,
+                    grid_chw,
+                    leaf: &leaf,
+                    prob: &prob,
+                    fine,
+                };
+                (self.localize_outputs(&outputs, &k, options)?, t2)
             }
-        };
-        let outputs = NetworkOutputs {
-            features_chw: &features,
-            grid_chw,
-            leaf: &leaf,
-            prob: &prob,
-            fine: fine.as_ref().map(|(data, hwc)| FineMap {
-                data_hwc: data,
-                hwc: *hwc,
-                stride_px: self.export.fine_stride_px,
-            }),
-        };
-        let mut found = match prior_cam_to_world {
-            Some(prior) => self.track_outputs(&outputs, &k, prior, options)?,
-            None => self.localize_outputs(&outputs, &k, options)?,
         };
         let ms = |a: Instant, b: Instant| 1e3 * (b - a).as_secs_f64();
         found.timings.extractor_ms = ms(t0, t1);
@@ -302,18 +309,18 @@ impl Localizer {
         )?)
     }
 
-    /// What [`Self::track_with`] does after the extractor, on outputs computed elsewhere
-    /// (`leaf` and `prob` unread, may be empty).
+    /// What [`Self::track_with`] does after the extractor, on a fine map computed
+    /// elsewhere.
     pub fn track_outputs(
         &self,
-        outputs: &NetworkOutputs<'_>,
+        fine: &FineMap<'_>,
         k_33: &Matrix3<f64>,
         prior_cam_to_world: &Isometry3<f64>,
         options: &LocalizeOptions,
     ) -> Result<Localization, NativeError> {
         Ok(query_core::track(
             &self.export.scene,
-            outputs,
+            fine,
             k_33,
             prior_cam_to_world,
             options,

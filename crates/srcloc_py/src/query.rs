@@ -9,7 +9,7 @@ use numpy::{
 };
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
-use query_core::confidence::{self, FEATURES, PROJECTED_FEATURES};
+use query_core::confidence::{self, FEATURES, PROJECTED_FEATURES, TRACK_FEATURES};
 use query_core::{
     Bank, Calibration, Evidence, FineMap, Localization, NetworkOutputs, ProjectedCalibration,
     QueryError, Scene,
@@ -204,73 +204,85 @@ fn sample_fine_map<'py>(
 }
 
 /// `_core.localize_grid(scene, features_CHW, leaf_N, prob_N, K_33, config, fine_HWC=None,
-/// fine_stride_px=0, prior_cam_to_world=None) -> dict`: the pose of one query from its
-/// network outputs at the working size (float32 features, int64 leaves, float32
-/// probabilities, and optionally the extractor's fine map of `fine_stride_px`, `(H/s, W/s,
-/// c)` float32 unit vectors; read in place when contiguous) and K scaled to it, with the
-/// options of `config` (a `LocalizeConfig`). With `prior_cam_to_world` (4 × 4, rigid) it is
-/// `query_core::track` from that pose, and `leaf_N` and `prob_N` are None (the classifier
-/// does not run). The keys are those of `srcloc.localize.Localization`; `timings_ms` holds
-/// the stages after the networks.
+/// fine_stride_px=0) -> dict`: the pose of one query from its network outputs at the
+/// working size (float32 features, int64 leaves, float32 probabilities, and optionally the
+/// extractor's fine map of `fine_stride_px`, `(H/s, W/s, c)` float32 unit vectors; read in
+/// place when contiguous) and K scaled to it, with the options of `config` (a
+/// `LocalizeConfig`). The keys are those of `srcloc.localize.Localization`; `timings_ms`
+/// holds the stages after the networks.
 #[pyfunction]
 #[pyo3(signature = (scene, features_CHW, leaf_N, prob_N, K_33, config, fine_HWC=None,
-                    fine_stride_px=0, prior_cam_to_world=None))]
+                    fine_stride_px=0))]
 #[allow(clippy::too_many_arguments)]
 fn localize_grid<'py>(
     py: Python<'py>,
     scene: &QueryScene,
     features_CHW: &Bound<'py, PyAny>,
-    leaf_N: Option<&Bound<'py, PyAny>>,
-    prob_N: Option<&Bound<'py, PyAny>>,
+    leaf_N: &Bound<'py, PyAny>,
+    prob_N: &Bound<'py, PyAny>,
     K_33: &Bound<'py, PyAny>,
     config: &Bound<'py, PyAny>,
     fine_HWC: Option<&Bound<'py, PyAny>>,
     fine_stride_px: usize,
-    prior_cam_to_world: Option<&Bound<'py, PyAny>>,
 ) -> PyResult<Bound<'py, PyDict>> {
     let options = localize_options(config)?;
     let features = typed::<PyReadonlyArray3<f32>>(py, features_CHW, "float32", "features")?;
-    let prior = prior_cam_to_world
-        .map(|p| isometry(py, p, "prior_cam_to_world"))
-        .transpose()?;
-    let (leaf, prob) = match (leaf_N, prob_N, &prior) {
-        (None, None, Some(_)) => (None, None),
-        (Some(leaf), Some(prob), None) => (
-            Some(typed::<PyReadonlyArray1<i64>>(py, leaf, "int64", "leaf")?),
-            Some(typed::<PyReadonlyArray1<f32>>(py, prob, "float32", "prob")?),
-        ),
-        _ => {
-            let reason = "give both leaf_N and prob_N, or neither with prior_cam_to_world";
-            return Err(input_error("leaf_N", reason));
-        }
-    };
+    let leaf = typed::<PyReadonlyArray1<i64>>(py, leaf_N, "int64", "leaf")?;
+    let prob = typed::<PyReadonlyArray1<f32>>(py, prob_N, "float32", "prob")?;
     let fine = fine_HWC
         .map(|f| typed::<PyReadonlyArray3<f32>>(py, f, "float32", "fine"))
         .transpose()?;
     let k = matrix3(py, K_33, "K")?;
     let shape = features.shape();
-    let fine_map = match &fine {
-        Some(f) => Some(FineMap {
-            data_hwc: f.as_slice()?,
-            hwc: [f.shape()[0], f.shape()[1], f.shape()[2]],
-            stride_px: fine_stride_px,
-        }),
-        None => None,
-    };
     let outputs = NetworkOutputs {
         features_chw: features.as_slice()?,
         grid_chw: [shape[0], shape[1], shape[2]],
-        leaf: leaf.as_ref().map_or(Ok(&[][..]), |l| l.as_slice())?,
-        prob: prob.as_ref().map_or(Ok(&[][..]), |p| p.as_slice())?,
-        fine: fine_map,
+        leaf: leaf.as_slice()?,
+        prob: prob.as_slice()?,
+        fine: fine
+            .as_ref()
+            .map(|f| fine_map(f, fine_stride_px))
+            .transpose()?,
     };
     let found = py
-        .detach(|| match &prior {
-            Some(prior) => query_core::track(&scene.scene, &outputs, &k, prior, &options),
-            None => query_core::localize(&scene.scene, &outputs, &k, &options),
-        })
+        .detach(|| query_core::localize(&scene.scene, &outputs, &k, &options))
         .map_err(from_query)?;
     localization_dict(py, found)
+}
+
+/// `_core.track_fine(scene, fine_HWC, fine_stride_px, K_33, config, prior_cam_to_world)
+/// -> dict`: one video frame's pose from `prior_cam_to_world` (4 × 4, rigid) and the
+/// extractor's fine map alone (`query_core::track`), K at the working size, the options of
+/// `config`; the keys are those of `srcloc.localize.Localization`.
+#[pyfunction]
+#[pyo3(signature = (scene, fine_HWC, fine_stride_px, K_33, config, prior_cam_to_world))]
+fn track_fine<'py>(
+    py: Python<'py>,
+    scene: &QueryScene,
+    fine_HWC: &Bound<'py, PyAny>,
+    fine_stride_px: usize,
+    K_33: &Bound<'py, PyAny>,
+    config: &Bound<'py, PyAny>,
+    prior_cam_to_world: &Bound<'py, PyAny>,
+) -> PyResult<Bound<'py, PyDict>> {
+    let options = localize_options(config)?;
+    let fine = typed::<PyReadonlyArray3<f32>>(py, fine_HWC, "float32", "fine")?;
+    let map = fine_map(&fine, fine_stride_px)?;
+    let k = matrix3(py, K_33, "K")?;
+    let prior = isometry(py, prior_cam_to_world, "prior_cam_to_world")?;
+    let found = py
+        .detach(|| query_core::track(&scene.scene, &map, &k, &prior, &options))
+        .map_err(from_query)?;
+    localization_dict(py, found)
+}
+
+/// The fine map a contiguous `(H, W, C)` float32 array is, at `stride_px`.
+fn fine_map<'a>(fine: &'a PyReadonlyArray3<'_, f32>, stride_px: usize) -> PyResult<FineMap<'a>> {
+    Ok(FineMap {
+        data_hwc: fine.as_slice()?,
+        hwc: [fine.shape()[0], fine.shape()[1], fine.shape()[2]],
+        stride_px,
+    })
 }
 
 fn pose<'py>(py: Python<'py>, m: Option<nalgebra::Matrix4<f64>>) -> Py<PyAny> {
@@ -315,7 +327,7 @@ fn evidence_of(evidence: &Bound<'_, PyAny>) -> PyResult<Evidence> {
 
 /// `_core.confidence_calibration() -> dict`: the fitted calibrations
 /// (`query_core::confidence`): `features`, `coefficients`, `projected_features`,
-/// `projected_coefficients`, `spread_blocks`.
+/// `projected_coefficients`, `track_features`, `track_coefficients`, `spread_blocks`.
 #[pyfunction]
 fn confidence_calibration(py: Python<'_>) -> PyResult<Bound<'_, PyDict>> {
     let out = PyDict::new(py);
@@ -327,14 +339,18 @@ fn confidence_calibration(py: Python<'_>) -> PyResult<Bound<'_, PyDict>> {
     out.set_item("projected_features", PROJECTED_FEATURES.to_vec())?;
     let projected = confidence::PROJECTED_FITTED.to_vec().into_pyobject(py)?;
     out.set_item("projected_coefficients", PyDict::from_sequence(&projected)?)?;
+    out.set_item("track_features", TRACK_FEATURES.to_vec())?;
+    let track = confidence::TRACK_FITTED.to_vec().into_pyobject(py)?;
+    out.set_item("track_coefficients", PyDict::from_sequence(&track)?)?;
     out.set_item("spread_blocks", confidence::SPREAD_BLOCKS.to_vec())?;
     Ok(out)
 }
 
-/// `_core.confidence_features(evidence) -> (list, list)`: the values of `FEATURES` and of
-/// `PROJECTED_FEATURES` of an evidence dict (`Localization.evidence`), in order.
+/// `_core.confidence_features(evidence) -> (list, list, list)`: the values of `FEATURES`,
+/// `PROJECTED_FEATURES` and `TRACK_FEATURES` of an evidence dict (`Localization.evidence`),
+/// in order.
 #[pyfunction]
-fn confidence_features(evidence: &Bound<'_, PyAny>) -> PyResult<(Vec<f64>, Vec<f64>)> {
+fn confidence_features(evidence: &Bound<'_, PyAny>) -> PyResult<(Vec<f64>, Vec<f64>, Vec<f64>)> {
     let ev = evidence_of(evidence)?;
     let values = |names: &[&str]| {
         names
@@ -342,17 +358,23 @@ fn confidence_features(evidence: &Bound<'_, PyAny>) -> PyResult<(Vec<f64>, Vec<f
             .map(|n| confidence::feature(&ev, n).expect("a known feature"))
             .collect()
     };
-    Ok((values(&FEATURES), values(&PROJECTED_FEATURES)))
+    Ok((
+        values(&FEATURES),
+        values(&PROJECTED_FEATURES),
+        values(&TRACK_FEATURES),
+    ))
 }
 
-/// `_core.confidence_of(evidence) -> (float, float)`: the fitted calibrations'
-/// probabilities of an evidence dict, the match refinement's and the projected match's.
+/// `_core.confidence_of(evidence) -> (float, float, float)`: the fitted calibrations'
+/// probabilities of an evidence dict, the match refinement's, the projected match's and the
+/// tracked step's.
 #[pyfunction]
-fn confidence_of(evidence: &Bound<'_, PyAny>) -> PyResult<(f64, f64)> {
+fn confidence_of(evidence: &Bound<'_, PyAny>) -> PyResult<(f64, f64, f64)> {
     let ev = evidence_of(evidence)?;
     Ok((
         confidence::confidence(&Calibration::default(), &ev),
         confidence::projected_confidence(&ProjectedCalibration::default(), &ev),
+        confidence::track_confidence(&ev),
     ))
 }
 
@@ -362,6 +384,7 @@ pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("MIN_QUERY_SIDE_PX", query_core::MIN_QUERY_SIDE_PX)?;
     m.add_function(wrap_pyfunction!(decode_bank_rows, m)?)?;
     m.add_function(wrap_pyfunction!(localize_grid, m)?)?;
+    m.add_function(wrap_pyfunction!(track_fine, m)?)?;
     m.add_function(wrap_pyfunction!(sample_fine_map, m)?)?;
     m.add_function(wrap_pyfunction!(confidence_calibration, m)?)?;
     m.add_function(wrap_pyfunction!(confidence_features, m)?)?;
