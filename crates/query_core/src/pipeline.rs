@@ -5,9 +5,8 @@
 //! default only to rescue a pose below `min_confidence`) with that stage's confidence, the
 //! larger of the two kept, the camera-model check on the final matches, the feature-metric
 //! refinement of the final pose on the extractor's fine map, and the `min_confidence`
-//! rejection. [`track`] is the same query from a prior pose (a video's previous frame):
-//! the projected match from that pose in place of the classifier, the RANSAC and the match
-//! in the leaves.
+//! rejection. [`track`] is a video frame's pose from a prior (`tracking`): the
+//! feature-metric refinement alone, from that pose, on the fine map alone.
 
 use std::time::{Duration, Instant};
 
