@@ -243,8 +243,9 @@ class Localizer:
         frame is *relocalized* (:meth:`localize`). A cut to another part of the scene costs
         two: the frame after the cut is predicted from the motion across it, and only the
         next from two poses on its side. The model needs a descriptor bank with fine
-        descriptors (:class:`InputError` otherwise). :attr:`Localization.tracked` says which; ``timings_ms["tracking"]`` holds the
-        time of a tracking attempt that fell back (it is in ``total``).
+        descriptors (:class:`InputError` otherwise). :attr:`Localization.tracked` says which;
+        ``timings_ms["tracking"]`` holds the time of a tracking attempt that fell back (it is
+        in ``total``).
         """
         from srcloc.threads import torch_threads
 
