@@ -362,28 +362,38 @@ pub fn visible_rows(
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use nalgebra::{Matrix3, Translation3, UnitQuaternion, Vector3};
 
-    /// A smooth random field of `c` channels over a `(h, w)` map, `(H, W, C)` unit vectors:
-    /// sums of a few sinusoids.
-    fn field(c: usize, h: usize, w: usize) -> Vec<f32> {
+    /// A field of `c` channels over a `(h, w)` map, `(H, W, C)` unit vectors: channel `ch`
+    /// is sin(fx · j + ch) + cos(fy · i − ch) with `(fx, fy) = frequencies(ch)` (radians per
+    /// map pixel), normalised per pixel (the tracked step's tests use it too).
+    pub(crate) fn sinusoid_field(
+        c: usize,
+        h: usize,
+        w: usize,
+        frequencies: impl Fn(usize) -> (f32, f32),
+    ) -> Vec<f32> {
         let mut out = vec![0f32; h * w * c];
         for (pixel, row) in out.chunks_exact_mut(c).enumerate() {
             let (i, j) = ((pixel / w) as f32, (pixel % w) as f32);
             for (ch, v) in row.iter_mut().enumerate() {
-                let (fx, fy, ph) = (
-                    0.11 + 0.07 * ch as f32,
-                    0.09 + 0.05 * ((ch * 7) % 5) as f32,
-                    ch as f32,
-                );
+                let (fx, fy) = frequencies(ch);
+                let ph = ch as f32;
                 *v = (fx * j + ph).sin() + (fy * i - ph).cos();
             }
             let norm = row.iter().map(|v| v * v).sum::<f32>().sqrt();
             row.iter_mut().for_each(|v| *v /= norm);
         }
         out
+    }
+
+    /// A smooth field: sums of a few sinusoids of 5-60 map pixels.
+    fn field(c: usize, h: usize, w: usize) -> Vec<f32> {
+        sinusoid_field(c, h, w, |ch| {
+            (0.11 + 0.07 * ch as f32, 0.09 + 0.05 * ((ch * 7) % 5) as f32)
+        })
     }
 
     #[test]

@@ -212,28 +212,20 @@ fn evidence(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::featuremetric::tests::sinusoid_field;
     use nalgebra::{Translation3, UnitQuaternion, Vector3};
 
-    /// A field of `c` channels over a `(h, w)` map, `(H, W, C)` unit vectors, with the two
-    /// scales of a real fine map: half the channels vary over tens of its pixels, half over
-    /// three to six, whose many local minima trap a refinement on this map alone.
+    /// A field with the two scales of a real fine map: half the channels vary over tens of
+    /// its pixels, half over three to six, whose many local minima trap a refinement on
+    /// this map alone.
     fn two_scale_field(c: usize, h: usize, w: usize) -> Vec<f32> {
-        let mut out = vec![0f32; h * w * c];
-        for (pixel, row) in out.chunks_exact_mut(c).enumerate() {
-            let (i, j) = ((pixel / w) as f32, (pixel % w) as f32);
-            for (ch, v) in row.iter_mut().enumerate() {
-                let base = if ch % 2 == 0 { 0.06 } else { 1.1 };
-                let (fx, fy, ph) = (
-                    base * (1.0 + 0.13 * ch as f32),
-                    base * (1.0 + 0.11 * ((ch * 7) % 5) as f32),
-                    ch as f32,
-                );
-                *v = (fx * j + ph).sin() + (fy * i - ph).cos();
-            }
-            let norm = row.iter().map(|v| v * v).sum::<f32>().sqrt();
-            row.iter_mut().for_each(|v| *v /= norm);
-        }
-        out
+        sinusoid_field(c, h, w, |ch| {
+            let base = if ch % 2 == 0 { 0.06 } else { 1.1 };
+            (
+                base * (1.0 + 0.13 * ch as f32),
+                base * (1.0 + 0.11 * ((ch * 7) % 5) as f32),
+            )
+        })
     }
 
     /// A bank of points on a wall 2-3 m in front of `truth`'s camera, one per 6 px, each
