@@ -135,3 +135,13 @@ def test_bench_viewpoints_and_temporal_say_which_data_they_take(tmp_path):
     _one_line_error(result, 1, "nowhere", "not a folder")
     _one_line_error(run_cli("bench", "viewpoints", "--queries", "0"), 1, "--queries")
     _one_line_error(run_cli("bench", "temporal", "--degrade", "both"), 1, "--degrade")
+
+
+def test_the_outdoor_scene_options_fail_in_one_line_before_any_work(tmp_path):
+    out = str(tmp_path / "out")
+    _one_line_error(
+        run_cli("demo", "--scene", "outdoor", "--data", SUN3D, "-o", out), 1, "--scene", "--data"
+    )
+    result = run_cli("bench", "viewpoints", "--scene", "outdoor", "--degrade", "both")
+    _one_line_error(result, 1, "degrade", "rendered")
+    _one_line_error(run_cli("bench", "mapping", "--scene", "outdoor"), 1, "--scene", "viewpoints")

@@ -14,6 +14,8 @@ from srcloc.bench.tables import cpu_name, precisions
 from srcloc.bench.views import (
     DEGRADE_CONDITIONS,
     FAR_VIEWPOINT_CELLS,
+    VIEWPOINT_CELLS,
+    VIEWPOINT_SEEDS,
     VIEWPOINT_SHIFTS_M,
     VIEWPOINT_YAWS_DEG,
     run_temporal_bench,
@@ -26,6 +28,8 @@ __all__ = [
     "FAR_VIEWPOINT_CELLS",
     "POSELIB_RANSAC",
     "SYNTHETIC_PROBLEM_SIZE_WH",
+    "VIEWPOINT_CELLS",
+    "VIEWPOINT_SEEDS",
     "VIEWPOINT_SHIFTS_M",
     "VIEWPOINT_YAWS_DEG",
     "cpu_name",

@@ -71,17 +71,30 @@ def accuracy_summary(report: Report) -> str:
     )
 
 
-def accuracy_cells(report: Report) -> str:
-    """Median, recalls at 2 cm/2° and 5 cm/5°, no-pose count: the viewpoint tables' cells.
+# The recalls (cm, °) of the viewpoint tables' two columns: the rooms', and the outdoor
+# scene's, whose target is issue #32's 25 cm / 2° (5 cm / 5° beside it, the rooms' judge).
+ROOM_RECALLS = ((2.0, 2.0), (5.0, 5.0))
+OUTDOOR_RECALLS = ((5.0, 5.0), (25.0, 2.0))
+
+
+def recall_header(recalls: Sequence[tuple[float, float]] = ROOM_RECALLS) -> str:
+    """The column names of :func:`accuracy_cells`'s recalls, e.g. ``recall 2cm2deg``."""
+    return " | ".join(f"recall {t:g}cm{r:g}deg" for t, r in recalls)
+
+
+def accuracy_cells(report: Report, recalls: Sequence[tuple[float, float]] = ROOM_RECALLS) -> str:
+    """Median, the ``recalls`` (by default at 2 cm/2° and 5 cm/5°), no-pose count: the
+    viewpoint tables' cells.
 
     No pose counts the poses the confidence rejected too; how many, and how many of those
-    were within 5 cm / 5°, follow in brackets."""
+    were within the last recall's thresholds, follow in brackets."""
+    t_max, r_max = recalls[-1]
     rejected = [r for r in report.rows if not r.found and math.isfinite(r.estimated_t_err_cm)]
-    right = sum(r.estimated_t_err_cm <= 5 and r.estimated_r_err_deg <= 5 for r in rejected)
+    right = sum(r.estimated_t_err_cm <= t_max and r.estimated_r_err_deg <= r_max for r in rejected)
     why = f" ({len(rejected)} rejected, {right} of them right)" if rejected else ""
+    cells = " | ".join(f"{100 * report.recall(t, r):.0f} %" for t, r in recalls)
     return (
-        f"{report.median_t_cm:.2f} cm / {report.median_r_deg:.2f} deg | "
-        f"{100 * report.recall(2, 2):.0f} % | {100 * report.recall(5, 5):.0f} % | "
+        f"{report.median_t_cm:.2f} cm / {report.median_r_deg:.2f} deg | {cells} | "
         f"{report.failures}/{len(report.rows)}{why}"
     )
 

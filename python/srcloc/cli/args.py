@@ -98,8 +98,19 @@ def _pretrain_args(p: argparse.ArgumentParser) -> None:
     _common_args(p)
 
 
+def _scene_arg(p: argparse.ArgumentParser, what: str) -> None:
+    p.add_argument(
+        "--scene",
+        choices=["room", "outdoor"],
+        default="room",
+        help=f"{what}: room (the synthetic room, the default) or outdoor (a courtyard of "
+        "buildings seen from 5 to 60 m)",
+    )
+
+
 def _demo_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--data", help='a real "frames" folder instead of the synthetic scene')
+    _scene_arg(p, "the synthetic scene")
     p.add_argument("-o", "--output", default="srcloc-demo", help="output folder (srcloc-demo)")
     _common_args(p)
 
@@ -131,8 +142,12 @@ def _bench_args(p: argparse.ArgumentParser) -> None:
         "sequence`: the synthetic video's, default 40)",
     )
     p.add_argument(
-        "--seeds", type=int, nargs="+", default=[0, 3], help="rooms of `bench viewpoints` (0 3)"
+        "--seeds",
+        type=int,
+        nargs="+",
+        help="scenes of `bench viewpoints` (rooms: 0 3; outdoor: 1, as 0 chose its settings)",
     )
+    _scene_arg(p, "`bench viewpoints`'s scenes")
     p.add_argument(
         "--degrade",
         nargs="+",

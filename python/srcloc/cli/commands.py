@@ -224,6 +224,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     from srcloc.mapping import MapConfig
 
     _threads(args)
+    outdoor = args.scene == "outdoor"
     result = run_demo(
         args.data,
         args.output,
@@ -231,6 +232,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         localize_config=LocalizeConfig(seed=args.seed, num_threads=args.threads),
         seed=args.seed,
         progress=not args.json,
+        scene=args.scene,
     )
     summary = {
         **result.report.summary(),
@@ -238,8 +240,13 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         "model_bytes": result.model_bytes,
         "output": str(result.out_dir),
     }
+    table = result.report.table()
+    if outdoor:
+        # The outdoor target's recall (issue #32), beside the rooms' thresholds.
+        summary["recall_25cm_2deg"] = result.report.recall(25.0, 2.0)
+        table += f"\nrecall 25 cm/2 deg  {100 * summary['recall_25cm_2deg']:.1f} %"
     text = (
-        f"{result.report.table()}\nmapping             {result.mapping_s:.1f} s"
+        f"{table}\nmapping             {result.mapping_s:.1f} s"
         f"\nmodel file          {result.model_bytes / 1e6:.1f} MB"
         f"\nwrote               {result.out_dir}/report.json, report.csv, cameras.png"
     )
@@ -249,6 +256,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 
 def _cmd_bench(args: argparse.Namespace) -> int:
     from srcloc.bench import (
+        VIEWPOINT_SEEDS,
         run_bench,
         run_mapping_bench,
         run_sequence_bench,
@@ -264,16 +272,19 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         raise InputError(f"--queries: must be >= 1, got {args.queries}")
     if args.degrade != ["none"] and args.what != "viewpoints":
         raise InputError("--degrade: only `bench viewpoints` degrades its frames")
+    if args.what != "viewpoints" and (args.scene != "room" or args.seeds is not None):
+        raise InputError("--scene, --seeds: only `bench viewpoints` takes them")
     if args.what == "viewpoints":
         if args.data:
-            raise InputError("--data: `bench viewpoints` renders synthetic rooms; use --seeds")
+            raise InputError("--data: `bench viewpoints` renders synthetic scenes; use --seeds")
         lines = run_viewpoints_bench(
-            args.seeds,
+            args.seeds or VIEWPOINT_SEEDS[args.scene],
             args.queries or 20,
             degrade=args.degrade,
             peer=not args.no_peer,
             localize_config=LocalizeConfig(num_threads=max(args.threads)),
             progress=not args.json,
+            scene=args.scene,
         )
         emit(args, {"table": lines}, "\n".join(lines))
         return 0
