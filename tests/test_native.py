@@ -77,7 +77,7 @@ def test_the_export_holds_the_model(native):
     np.testing.assert_array_equal(read.arrays["bank_points"], model.bank.points_M3)
     np.testing.assert_array_equal(read.arrays["bank_leaf_starts"], model.bank.leaf_starts)
     np.testing.assert_array_equal(read.arrays["bank_fine"], model.bank.fine_codes_MC.numpy())
-    assert set(read.manifest["files"]) >= {"extractor.onnx", "classifier.onnx"}
+    assert set(read.manifest["files"]) >= {"extractor.onnx", "fine.onnx", "classifier.onnx"}
 
 
 def test_the_graphs_compute_what_the_modules_do(native):
@@ -94,6 +94,11 @@ def test_the_graphs_compute_what_the_modules_do(native):
     np.testing.assert_allclose(onnx_features, features.numpy(), atol=1e-5)
     assert read_export(export).manifest["fine_stride_px"] == model.bank.fine_stride_px == 2
     np.testing.assert_allclose(onnx_fine, fine.numpy(), atol=1e-4)
+    # The tracked step's graph: the same fine map, without the rest of the extractor.
+    (fine_alone,) = onnxruntime.InferenceSession(str(export / "fine.onnx"), options).run(
+        None, {"image_HW3": image}
+    )
+    np.testing.assert_allclose(fine_alone, fine.numpy(), atol=1e-4)
     classifier = onnxruntime.InferenceSession(str(export / "classifier.onnx"), options)
     leaf, prob = classifier.run(None, {"features_CHW": features.numpy()})
     leaf_BHW, prob_BHW, _ = localizer.classifier.predict(features[None], model.leaf_id_table)
@@ -251,6 +256,20 @@ def test_a_tracked_frame_is_the_same_pose_in_rust(native, tmp_path):
     apart_cm, apart_deg = pose_errors_cm_deg(np.array(rust["cam_to_world"]), tracked.cam_to_world)
     assert apart_cm < PARITY_CM and apart_deg < PARITY_DEG
     assert rust["timings_ms"]["classifier"] == 0.0
+    # An export of format 3 has no fine.onnx: it tracks on the whole extractor's fine map,
+    # the same map to float rounding, so the same pose to the parity.
+    _, _, export, _, _, _ = native
+    older = tmp_path / "format-3.srcnative"
+    shutil.copytree(export, older)
+    (older / "fine.onnx").unlink()
+    manifest = json.loads((older / "manifest.json").read_text())
+    del manifest["files"]["fine.onnx"]
+    manifest["format_version"] = 3
+    (older / "manifest.json").write_text(json.dumps(manifest))
+    (old,) = _localize_native((*native[:2], older, *native[3:]), [query.name], *common)
+    assert old["found"]
+    apart_cm, apart_deg = pose_errors_cm_deg(np.array(old["cam_to_world"]), tracked.cam_to_world)
+    assert apart_cm < PARITY_CM and apart_deg < PARITY_DEG
 
 
 def test_a_query_of_another_size_is_resized_as_python_does(native, tmp_path):

@@ -7,6 +7,8 @@ without Python or torch:
   working size → ``features_CHW`` float32 ``(C, H/8, W/8)`` and, when the extractor has
   one, its fine map ``fine_HWC`` float32 ``(H/s, W/s, c)`` of unit vectors
   (:meth:`Extractor.extract_levels`);
+- ``fine.onnx``, when the extractor has a fine map: its first level alone, ``image_HW3`` →
+  ``fine_HWC`` (:meth:`Extractor.extract_fine`), what a tracked video frame runs;
 - ``classifier.onnx``: :meth:`HierarchicalClassifier.predict`'s level-by-level decoding,
   ``features_CHW`` → ``leaf_N`` int64 (−1: no leaf) and ``prob_N`` float32 per grid pixel,
   row-major — the classifier in float32, i.e. ``LocalizeConfig(bf16=False)``;
@@ -21,7 +23,7 @@ without Python or torch:
   confidence calibrations (:mod:`srcloc.confidence`: ``confidence`` of the match
   refinement, ``projected_confidence`` of the projected match, from format 2 on), the fine
   map's ``fine_stride_px`` (from format 3 on; 0: none, and the feature-metric refinement
-  skips), and the byte size and SHA-256 of every other file.
+  skips), and the byte size and SHA-256 of every other file. Format 4 added ``fine.onnx``.
 
 The folder is written beside the target and renamed over it. :func:`read_export` (and the
 Rust ``Localizer::open``) fails with one line on a missing, foreign, newer, truncated or
@@ -48,8 +50,9 @@ from srcloc.errors import InputError, ModelFileError
 from srcloc.fileio import writable_parent
 
 # 2: the projected match's calibration, `projected_confidence`. 3: the fine map
-# (`fine_HWC`, `bank_fine`, `fine_stride_px`) of the feature-metric refinement.
-EXPORT_FORMAT_VERSION = 3
+# (`fine_HWC`, `bank_fine`, `fine_stride_px`) of the feature-metric refinement. 4: `fine.onnx`,
+# the fine map alone, for the tracked step.
+EXPORT_FORMAT_VERSION = 4
 EXPORT_MAGIC = "srcloc-native-export"
 MANIFEST = "manifest.json"
 # 18: the first opset whose Resize has `antialias` (the extractor's half-size input).
@@ -66,7 +69,8 @@ def _sha256(path: Path) -> str:
 
 
 def _graphs(model):
-    """The two modules exported: (extractor graph, decoder graph), in eval mode."""
+    """The modules exported: (extractor graph, fine-map graph, decoder graph), in eval mode;
+    the fine-map graph is :meth:`Extractor.forward_fine`'s map, without the rest."""
     import torch
     from torch import nn
 
@@ -82,6 +86,13 @@ def _graphs(model):
             x = image_HW3.permute(2, 0, 1)[None].float() / 255.0
             grid, fine = self.extractor.forward_levels(x)
             return grid[0] if fine is None else (grid[0], fine[0])
+
+    class FineGraph(ExtractorGraph):
+        """``(H, W, 3)`` uint8 → the fine map alone, as :meth:`Extractor.extract_fine`."""
+
+        def forward(self, image_HW3: torch.Tensor):
+            x = image_HW3.permute(2, 0, 1)[None].float() / 255.0
+            return self.extractor.forward_fine(x)[0][0]
 
     class DecoderGraph(nn.Module):
         """:meth:`HierarchicalClassifier.predict` on one map, flattened: ``(C, h, w)`` →
@@ -117,9 +128,12 @@ def _graphs(model):
                 prefix = prefix * self.branching[lv] + c
             return self.leaf_of_path[prefix].flatten(), prob.flatten()
 
-    return ExtractorGraph(model.extractor()).eval(), DecoderGraph(
-        model.classifier(), model.leaf_id_table
-    ).eval()
+    extractor = model.extractor()
+    return (
+        ExtractorGraph(extractor).eval(),
+        FineGraph(extractor).eval(),
+        DecoderGraph(model.classifier(), model.leaf_id_table).eval(),
+    )
 
 
 def _export_onnx(module, example, path: Path, inputs: list[str], outputs: list[str]) -> None:
@@ -174,7 +188,7 @@ def export_model(model, output: str | os.PathLike) -> dict[str, Any]:
             raise InputError(f"output: {target} exists and is not a srcloc export folder")
     h, w = (int(v) for v in model.info["image_size"])
     channels = int(model.classifier_config.in_channels)
-    extractor, decoder = _graphs(model)
+    extractor, fine_graph, decoder = _graphs(model)
     arrays: dict[str, np.ndarray] = {
         "leaf_id_table": np.asarray(model.leaf_id_table, np.int64),
         "leaf_candidates": np.asarray(model.leaf_candidates, np.float64),
@@ -204,6 +218,14 @@ def export_model(model, output: str | os.PathLike) -> dict[str, Any]:
             ["image_HW3"],
             extractor_outputs,
         )
+        if fine_stride_px:
+            _export_onnx(
+                fine_graph,
+                torch.zeros((h, w, 3), dtype=torch.uint8),
+                tmp / "fine.onnx",
+                ["image_HW3"],
+                ["fine_HWC"],
+            )
         _export_onnx(
             decoder,
             torch.zeros((channels, h // 8, w // 8)),

@@ -364,7 +364,8 @@ pub unsafe extern "C" fn srcloc_localizer_localize(
 /// map in place of the classifier, the RANSAC and the grid match (`query_core::track`,
 /// docs/design.md §1 step 8), judged by the tracked step's confidence (`track_*`). A
 /// rejected pose (`found` 0) is the cue to [`srcloc_localizer_localize`] the frame
-/// instead. The export must carry the fine map (`srcloc export` writes it).
+/// instead. The export must carry the fine map (`srcloc export` writes it, and from format 4
+/// its `fine.onnx`, which a tracked frame runs alone).
 ///
 /// - `prior_cam_to_world_44`: the prior, camera → world, 16 row-major `double`s, rigid.
 /// - The other arguments as [`srcloc_localizer_localize`]'s.

@@ -15,8 +15,9 @@ use crate::NativeError;
 /// The newest export format this crate reads (`srcloc.export.EXPORT_FORMAT_VERSION`); it
 /// reads every older one too. 2 added the projected match's calibration,
 /// `projected_confidence`; 3 the fine map of the feature-metric refinement (`fine_HWC`,
-/// `bank_fine`, `fine_stride_px`).
-pub const EXPORT_FORMAT_VERSION: u32 = 3;
+/// `bank_fine`, `fine_stride_px`); 4 `fine.onnx`, the fine map alone, which the tracked step
+/// runs instead of the whole extractor (an older export tracks on the whole one's).
+pub const EXPORT_FORMAT_VERSION: u32 = 4;
 /// `manifest.json`'s `magic`.
 pub const EXPORT_MAGIC: &str = "srcloc-native-export";
 const MANIFEST: &str = "manifest.json";
@@ -223,7 +224,13 @@ impl Export {
         self.scene.n_leaves()
     }
 
-    /// The bytes of a network file of the export (`extractor.onnx`, `classifier.onnx`).
+    /// Whether the export holds the network file `name` (before [`Self::release_files`]).
+    pub fn has_network(&self, name: &str) -> bool {
+        self.files.contains_key(name)
+    }
+
+    /// The bytes of a network file of the export (`extractor.onnx`, `fine.onnx`,
+    /// `classifier.onnx`).
     pub fn network(&self, name: &str) -> &[u8] {
         self.files.get(name).map_or(&[], Vec::as_slice)
     }

@@ -96,10 +96,12 @@ impl<'a> RgbImage<'a> {
     }
 }
 
-/// An export loaded with its two networks, reused for every query.
+/// An export loaded with its networks, reused for every query.
 pub struct Localizer {
     export: Export,
     extractor: Mutex<Session>,
+    /// The fine map alone (`fine.onnx`, export format 4), for the tracked step.
+    fine: Option<Mutex<Session>>,
     classifier: Mutex<Session>,
 }
 
@@ -178,7 +180,7 @@ impl Localizer {
     }
 
     /// Opens the export folder at `path`: reads and verifies it ([`Export::open`]), loads
-    /// ONNX Runtime and both networks.
+    /// ONNX Runtime and the networks.
     pub fn open_with(path: &Path, options: &OpenOptions) -> Result<Self, NativeError> {
         if options.num_threads == Some(0) {
             return Err(NativeError::invalid("num_threads", "must be >= 1 or None"));
@@ -186,11 +188,16 @@ impl Localizer {
         let mut export = Export::open(path)?;
         load_runtime(options.onnxruntime_path.as_deref())?;
         let extractor = session(&export, "extractor.onnx", options)?;
+        let fine = export
+            .has_network("fine.onnx")
+            .then(|| session(&export, "fine.onnx", options))
+            .transpose()?;
         let classifier = session(&export, "classifier.onnx", options)?;
         export.release_files();
         Ok(Self {
             export,
             extractor: Mutex::new(extractor),
+            fine: fine.map(Mutex::new),
             classifier: Mutex::new(classifier),
         })
     }
@@ -221,8 +228,9 @@ impl Localizer {
 
     /// The pose of one frame of a video from `prior_cam_to_world` (camera → world: the
     /// previous frame's pose, a motion model's prediction, odometry), `query_core::track`:
-    /// the extractor, then the feature-metric refinement from the prior on its fine map in
-    /// place of the classifier, the RANSAC and the match stages. A rejected pose
+    /// the fine map alone (`fine.onnx`; an export of format 3 runs the whole extractor for
+    /// it), then the feature-metric refinement from the prior on it in place of the
+    /// classifier, the RANSAC and the match stages. A rejected pose
     /// (`cam_to_world` `None`) is the caller's cue to [`Self::localize_with`] the frame
     /// instead; Python's `Localizer.track` predicts the prior at constant velocity and does
     /// so. The export needs a fine map.
@@ -254,25 +262,37 @@ impl Localizer {
             resize::to_working_size(image.data_hw3, [image.height, image.width], k_33, [h, w])
         };
         let grid_chw = [self.export.channels, h / GRID_STRIDE, w / GRID_STRIDE];
-        let (features, fine) = self.run_extractor(pixels_hw3, [h, w], grid_chw)?;
-        let t1 = Instant::now();
-        let fine = fine.as_ref().map(|(data, hwc)| FineMap {
-            data_hwc: data,
-            hwc: *hwc,
-            stride_px: self.export.fine_stride_px,
-        });
+        let stride_px = self.export.fine_stride_px;
+        fn fine_map((data, hwc): &(Vec<f32>, [usize; 3]), stride_px: usize) -> FineMap<'_> {
+            FineMap {
+                data_hwc: data,
+                hwc: *hwc,
+                stride_px,
+            }
+        }
         // Tracking runs no classifier: its time is 0, not the instant between two clocks.
-        let (mut found, t2) = match prior_cam_to_world {
+        let (mut found, t1, t2) = match prior_cam_to_world {
             Some(prior) => {
+                let fine = match &self.fine {
+                    Some(session) => Some(self.run_fine(session, pixels_hw3, [h, w])?),
+                    None => self.run_extractor(pixels_hw3, [h, w], grid_chw)?.1,
+                };
+                let t1 = Instant::now();
                 let Some(fine) = fine.as_ref() else {
                     return Err(NativeError::invalid(
                         "prior_cam_to_world",
                         "this export has no fine map to track with: localize each frame",
                     ));
                 };
-                (self.track_outputs(fine, &k, prior, options)?, t1)
+                (
+                    self.track_outputs(&fine_map(fine, stride_px), &k, prior, options)?,
+                    t1,
+                    t1,
+                )
             }
             None => {
+                let (features, fine) = self.run_extractor(pixels_hw3, [h, w], grid_chw)?;
+                let t1 = Instant::now();
                 let (leaf, prob) = self.run_classifier(&features, grid_chw)?;
                 let t2 = Instant::now();
                 let outputs = NetworkOutputs {
@@ -280,9 +300,9 @@ impl Localizer {
                     grid_chw,
                     leaf: &leaf,
                     prob: &prob,
-                    fine,
+                    fine: fine.as_ref().map(|f| fine_map(f, stride_px)),
                 };
-                (self.localize_outputs(&outputs, &k, options)?, t2)
+                (self.localize_outputs(&outputs, &k, options)?, t1, t2)
             }
         };
         let ms = |a: Instant, b: Instant| 1e3 * (b - a).as_secs_f64();
@@ -341,18 +361,38 @@ impl Localizer {
         let outputs = session.run(ort::inputs!["image_HW3" => input])?;
         let (shape, data) = outputs["features_CHW"].try_extract_tensor::<f32>()?;
         check_shape("features_CHW", shape, &chw)?;
-        let stride = self.export.fine_stride_px;
         let fine = match outputs.get("fine_HWC") {
-            Some(value) if stride > 0 => {
-                let (shape, fine) = value.try_extract_tensor::<f32>()?;
-                let c = usize::try_from(shape.last().copied().unwrap_or(0)).unwrap_or(0);
-                let fine_hwc = [h / stride, w / stride, c];
-                check_shape("fine_HWC", shape, &fine_hwc)?;
-                Some((fine.to_vec(), fine_hwc))
-            }
+            Some(value) if self.export.fine_stride_px > 0 => Some(self.fine_output(value, [h, w])?),
             _ => None,
         };
         Ok((data.to_vec(), fine))
+    }
+
+    /// `fine.onnx`'s `fine_HWC` with its shape: the fine map alone, the tracked step's input.
+    fn run_fine(
+        &self,
+        session: &Mutex<Session>,
+        pixels_hw3: Vec<u8>,
+        [h, w]: [usize; 2],
+    ) -> Result<(Vec<f32>, [usize; 3]), NativeError> {
+        let input = Tensor::from_array(([h, w, 3], pixels_hw3))?;
+        let mut session = session.lock().unwrap_or_else(|e| e.into_inner());
+        let outputs = session.run(ort::inputs!["image_HW3" => input])?;
+        self.fine_output(&outputs["fine_HWC"], [h, w])
+    }
+
+    /// A network's `fine_HWC` output, checked to be the fine map of an `(h, w)` image.
+    fn fine_output(
+        &self,
+        value: &ort::value::DynValue,
+        [h, w]: [usize; 2],
+    ) -> Result<(Vec<f32>, [usize; 3]), NativeError> {
+        let stride = self.export.fine_stride_px.max(1);
+        let (shape, fine) = value.try_extract_tensor::<f32>()?;
+        let c = usize::try_from(shape.last().copied().unwrap_or(0)).unwrap_or(0);
+        let fine_hwc = [h / stride, w / stride, c];
+        check_shape("fine_HWC", shape, &fine_hwc)?;
+        Ok((fine.to_vec(), fine_hwc))
     }
 
     fn run_classifier(
