@@ -6,6 +6,7 @@ use std::path::Path;
 
 use serde_json::{Value, json};
 use sha2::{Digest, Sha256};
+use srcloc_native::export::EXPORT_FORMAT_VERSION;
 use srcloc_native::{Export, NativeError};
 
 fn sha256(bytes: &[u8]) -> String {
@@ -209,11 +210,15 @@ fn a_missing_or_foreign_export_is_one_line() {
 fn a_newer_format_names_the_writer() {
     let tmp = tempfile::tempdir().unwrap();
     let mut manifest = write_export(tmp.path());
-    manifest["format_version"] = json!(4);
+    let newer = EXPORT_FORMAT_VERSION + 1;
+    manifest["format_version"] = json!(newer);
     manifest["srcloc_version"] = json!("9.9.9");
     fs::write(tmp.path().join("manifest.json"), manifest.to_string()).unwrap();
     let message = open_error(tmp.path());
-    assert!(message.contains("format version 4 is newer"), "{message}");
+    assert!(
+        message.contains(&format!("format version {newer} is newer")),
+        "{message}"
+    );
     assert!(message.contains("written by srcloc 9.9.9"), "{message}");
 }
 
