@@ -499,12 +499,7 @@ impl Query<'_> {
             &self.unit_hwc,
             outputs.grid_chw,
         );
-        let points: Vec<[f64; 3]> = rows.iter().map(|&row| bank.points_m3[row]).collect();
-        let descriptors: Vec<f32> = rows
-            .iter()
-            .flat_map(|&row| fine.row(row))
-            .copied()
-            .collect();
+        let (points, descriptors) = fine.gather(&bank.points_m3, &rows);
         // The pool is the one the RANSAC already started for this thread count.
         ransac_core::in_pool(self.options.num_threads, || {
             refine_featuremetric(&self.k, pose, &points, &descriptors, map)

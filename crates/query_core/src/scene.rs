@@ -120,6 +120,18 @@ impl FineRows {
     pub fn row(&self, row: usize) -> &[f32] {
         &self.rows_mc[row * self.channels..(row + 1) * self.channels]
     }
+
+    /// The world points (of the bank's `points_m3`) and the `(N, C)` fine rows of bank rows
+    /// `rows`, in their order: what the feature-metric refinement fits.
+    pub fn gather(&self, points_m3: &[[f64; 3]], rows: &[usize]) -> (Vec<[f64; 3]>, Vec<f32>) {
+        let points = rows.iter().map(|&row| points_m3[row]).collect();
+        let descriptors = rows
+            .iter()
+            .flat_map(|&row| self.row(row))
+            .copied()
+            .collect();
+        (points, descriptors)
+    }
 }
 
 impl Bank {

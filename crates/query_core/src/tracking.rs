@@ -86,13 +86,7 @@ pub fn track_fine(
         let band = |x: f64, size: f64| (x.clamp(0.0, size) / SORT_BAND_PX) as usize;
         (band(v, height), band(u, width))
     });
-    let c = fine_rows.channels;
-    let points: Vec<[f64; 3]> = rows.iter().map(|&row| bank.points_m3[row]).collect();
-    let descriptors: Vec<f32> = rows
-        .iter()
-        .flat_map(|&row| fine_rows.row(row))
-        .copied()
-        .collect();
+    let (points, descriptors) = fine_rows.gather(&bank.points_m3, &rows);
     let mut pose = *prior;
     for (factor, step) in COARSE_LEVELS {
         let (data, hwc) = averaged(map, factor);
@@ -101,13 +95,8 @@ pub fn track_fine(
             hwc,
             stride_px: map.stride_px * factor,
         };
-        let p: Vec<[f64; 3]> = points.iter().step_by(step).copied().collect();
-        let d: Vec<f32> = descriptors
-            .chunks_exact(c)
-            .step_by(step)
-            .flatten()
-            .copied()
-            .collect();
+        let level_rows: Vec<usize> = rows.iter().step_by(step).copied().collect();
+        let (p, d) = fine_rows.gather(&bank.points_m3, &level_rows);
         if let Some(refined) = refine_featuremetric(k, &pose, &p, &d, &level) {
             pose = refined.pose;
         }
@@ -116,12 +105,8 @@ pub fn track_fine(
     // mapping view would only pull (the match stages' refinement keeps the points whose
     // grid descriptor agrees, for the same reason). The evidence is of all of them.
     let (coarse, agreeing) = evidence(k, pose, &points, &descriptors, map, grid_hw);
-    let agreeing_points: Vec<[f64; 3]> = agreeing.iter().map(|&n| points[n]).collect();
-    let agreeing_descriptors: Vec<f32> = agreeing
-        .iter()
-        .flat_map(|&n| &descriptors[n * c..(n + 1) * c])
-        .copied()
-        .collect();
+    let agreeing_rows: Vec<usize> = agreeing.into_iter().map(|n| rows[n]).collect();
+    let (agreeing_points, agreeing_descriptors) = fine_rows.gather(&bank.points_m3, &agreeing_rows);
     let refined = refine_featuremetric(k, &pose, &agreeing_points, &agreeing_descriptors, map);
     Some(match refined {
         Some(refined) => evidence(k, refined.pose, &points, &descriptors, map, grid_hw).0,
