@@ -243,8 +243,11 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     table = result.report.table()
     if outdoor:
         # The outdoor target's recall (issue #32), beside the rooms' thresholds.
-        summary["recall_25cm_2deg"] = result.report.recall(25.0, 2.0)
-        table += f"\nrecall 25 cm/2 deg  {100 * summary['recall_25cm_2deg']:.1f} %"
+        from srcloc.bench.tables import OUTDOOR_RECALLS
+
+        t_cm, r_deg = OUTDOOR_RECALLS[-1]
+        recall = summary[f"recall_{t_cm:g}cm_{r_deg:g}deg"] = result.report.recall(t_cm, r_deg)
+        table += f"\nrecall {t_cm:g} cm/{r_deg:g} deg  {100 * recall:.1f} %"
     text = (
         f"{table}\nmapping             {result.mapping_s:.1f} s"
         f"\nmodel file          {result.model_bytes / 1e6:.1f} MB"
