@@ -219,25 +219,11 @@ class Localizer:
 
         cfg = (config or LocalizeConfig()).validate()
         with torch_threads(cfg.num_threads):
-            fine, state, K, fine_ms = self._first_level(image_HW3, K_33)
-            features, extractor_ms = self._rest(state, fine_ms)
+            t0 = time.perf_counter()
+            image, K = to_working_size(image_HW3, K_33, self.image_size)
+            features, fine = self.extractor.extract_levels(image)
+            extractor_ms = 1e3 * (time.perf_counter() - t0)
             return self.localize_features(features, K, cfg, extractor_ms, fine)
-
-    def _first_level(self, image_HW3: np.ndarray, K_33: np.ndarray):
-        """The query at the working size: its fine map (None without one), the state the
-        extractor finishes its descriptor map from, K scaled with it, and the milliseconds of
-        the resize and the first level; torch runs on the threads the caller set."""
-        t0 = time.perf_counter()
-        image, K = to_working_size(image_HW3, K_33, self.image_size)
-        fine, state = self.extractor.extract_fine(image)
-        return fine, state, K, 1e3 * (time.perf_counter() - t0)
-
-    def _rest(self, state, first_ms: float):
-        """The ``(C, H/8, W/8)`` descriptor map from :meth:`_first_level`'s state, and the
-        extractor's milliseconds, ``first_ms`` included."""
-        t0 = time.perf_counter()
-        features = self.extractor.extract_rest(state)
-        return features, first_ms + 1e3 * (time.perf_counter() - t0)
 
     def track(
         self, frames: Iterable, config: LocalizeConfig | None = None
@@ -272,13 +258,18 @@ class Localizer:
         for i, frame in enumerate(frames):
             image_HW3, K_33 = _image_and_K(frame, i)
             with torch_threads(cfg.num_threads):
-                fine, state, K, fine_ms = self._first_level(image_HW3, K_33)
+                t0 = time.perf_counter()
+                image, K = to_working_size(image_HW3, K_33, self.image_size)
+                fine, state = self.extractor.extract_fine(image)
+                fine_ms = 1e3 * (time.perf_counter() - t0)
                 loc, tracking_ms = None, 0.0
                 if accepted:
                     loc = self.track_fine(fine, K, cfg, fine_ms, predicted_cam_to_world(accepted))
                     tracking_ms = loc.timings_ms["total"] - fine_ms
                 if loc is None or not loc.found:
-                    features, extractor_ms = self._rest(state, fine_ms)
+                    t1 = time.perf_counter()
+                    features = self.extractor.extract_rest(state)
+                    extractor_ms = fine_ms + 1e3 * (time.perf_counter() - t1)
                     loc = self.localize_features(features, K, cfg, extractor_ms, fine)
                     if tracking_ms:
                         loc.timings_ms["tracking"] = tracking_ms
