@@ -6,9 +6,11 @@ import torch
 import torch.nn.functional as F
 
 import srcloc  # noqa: F401  (sets OMP_WAIT_POLICY before torch loads)
+from srcloc import _core
 from srcloc.errors import InputError, ModelFileError, SrclocError
 from srcloc.models.extractors import (
     GRID_STRIDE,
+    Selu,
     SuperPointExtractor,
     available_extractors,
     get_extractor,
@@ -74,6 +76,51 @@ def test_aliked_grid_features_match_kornia_dense_map_pooled():
         ex.extract(img[:100])
     with pytest.raises(InputError, match="uint8"):
         ex.extract(img.astype(np.float32))
+
+
+def test_srcloc_selu_is_torchs_to_float32_rounding():
+    g = torch.Generator().manual_seed(0)
+    x = 4 * torch.randn(2, 16, 24, 32, generator=g)
+    x.view(-1)[:6] = torch.tensor([float("nan"), float("inf"), -float("inf"), -100.0, 0.0, -1e-7])
+    gate = Selu()
+    for layout in (torch.contiguous_format, torch.channels_last):
+        got = x.clone(memory_format=layout)
+        storage = got.data_ptr()
+        with torch.inference_mode():
+            out = gate(got)
+        assert out.data_ptr() == storage  # in place, as nn.SELU(inplace=True)
+        torch.testing.assert_close(out, F.selu(x), atol=1e-6, rtol=3e-7, equal_nan=True)
+    # What the kernel cannot take runs torch's: autograd, bf16, a strided slice.
+    leaf = x[:, :, 8:, 8:].clone().requires_grad_(True)
+    out = gate(leaf * 1.0)
+    out.sum().backward()
+    torch.testing.assert_close(leaf.grad, torch.autograd.grad(F.selu(leaf).sum(), leaf)[0])
+    torch.testing.assert_close(gate(x.bfloat16()), F.selu(x.bfloat16()), equal_nan=True)
+    strided = x.clone()[..., ::2]
+    torch.testing.assert_close(gate(strided), F.selu(x[..., ::2]), equal_nan=True)
+    # The binding's own checks name the argument.
+    with pytest.raises(InputError, match="^values: must be C-contiguous"):
+        _core.selu_(np.zeros((4, 4), np.float32)[:, ::2], 1)
+    with pytest.raises(InputError, match="^values: must be a float32"):
+        _core.selu_(np.zeros(4), 1)
+    read_only = np.zeros(4, np.float32)
+    read_only.flags.writeable = False
+    with pytest.raises(InputError, match="^values: must be writeable"):
+        _core.selu_(read_only, 1)
+
+
+def test_aliked_gates_are_srclocs_selu_and_give_torchs_features():
+    ex = get_extractor("aliked-n16")
+    gates = {id(m.gate) for m in ex.net.modules() if hasattr(m, "gate")}
+    assert len(gates) == 1 and isinstance(ex.net.gate, Selu)
+    peer = get_extractor("aliked-n16")
+    gate = torch.nn.SELU(inplace=True)
+    for module in peer.net.modules():
+        if hasattr(module, "gate"):
+            module.gate = gate
+    img = _image(seed=3)
+    for got, want in zip(ex.extract_levels(img), peer.extract_levels(img), strict=True):
+        torch.testing.assert_close(got, want, atol=1e-5, rtol=0)
 
 
 def _fake_superpoint_weights(path, seed=0):

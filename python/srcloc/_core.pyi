@@ -165,3 +165,8 @@ def confidence_features(
 def confidence_of(evidence: dict[str, float]) -> tuple[float, float, float]:
     """The match refinement's, the projected match's and the tracked step's probabilities of
     an evidence dict."""
+
+# --- kernels (crates/srcloc_py/src/kernels.rs over crates/nn_kernels) --------------------------
+
+def selu_(values: npt.NDArray[np.float32], num_threads: int) -> None:
+    """SELU in place over a C-contiguous, writeable float32 array (the extractor's gate)."""

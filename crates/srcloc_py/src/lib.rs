@@ -10,6 +10,7 @@ use pyo3::prelude::*;
 mod arrays;
 mod camera;
 mod errors;
+mod kernels;
 mod matching;
 mod options;
 mod partition;
@@ -25,5 +26,6 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     matching::register(m)?;
     options::register(m)?;
     query::register(m)?;
+    kernels::register(m)?;
     Ok(())
 }

@@ -27,6 +27,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from srcloc import _core
 from srcloc.errors import InputError, ModelFileError, SrclocError
 from srcloc.geometry import GRID_STRIDE
 
@@ -133,6 +134,40 @@ class Extractor(nn.Module, abc.ABC):
         return x.contiguous(memory_format=torch.channels_last)
 
 
+class Selu(nn.Module):
+    """SELU in place, as ALIKED's ``nn.SELU(inplace=True)``, by ``srcloc._core.selu_`` on a
+    frozen network's float32 CPU activations: torch's CPU ``selu`` goes through a slow
+    ``expm1`` and was about a fifth of the extractor's time (docs/measurements.md,
+    "Extractor"). Equal to torch's to float32 rounding (``crates/nn_kernels``). Anything else
+    — autograd, another dtype or device, a layout that is not one dense block, or a graph
+    being traced for ONNX — runs torch's, so the export still holds a plain ``Selu``."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        flat = _dense_view(x)
+        if (
+            flat is None
+            or x.dtype != torch.float32
+            or x.device.type != "cpu"
+            or (x.requires_grad and torch.is_grad_enabled())
+            or torch.compiler.is_compiling()
+            or torch.compiler.is_exporting()
+            or torch.onnx.is_in_onnx_export()
+        ):
+            return F.selu(x, inplace=True)
+        _core.selu_(flat.numpy(), torch.get_num_threads())
+        return x
+
+
+def _dense_view(x: torch.Tensor) -> torch.Tensor | None:
+    """``x``'s elements as one 1-D view of its memory, in either layout the networks use
+    (None where they are not one dense block)."""
+    if x.is_contiguous():
+        return x.view(-1)
+    if x.dim() == 4 and x.is_contiguous(memory_format=torch.channels_last):
+        return x.permute(0, 2, 3, 1).view(-1)
+    return None
+
+
 def _pad_to_multiple(x: torch.Tensor, multiple: int) -> torch.Tensor:
     # Bottom/right replicate padding keeps the grid origin at the top-left pixel, so cropping
     # the padded output maps back to the image is a slice from 0.
@@ -164,6 +199,11 @@ class AlikedExtractor(Extractor):
             raise ModelFileError(f"{self.weights_path}: not ALIKED-n16 weights ({exc})") from exc
         # Only the backbone is used; the detector and descriptor heads never run.
         del self.net.score_head, self.net.desc_head, self.net.dkd
+        # Every block shares the network's one gate.
+        gate = Selu()
+        for module in self.net.modules():
+            if isinstance(getattr(module, "gate", None), nn.SELU):
+                module.gate = gate
         self.requires_grad_(False)
         self.eval()
 
@@ -307,6 +347,7 @@ __all__ = [
     "GRID_STRIDE",
     "AlikedExtractor",
     "Extractor",
+    "Selu",
     "SuperPointExtractor",
     "aliked_weights_path",
     "available_extractors",
