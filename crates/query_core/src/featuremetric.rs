@@ -97,9 +97,10 @@ impl FineMap<'_> {
         )
     }
 
-    /// The map at image pixel `(u, v)` (clamped to it) into `value`, and its derivatives
-    /// along u and v (per image pixel) into `du`, `dv`.
-    fn sample(&self, u: f64, v: f64, value: &mut [f32], du: &mut [f32], dv: &mut [f32]) {
+    /// The four map pixels around image pixel `(u, v)` (clamped to the map) and the
+    /// bilinear weights: rows `[f00, f01, f10, f11]` (row-major neighbours) and `(ax, ay)`.
+    #[inline(always)]
+    fn corners(&self, u: f64, v: f64) -> ([&[f32]; 4], f32, f32) {
         let [h, w, c] = self.hwc;
         let stride = self.stride_px as f64;
         let x = (u + 0.5) / stride - 0.5;
@@ -108,18 +109,75 @@ impl FineMap<'_> {
         let y0 = (y.floor().max(0.0) as usize).min(h - 2);
         let (ax, ay) = ((x - x0 as f64) as f32, (y - y0 as f64) as f32);
         let at = |r: usize, col: usize| &self.data_hwc[(r * w + col) * c..][..c];
-        let (f00, f01) = (at(y0, x0), at(y0, x0 + 1));
-        let (f10, f11) = (at(y0 + 1, x0), at(y0 + 1, x0 + 1));
-        let inv = (1.0 / stride) as f32;
-        for ch in 0..c {
-            let (a, b, d, e) = (f00[ch], f01[ch], f10[ch], f11[ch]);
-            let top = a + ax * (b - a);
-            let bottom = d + ax * (e - d);
-            value[ch] = top + ay * (bottom - top);
-            du[ch] = ((1.0 - ay) * (b - a) + ay * (e - d)) * inv;
-            dv[ch] = ((1.0 - ax) * (d - a) + ax * (e - b)) * inv;
+        let rows = [
+            at(y0, x0),
+            at(y0, x0 + 1),
+            at(y0 + 1, x0),
+            at(y0 + 1, x0 + 1),
+        ];
+        (rows, ax, ay)
+    }
+
+    /// The map at image pixel `(u, v)` (clamped to it) into `value`, and its derivatives
+    /// along u and v (per image pixel) into `du`, `dv`.
+    fn sample(&self, u: f64, v: f64, value: &mut [f32], du: &mut [f32], dv: &mut [f32]) {
+        let ([f00, f01, f10, f11], ax, ay) = self.corners(u, v);
+        let inv = (1.0 / self.stride_px as f64) as f32;
+        for ch in 0..self.hwc[2] {
+            (value[ch], du[ch], dv[ch]) =
+                bilinear([f00[ch], f01[ch], f10[ch], f11[ch]], ax, ay, inv);
         }
     }
+}
+
+/// One channel's bilinear value at weights `(ax, ay)` of its four corners `[a, b, d, e]`
+/// (`FineMap::corners`' order) and its derivatives along u and v, `inv` the map's pixels
+/// per image pixel.
+#[inline(always)]
+fn bilinear([a, b, d, e]: [f32; 4], ax: f32, ay: f32, inv: f32) -> (f32, f32, f32) {
+    let top = a + ax * (b - a);
+    let bottom = d + ax * (e - d);
+    let value = top + ay * (bottom - top);
+    let du = ((1.0 - ay) * (b - a) + ay * (e - d)) * inv;
+    let dv = ((1.0 - ax) * (d - a) + ax * (e - b)) * inv;
+    (value, du, dv)
+}
+
+/// Channels summed side by side in a point's residual sums (the f32 width of AVX2): channel
+/// `ch` goes to lane `ch % LANES` and the lanes are then added in one fixed order, so the
+/// sums are the same on every instruction set.
+const LANES: usize = 8;
+
+/// A point's sums over the channels, at the map's bilinear sample of `corners` against its
+/// descriptor `desc`: `[|r|², Σ du², Σ du·dv, Σ dv², Σ du·r, Σ dv·r]` with `r` the residual.
+/// One pass, without storing the sample.
+#[inline(always)]
+fn residual_sums(corners: [&[f32]; 4], ax: f32, ay: f32, inv: f32, desc: &[f32]) -> [f32; 6] {
+    let mut acc = [[0f32; LANES]; 6];
+    let mut add = |lane: usize, corner: [f32; 4], want: f32| {
+        let (value, du, dv) = bilinear(corner, ax, ay, inv);
+        let r = value - want;
+        acc[0][lane] += r * r;
+        acc[1][lane] += du * du;
+        acc[2][lane] += du * dv;
+        acc[3][lane] += dv * dv;
+        acc[4][lane] += du * r;
+        acc[5][lane] += dv * r;
+    };
+    let [f00, f01, f10, f11] = corners;
+    let blocks = desc.len() / LANES * LANES;
+    for o in (0..blocks).step_by(LANES) {
+        // Fixed-size blocks: no bounds checks in the lane loop, so it vectorises.
+        let block = |row: &[f32]| -> [f32; LANES] { row[o..o + LANES].try_into().unwrap() };
+        let (a, b, d, e, want) = (block(f00), block(f01), block(f10), block(f11), block(desc));
+        for lane in 0..LANES {
+            add(lane, [a[lane], b[lane], d[lane], e[lane]], want[lane]);
+        }
+    }
+    for ch in blocks..desc.len() {
+        add(ch - blocks, [f00[ch], f01[ch], f10[ch], f11[ch]], desc[ch]);
+    }
+    acc.map(|a| ((a[0] + a[4]) + (a[1] + a[5])) + ((a[2] + a[6]) + (a[3] + a[7])))
 }
 
 /// `(N, C)` the map's unit vectors bilinearly sampled at image pixels `pixels_n2` (u, v;
@@ -251,15 +309,45 @@ impl Problem<'_> {
         (mean, (h, g), used)
     }
 
-    /// [`Problem::evaluate`]'s sums over the points of `range`.
+    /// [`Problem::evaluate`]'s sums over the points of `range`, compiled for AVX2 where the
+    /// CPU has it (the same IEEE arithmetic on every path: Rust never contracts to FMA by
+    /// itself, and [`residual_sums`] fixes the order of its sums).
     fn evaluate_range(
         &self,
         rotation: &Matrix3<f64>,
         translation: &Vector3<f64>,
         range: std::ops::Range<usize>,
     ) -> Part {
+        #[cfg(target_arch = "x86_64")]
+        {
+            #[target_feature(enable = "avx2,fma")]
+            fn avx2(
+                problem: &Problem<'_>,
+                rotation: &Matrix3<f64>,
+                translation: &Vector3<f64>,
+                range: std::ops::Range<usize>,
+            ) -> Part {
+                problem.evaluate_range_portable(rotation, translation, range)
+            }
+            if std::arch::is_x86_feature_detected!("avx2")
+                && std::arch::is_x86_feature_detected!("fma")
+            {
+                // SAFETY: the CPU supports AVX2 and FMA, checked just above.
+                return unsafe { avx2(self, rotation, translation, range) };
+            }
+        }
+        self.evaluate_range_portable(rotation, translation, range)
+    }
+
+    #[inline(always)]
+    fn evaluate_range_portable(
+        &self,
+        rotation: &Matrix3<f64>,
+        translation: &Vector3<f64>,
+        range: std::ops::Range<usize>,
+    ) -> Part {
         let c = self.map.hwc[2];
-        let (mut value, mut du, mut dv) = (vec![0f32; c], vec![0f32; c], vec![0f32; c]);
+        let inv = (1.0 / self.map.stride_px as f64) as f32;
         let (mut h, mut g) = (Matrix6::zeros(), Vector6::zeros());
         let (mut cost, mut used) = (0.0, 0usize);
         let descriptors = &self.descriptors[range.start * c..range.end * c];
@@ -275,18 +363,8 @@ impl Problem<'_> {
             {
                 continue;
             }
-            self.map.sample(u, v, &mut value, &mut du, &mut dv);
-            let (mut e2, mut guu, mut guv, mut gvv, mut bu, mut bv) =
-                (0f32, 0f32, 0f32, 0f32, 0f32, 0f32);
-            for ch in 0..c {
-                let r = value[ch] - desc[ch];
-                e2 += r * r;
-                guu += du[ch] * du[ch];
-                guv += du[ch] * dv[ch];
-                gvv += dv[ch] * dv[ch];
-                bu += du[ch] * r;
-                bv += dv[ch] * r;
-            }
+            let (corners, ax, ay) = self.map.corners(u, v);
+            let [e2, guu, guv, gvv, bu, bv] = residual_sums(corners, ax, ay, inv, desc);
             let e2 = f64::from(e2);
             cost += loss(e2, CAUCHY_SCALE);
             used += 1;
