@@ -15,6 +15,20 @@ from srcloc.evaluation import evaluate, pose_errors_cm_deg
 from srcloc.localize import LocalizeConfig
 
 
+def test_the_benchs_model_size_row_splits_a_model_with_fine_rows(synthetic_mapped):
+    # `srcloc bench` failed here, after all its mapping, on the bank's plain values.
+    from srcloc.bench.stages import _model_size_row
+
+    model = synthetic_mapped[2]
+    assert model.bank.fine_codes_MC is not None
+    row = _model_size_row(model)
+    bank = model.bank
+    tensors = (bank.codes_MK, bank.basis_CK, bank.fine_codes_MC)
+    at_least_mb = sum(t.numel() * t.element_size() for t in tensors) / 1e6
+    bank_mb = float(row.split("descriptor bank ")[1].split(" MB")[0])
+    assert bank_mb >= round(at_least_mb, 1) > 0, row
+
+
 def test_synthetic_room_meets_the_demo_targets(synthetic_mapped):
     _, queries, model = synthetic_mapped
     report = evaluate(model, queries, LocalizeConfig(num_threads=2), progress=False)

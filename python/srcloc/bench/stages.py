@@ -53,10 +53,15 @@ def _format_2_bytes(model) -> int:
 
 def _model_size_row(model) -> str:
     """Table row: the model file now (format 3) and as format 2 wrote it, with the split."""
+    import torch
+
     d = model.to_dict()
     state = sum(v.numel() * v.element_size() for v in d["classifier_state"].values())
     bank = d["bank"] or {}
-    bank_bytes = sum(v.numel() * v.element_size() for v in bank.values())
+    # The bank's dict also holds plain values (its fine map's stride, the grid's size).
+    bank_bytes = sum(
+        v.numel() * v.element_size() for v in bank.values() if isinstance(v, torch.Tensor)
+    )
     return (
         f"| model file | - | {saved_bytes(d) / 1e6:.1f} MB (format 2, before #17: "
         f"{_format_2_bytes(model) / 1e6:.1f} MB): classifier {state / 1e6:.1f} MB, tree "
