@@ -2,8 +2,7 @@
 //! memory allows.
 //!
 //! ALIKED gates every convolution with SELU; torch computes it through a vectorised `expm1`
-//! that is several times slower than a pass over the same memory, so SELU is about a fifth of
-//! the extractor's time on a CPU without bf16 instructions (docs/measurements.md,
+//! that is several times slower than a pass over the same memory (docs/measurements.md,
 //! "Extractor"). [`selu_in_place`] is the same function to float32 rounding, in one pass, on
 //! the caller's rayon pool.
 

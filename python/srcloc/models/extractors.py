@@ -137,8 +137,8 @@ class Extractor(nn.Module, abc.ABC):
 class Selu(nn.Module):
     """SELU in place, as ALIKED's ``nn.SELU(inplace=True)``, by ``srcloc._core.selu_`` on a
     frozen network's float32 CPU activations: torch's CPU ``selu`` goes through a slow
-    ``expm1`` and was about a fifth of the extractor's time (docs/measurements.md,
-    "Extractor"). Equal to torch's to float32 rounding (``crates/nn_kernels``). Anything else
+    ``expm1`` (docs/measurements.md, "Extractor"). Equal to torch's to float32 rounding
+    (``crates/nn_kernels``). Anything else
     — autograd, another dtype or device, a layout that is not one dense block, or a graph
     being traced for ONNX — runs torch's, so the export still holds a plain ``Selu``."""
 
