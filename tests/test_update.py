@@ -94,7 +94,10 @@ def test_an_updated_model_file_loads_and_localizes_alike(grown, tmp_path):
     np.testing.assert_array_equal(loaded.leaf_candidates, updated.leaf_candidates)
     for query in near_new[:2]:
         a, b = updated.localize(query.image, query.K), loaded.localize(query.image, query.K)
-        np.testing.assert_allclose(a.cam_to_world, b.cam_to_world, atol=1e-9)
+        # The estimate, accepted or rejected alike (a rejected one is kept beside the verdict).
+        assert a.estimated_cam_to_world is not None and a.found == b.found, query.name
+        np.testing.assert_allclose(a.estimated_cam_to_world, b.estimated_cam_to_world, atol=1e-9)
+        assert abs(a.confidence - b.confidence) < 1e-9, query.name
     # A format-3 file (no cell positions) still loads, and cannot be updated.
     d = loaded.to_dict()
     d["format_version"] = 3
