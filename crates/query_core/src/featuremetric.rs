@@ -11,7 +11,7 @@
 use nalgebra::{Isometry3, Matrix2, Matrix2x6, Matrix3, Matrix6, Vector2, Vector3, Vector6};
 use ransac_core::Intrinsics;
 use ransac_core::lm::{loss, loss_weight, perturb, residual_jacobian_rt};
-use ransac_core::score::Projector;
+use ransac_core::score::{Kernel, Projector, run_widest};
 use rayon::prelude::*;
 
 use crate::error::QueryError;
@@ -309,34 +309,22 @@ impl Problem<'_> {
         (mean, (h, g), used)
     }
 
-    /// [`Problem::evaluate`]'s sums over the points of `range`, compiled for AVX2 where the
-    /// CPU has it (the same IEEE arithmetic on every path: Rust never contracts to FMA by
-    /// itself, and [`residual_sums`] fixes the order of its sums).
+    /// [`Problem::evaluate`]'s sums over the points of `range`, compiled for the widest
+    /// instruction set the CPU has (`ransac_core::score::run_widest`; the same IEEE
+    /// arithmetic on every path: Rust never contracts to FMA by itself, and
+    /// [`residual_sums`] fixes the order of its sums).
     fn evaluate_range(
         &self,
         rotation: &Matrix3<f64>,
         translation: &Vector3<f64>,
         range: std::ops::Range<usize>,
     ) -> Part {
-        #[cfg(target_arch = "x86_64")]
-        {
-            #[target_feature(enable = "avx2,fma")]
-            fn avx2(
-                problem: &Problem<'_>,
-                rotation: &Matrix3<f64>,
-                translation: &Vector3<f64>,
-                range: std::ops::Range<usize>,
-            ) -> Part {
-                problem.evaluate_range_portable(rotation, translation, range)
-            }
-            if std::arch::is_x86_feature_detected!("avx2")
-                && std::arch::is_x86_feature_detected!("fma")
-            {
-                // SAFETY: the CPU supports AVX2 and FMA, checked just above.
-                return unsafe { avx2(self, rotation, translation, range) };
-            }
-        }
-        self.evaluate_range_portable(rotation, translation, range)
+        run_widest(EvaluateRange {
+            problem: self,
+            rotation,
+            translation,
+            range,
+        })
     }
 
     #[inline(always)]
@@ -381,6 +369,23 @@ impl Problem<'_> {
             g += (j.transpose() * b) * weight;
         }
         Part { h, g, cost, used }
+    }
+}
+
+/// [`Problem::evaluate_range`] as a kernel of `run_widest`.
+struct EvaluateRange<'a> {
+    problem: &'a Problem<'a>,
+    rotation: &'a Matrix3<f64>,
+    translation: &'a Vector3<f64>,
+    range: std::ops::Range<usize>,
+}
+
+impl Kernel for EvaluateRange<'_> {
+    type Output = Part;
+    #[inline(always)]
+    fn run(self) -> Part {
+        self.problem
+            .evaluate_range_portable(self.rotation, self.translation, self.range)
     }
 }
 

@@ -171,8 +171,10 @@ struct KernelArgs<'a> {
     points: &'a [PointBlock],
 }
 
-/// A kernel over the packed scene; [`run_widest`] compiles it for each instruction set.
-trait Kernel {
+/// A kernel [`run_widest`] compiles for each instruction set: the packed scene's here, and
+/// the other cores' hot loops (`query_core`'s feature-metric cost).
+pub trait Kernel {
+    /// What the kernel returns.
     type Output;
     /// Implementations are `#[inline(always)]`, so that each instruction-set wrapper of
     /// [`run_widest`] gets the kernel compiled for its instruction set.
@@ -202,7 +204,7 @@ impl Kernel for MinErrors<'_> {
 }
 
 /// Runs `kernel` compiled for AVX-512F, else AVX2 with FMA, where the CPU has it.
-fn run_widest<K: Kernel>(kernel: K) -> K::Output {
+pub fn run_widest<K: Kernel>(kernel: K) -> K::Output {
     #[cfg(target_arch = "x86_64")]
     {
         #[target_feature(enable = "avx512f")]
