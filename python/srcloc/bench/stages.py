@@ -52,7 +52,8 @@ def _format_2_bytes(model) -> int:
 
 
 def _model_size_row(model) -> str:
-    """Table row: the model file now (format 3) and as format 2 wrote it, with the split."""
+    """Table row: the model file in the current format and as format 2 wrote it, with the
+    split."""
     import torch
 
     d = model.to_dict()
